@@ -1,0 +1,5 @@
+import sys
+
+from jaxbiped.cli import main
+
+sys.exit(main())

@@ -1,0 +1,186 @@
+"""Planar kinematics: joint positions, body poses, points, Jacobians and their velocity-product terms.
+
+Conventions are in ``jaxbiped.model``. Everything is closed form for the planar chain. Positions are computed
+relative to the base origin first and the base position is added last (perf-notes: relative to the world
+origin the float rounding grows with the distance walked).
+
+A leg's "local" Jacobians have 6 columns, over [x, z, pitch, hip, knee, ankle] of that leg; the other leg's
+columns are zero by construction and are never formed in the hot path.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from jaxbiped.model import LEG_SLICES, N_Q, Robot
+
+
+def rot(phi, r):
+    """R(phi) r for angle(s) phi (...) and vectors r (..., 2); see ``jaxbiped.model``."""
+    c, s = jnp.cos(phi), jnp.sin(phi)
+    return jnp.stack([c * r[..., 0] + s * r[..., 1], -s * r[..., 0] + c * r[..., 1]], axis=-1)
+
+
+def perp(r):
+    """d/dphi R(phi) r at phi = 0 applied to a world vector: the velocity (2,) of a point at offset r from a
+    joint turning at unit rate about +y."""
+    return jnp.stack([r[..., 1], -r[..., 0]], axis=-1)
+
+
+class LegKin(NamedTuple):
+    """Kinematics of both legs (leading axis 2: left, right).
+
+    joints_rel: (2, 4, 2) base origin (zeros), hip, knee, ankle, relative to the base origin [m]
+    phi: (2, 4) absolute angles of base, thigh, shank, foot [rad]
+    omega: (2, 4) their angular velocities [rad/s] (zeros when qd is None)
+    """
+
+    joints_rel: jnp.ndarray
+    phi: jnp.ndarray
+    omega: jnp.ndarray
+
+
+def leg_angles(q):
+    """(2, 3) joint angles [hip, knee, ankle] of the left and right leg."""
+    return jnp.stack([q[LEG_SLICES[0]], q[LEG_SLICES[1]]])
+
+
+def legs(robot: Robot, q, qd=None) -> LegKin:
+    pitch = q[2]
+    qa = leg_angles(q)
+    phi = pitch + jnp.concatenate([jnp.zeros((2, 1), qa.dtype), jnp.cumsum(qa, axis=-1)], axis=-1)
+    if qd is None:
+        omega = jnp.zeros_like(phi)
+    else:
+        qda = leg_angles(qd)
+        omega = qd[2] + jnp.concatenate([jnp.zeros((2, 1), qda.dtype), jnp.cumsum(qda, axis=-1)], axis=-1)
+    hip = rot(pitch, robot.p_hip)
+    seg = jnp.stack([jnp.zeros_like(robot.l_thigh), -robot.l_thigh])
+    knee = hip[None] + rot(phi[:, 1], seg[None])
+    seg = jnp.stack([jnp.zeros_like(robot.l_shank), -robot.l_shank])
+    ankle = knee + rot(phi[:, 2], seg[None])
+    zero = jnp.zeros_like(knee)
+    joints_rel = jnp.stack([zero, jnp.broadcast_to(hip, knee.shape), knee, ankle], axis=1)
+    return LegKin(joints_rel, phi, omega)
+
+
+def _chain_mask(seg, dtype):
+    """(4,) which of the 4 rotational joints [pitch, hip, knee, ankle] move a point on segment ``seg``
+    (0 thigh, 1 shank, 2 foot)."""
+    return (jnp.arange(4) <= seg + 1).astype(dtype)
+
+
+def segment_points(kin: LegKin, seg: int, r_local):
+    """Points fixed on segment ``seg`` (0 thigh, 1 shank, 2 foot; static) of both legs.
+
+    r_local: (n, 2) points in the segment frame. Returns p_rel (2, n, 2) relative to the base origin.
+    """
+    return kin.joints_rel[:, seg + 1, None, :] + rot(kin.phi[:, seg + 1, None], r_local[None])
+
+
+def segment_point_jacobian(kin: LegKin, seg: int, p_rel):
+    """Local Jacobians (2, n, 2, 6) of points p_rel (2, n, 2) on segment ``seg`` of each leg, over
+    [x, z, pitch, hip, knee, ankle] of that leg."""
+    mask = _chain_mask(seg, p_rel.dtype)
+    r = p_rel[:, :, None, :] - kin.joints_rel[:, None, :, :]  # (2, n, 4, 2)
+    j_rot = perp(r) * mask[None, None, :, None]  # (2, n, 4, 2)
+    eye = jnp.broadcast_to(jnp.eye(2, dtype=p_rel.dtype), p_rel.shape[:2] + (2, 2))
+    return jnp.concatenate([eye, jnp.swapaxes(j_rot, -1, -2)], axis=-1)
+
+
+def segment_point_vp_accel(kin: LegKin, seg: int, p_rel):
+    """Velocity-product accelerations Jdot qd (2, n, 2) of points p_rel on segment ``seg``: the point's
+    acceleration when qdd = 0. For a planar chain each link contributes -omega_k^2 times its span."""
+    chain = kin.joints_rel[:, : seg + 2]  # base origin ... proximal joint of seg
+    spans = jnp.concatenate(
+        [chain[:, 1:] - chain[:, :-1], jnp.zeros_like(chain[:, :1])], axis=1
+    )  # (2, seg+2, 2): base->hip, hip->knee, ...; last filled per point below
+    w2 = kin.omega[:, : seg + 2] ** 2
+    a_joint = -jnp.sum(w2[:, :-1, None] * spans[:, :-1], axis=1)  # (2, 2) at the proximal joint
+    r = p_rel - chain[:, -1, None, :]
+    return a_joint[:, None, :] - w2[:, -1, None, None] * r
+
+
+def leg_jacobian_to_full(J_local, leg: int):
+    """Embed a local leg Jacobian (..., 6) into the 9 columns of q."""
+    J = jnp.zeros(J_local.shape[:-1] + (N_Q,), J_local.dtype)
+    J = J.at[..., :3].set(J_local[..., :3])
+    return J.at[..., LEG_SLICES[leg]].set(J_local[..., 3:])
+
+
+def sole_points_local(robot: Robot, n: int):
+    """(n, 2) contact points from heel to toe in the foot frame (n static, >= 2)."""
+    s = jnp.linspace(-0.5, 0.5, n, dtype=robot.sole_length.dtype)
+    x = s * robot.sole_length - robot.ankle_x
+    return jnp.stack([x, jnp.broadcast_to(-robot.ankle_height, x.shape)], axis=-1)
+
+
+def foot_ref_local(robot: Robot):
+    """(1, 2) the foot's reference point: on the sole, directly below the ankle."""
+    return jnp.stack([jnp.zeros_like(robot.ankle_height), -robot.ankle_height])[None]
+
+
+class FootState(NamedTuple):
+    """Pose, velocity, Jacobian and Jdot qd of both feet (leading axis 2), task coords (x, z, angle).
+
+    x: (2, 3) [m, m, rad]; xd: (2, 3); J: (2, 3, 6) local over [x, z, pitch, hip, knee, ankle];
+    Jdqd: (2, 3) velocity-product acceleration.
+    """
+
+    x: jnp.ndarray
+    xd: jnp.ndarray
+    J: jnp.ndarray
+    Jdqd: jnp.ndarray
+
+
+def leg_qd_local(qd):
+    """(2, 6) velocities over [x, z, pitch, hip, knee, ankle] for each leg."""
+    return jnp.stack([jnp.concatenate([qd[:3], qd[s]]) for s in LEG_SLICES])
+
+
+def feet(robot: Robot, q, qd, kin: LegKin | None = None) -> FootState:
+    """Foot reference points (sole point below the ankle) of both legs in W, with their Jacobians."""
+    if kin is None:
+        kin = legs(robot, q, qd)
+    p_rel = segment_points(kin, 2, foot_ref_local(robot))  # (2, 1, 2)
+    Jp = segment_point_jacobian(kin, 2, p_rel)[:, 0]  # (2, 2, 6)
+    ap = segment_point_vp_accel(kin, 2, p_rel)[:, 0]
+    j_ang = jnp.broadcast_to(jnp.ones(6, q.dtype).at[:2].set(0.0), (2, 1, 6))
+    J = jnp.concatenate([Jp, j_ang], axis=1)
+    x = jnp.concatenate([p_rel[:, 0] + q[None, :2], kin.phi[:, 3:4]], axis=-1)
+    xd = jnp.einsum("lij,lj->li", J, leg_qd_local(qd))
+    Jdqd = jnp.concatenate([ap, jnp.zeros((2, 1), q.dtype)], axis=-1)
+    return FootState(x, xd, J, Jdqd)
+
+
+def com(robot: Robot, q):
+    """Whole-body centre of mass (2,) in W [m]."""
+    kin = legs(robot, q)
+    p_base = rot(q[2], robot.c_base)
+    p_seg = jnp.stack([segment_points(kin, s, robot.c_seg[s][None])[:, 0] for s in range(3)], axis=1)
+    m = robot.m_seg
+    total = robot.m_base * p_base + jnp.sum(m[None, :, None] * p_seg, axis=(0, 1))
+    return q[:2] + total / robot.total_mass
+
+
+def leg_ik(robot: Robot, p_hip_to_ankle, thigh_plus_base_pitch_zero, foot_angle):
+    """Analytic inverse kinematics of one leg with the base upright at pitch ``thigh_plus_base_pitch_zero``
+    (the base pitch [rad]) and the foot at absolute angle ``foot_angle`` [rad].
+
+    p_hip_to_ankle: (2,) ankle position relative to the hip in W [m]. Returns (3,) [hip, knee, ankle] with the
+    knee flexed (knee >= 0). Reachability is the caller's business: the cosine is clipped to [-1, 1].
+    """
+    pitch = thigh_plus_base_pitch_zero
+    l1, l2 = robot.l_thigh, robot.l_shank
+    r2 = jnp.sum(p_hip_to_ankle**2)
+    c_knee = jnp.clip((r2 - l1**2 - l2**2) / (2 * l1 * l2), -1.0, 1.0)
+    knee = jnp.arccos(c_knee)
+    # Direction of the hip-to-ankle vector as an absolute angle in our convention: a leg pointing straight
+    # down has angle 0, a leg pointing backward (-x) positive: angle = atan2(-dx, -dz).
+    alpha = jnp.arctan2(-p_hip_to_ankle[0], -p_hip_to_ankle[1])
+    beta = jnp.arctan2(l2 * jnp.sin(knee), l1 + l2 * jnp.cos(knee))
+    thigh_abs = alpha - beta
+    hip = thigh_abs - pitch
+    ankle = foot_angle - (thigh_abs + knee)
+    return jnp.stack([hip, knee, ankle])
