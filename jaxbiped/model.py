@@ -163,8 +163,8 @@ def default_ground() -> Ground:
     tangential damper stable for the 0.4 kg foot (c dt / m << 2); the notes' 1e3 is not stable explicitly.
     """
     return Ground(
-        k_n=_f(4e6),
-        c_n=_f(2e7),
+        k_n=_f(2e6),
+        c_n=_f(2e6),
         p=_f(1.5),
         k_t=_f(1e5),
         c_t=_f(100.0),

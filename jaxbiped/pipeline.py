@@ -15,7 +15,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxbiped import contact, integrator
+from jaxbiped import contact, controller, gait, integrator
 from jaxbiped import kinematics as kin_
 from jaxbiped.model import Ground, Robot, _f, _pytree_dataclass, default_ground, default_robot
 
@@ -25,16 +25,19 @@ class Config:
     """Static configuration (hashable; a new value recompiles).
 
     dt: time step [s]; n_steps: steps per rollout; record_every: record one sample every this many steps;
-    n_contacts: contact points per sole (heel to toe); controller: "pd" (joint PD servo about q_ref).
+    n_contacts: contact points per sole (heel to toe); controller: "walk" (the paper's impedance controller
+    following the GCIPM walk) or "pd" (joint PD servo about q_ref, for standing and benchmarks).
     """
 
     dt: float = 1e-3
     n_steps: int = 1000
     record_every: int = 10
     n_contacts: int = 4
-    controller: str = "pd"
+    controller: str = "walk"
 
     def __post_init__(self):
+        if self.controller not in ("walk", "pd"):
+            raise ValueError(f"controller must be 'walk' or 'pd', got {self.controller!r}")
         if self.n_steps % self.record_every:
             raise ValueError(f"n_steps={self.n_steps} must be a multiple of record_every={self.record_every}")
 
@@ -73,12 +76,17 @@ class PDGains:
 
 @_pytree_dataclass
 class Params:
-    """Everything traced: robot, ground, push, controller gains."""
+    """Everything traced: robot, ground, push, gait, controller gains.
+
+    walk_steps: () number of walking steps (integer-valued float, traced: a sweep may vary it)."""
 
     robot: Robot
     ground: Ground
     push: Push
     pd: PDGains
+    gait: gait.GaitParams
+    imp: controller.Impedance
+    walk_steps: jax.Array
 
 
 def default_params() -> Params:
@@ -86,7 +94,18 @@ def default_params() -> Params:
 
     robot = default_robot()
     q0 = standing_pose(robot)
-    return Params(robot, default_ground(), no_push(), PDGains(_f([300.0] * 6), _f([5.0] * 6), q0[3:]))
+    return Params(robot, default_ground(), no_push(), PDGains(_f([300.0] * 6), _f([5.0] * 6), q0[3:]),
+                  gait.default_gait(), controller.default_impedance(), _f(10.0))
+
+
+def walk_initial_pose(params: Params):
+    """q (9,) standing at the start of the walk: feet at x = -S (left) and 0 (right), base at rest at the gait's
+    initial x (over the rear foot), at the gait's base height, upright."""
+    from jaxbiped.model import standing_pose
+
+    gp = params.gait
+    x0 = gait.initial_base_x(gp)
+    return standing_pose(params.robot, gp.Hz, x=x0, dx_feet=(-gp.S - x0, -x0))
 
 
 @_pytree_dataclass
@@ -94,13 +113,17 @@ class State:
     """Simulation state.
 
     t: () time [s]; q: (9,) generalized coordinates, layout in ``jaxbiped.model``; qd: (9,);
-    anchor: (2, n_contacts, 2) tangential-spring anchors of the sole points in W [m].
+    anchor: (2, n_contacts, 2) tangential-spring anchors of the sole points in W [m];
+    support: () constrained leg of the walking controller (0.0 left, 1.0 right);
+    h_filt: (2, 3) low-pass filtered foot wrenches the controller reads (its force sensors) [N, N, N m].
     """
 
     t: jax.Array
     q: jax.Array
     qd: jax.Array
     anchor: jax.Array
+    support: jax.Array
+    h_filt: jax.Array
 
 
 def initial_state(cfg: Config, params: Params, q0, qd0=None) -> State:
@@ -109,7 +132,9 @@ def initial_state(cfg: Config, params: Params, q0, qd0=None) -> State:
     qd0 = jnp.zeros_like(q0) if qd0 is None else jnp.asarray(qd0, q0.dtype)
     kin = kin_.legs(params.robot, q0, qd0)
     pts = contact.sole_points(params.robot, q0, qd0, kin, cfg.n_contacts)
-    return State(jnp.zeros((), q0.dtype), q0, qd0, pts.p)
+    p_ref = q0[None, :2] + kin_.segment_points(kin, 2, kin_.foot_ref_local(params.robot))[:, 0]
+    wrench = contact.foot_wrench(pts, contact.forces(params.ground, pts, pts.p).f, p_ref)
+    return State(jnp.zeros((), q0.dtype), q0, qd0, pts.p, jnp.zeros((), q0.dtype), wrench)
 
 
 def push_profile(push: Push, t):
@@ -133,7 +158,7 @@ class StepOut(NamedTuple):
 
     t: (); q, qd: (9,); tau: (6,) [N m]; wrench: (2, 3) per-foot (F_x, F_z, M_y) about the foot reference
     point; zmp: () ZMP x of both feet [m]; zmp_feet: (2,); fz: (2,) vertical force per foot [N];
-    f_push: (2,) [N].
+    f_push: (2,) [N]; cmd: the walking controller's reference and command.
     """
 
     t: jax.Array
@@ -145,6 +170,7 @@ class StepOut(NamedTuple):
     zmp_feet: jax.Array
     fz: jax.Array
     f_push: jax.Array
+    cmd: WalkCommand
 
 
 def pd_controller(params: Params, state: State):
@@ -154,21 +180,74 @@ def pd_controller(params: Params, state: State):
     return tau, pd.kd
 
 
+def scheduled_support(gp: gait.GaitParams, t, n_steps):
+    """Constrained leg by the gait's schedule (1.0 right, 0.0 left): the rear (left) foot before walking, the
+    support foot of step k (right for even k) while walking, the front foot after the last step."""
+    t0 = gp.t_hold + gp.t_start
+    k = jnp.clip(jnp.floor((t - t0) / gp.T), -1.0, n_steps)
+    return jnp.where(jnp.mod(k, 2.0) < 0.5, 1.0, 0.0).astype(t.dtype)
+
+
+class WalkCommand(NamedTuple):
+    """Reference and command of the walking controller at one step (for recording)."""
+
+    base_ref: jax.Array  # (3,) x, z, pitch reference of the base
+    a0: jax.Array  # (3,) commanded base acceleration
+    support: jax.Array  # () constrained leg
+
+
+def walk_controller(params: Params, state: State, kin, wrench):
+    """wrench: (2, 3) the (filtered) measured foot wrenches."""
+    """The paper's impedance controller following the GCIPM walk. Returns (tau (6,), support, WalkCommand)."""
+    gp = params.gait
+    robot = params.robot
+    ref = gait.walk_reference(gp, state.t, params.walk_steps)
+    # Support switching at the schedule, confirmed by contact: the new support foot must carry f_confirm.
+    sched = scheduled_support(gp, state.t, params.walk_steps)
+    fz_new = jnp.where(sched > 0.5, wrench[1, 1], wrench[0, 1])
+    support = jnp.where(fz_new > params.imp.f_confirm, sched, state.support)
+    zero = jnp.zeros_like(ref.base_x)
+    base_ref = (jnp.stack([ref.base_x, ref.base_z, ref.base_pitch]),
+                jnp.stack([ref.base_xd, ref.base_zd, ref.base_pitchd]),
+                jnp.stack([ref.base_xdd, ref.base_zdd, ref.base_pitchdd]))
+    foot = lambda f, a, b: jnp.stack([getattr(f, a), getattr(f, b), zero])
+    foot_ref = tuple(jnp.stack([foot(ref.left, a, b), foot(ref.right, a, b)])
+                     for a, b in (("x", "z"), ("xd", "zd"), ("xdd", "zdd")))
+    p_ref = ref.base_x - ref.base_xdd * gp.Hz / gp.g  # point-mass ZMP of the base reference
+    feet = kin_.feet(robot, state.q, state.qd, kin)
+    right = support > 0.5
+    x_c = jnp.where(right, feet.x[1, 0], feet.x[0, 0])
+    x_u = jnp.where(right, feet.x[0, 0], feet.x[1, 0])
+    u_ds = (ref.phase.tau - gp.Ts) / jnp.maximum(gp.T - gp.Ts, 1e-6)
+    w_press = controller.pressing_force(params.imp, robot.total_mass * robot.gravity, ref.phase.walking,
+                                        ref.phase.support == 0, u_ds, x_c, x_u, p_ref, ref.phase.tau)
+    tau, a0 = controller.impedance_control(robot, params.imp, state.q, state.qd, support, wrench, base_ref,
+                                           foot_ref, w_press, force_press=(ref.phase.walking & (ref.phase.support == 0)).astype(w_press.dtype), feet=feet)
+    return tau, support, WalkCommand(base_ref[0], a0, support)
+
+
 def step(cfg: Config, params: Params, state: State):
     """One time step. Returns (new state, StepOut)."""
     robot = params.robot
     q, qd = state.q, state.qd
     kin = kin_.legs(robot, q, qd)
-    # 1. controller
-    if cfg.controller == "pd":
-        tau, kd = pd_controller(params, state)
-    else:
-        raise ValueError(f"unknown controller {cfg.controller!r}")
-    tau = jnp.clip(tau, -robot.torque_limit, robot.torque_limit)
-    # 2. ground contact
+    # 1. ground contact (the controller reads the measured foot wrenches)
     pts = contact.sole_points(robot, q, qd, kin, cfg.n_contacts)
     cf = contact.forces(params.ground, pts, state.anchor)
     Q_c = contact.generalized_forces(pts, cf.f)  # (2, 6)
+    p_ref = q[None, :2] + kin_.segment_points(kin, 2, kin_.foot_ref_local(robot))[:, 0]
+    wrench = contact.foot_wrench(pts, cf.f, p_ref)
+    # 2. controller
+    support = state.support
+    alpha = cfg.dt / (params.imp.tau_filter + cfg.dt)
+    h_filt = state.h_filt + alpha * (wrench - state.h_filt)
+    if cfg.controller == "pd":
+        tau, kd = pd_controller(params, state)
+        cmd = WalkCommand(jnp.zeros(3, q.dtype), jnp.zeros(3, q.dtype), support)
+    else:
+        tau, support, cmd = walk_controller(params, state, kin, h_filt)
+        kd = jnp.zeros(6, q.dtype)
+    tau = jnp.clip(tau, -robot.torque_limit, robot.torque_limit)
     # 3. push
     Q_push, f_push = push_generalized_force(robot, params.push, q, state.t)
     # 4. dynamics and integration
@@ -177,11 +256,9 @@ def step(cfg: Config, params: Params, state: State):
     damping = jnp.concatenate([jnp.zeros(3, q.dtype), robot.joint_damping + kd])
     q_new, qd_new, _ = integrator.semi_implicit_euler(robot, q, qd, Q, damping, cfg.dt, kin=kin)
     # 5. outputs
-    p_ref = q[None, :2] + kin_.segment_points(kin, 2, kin_.foot_ref_local(robot))[:, 0]
-    wrench = contact.foot_wrench(pts, cf.f, p_ref)
     x_zmp, x_feet, _, fz = contact.zmp(pts, cf.f)
-    out = StepOut(state.t, q, qd, tau, wrench, x_zmp, x_feet, fz, f_push)
-    return State(state.t + cfg.dt, q_new, qd_new, cf.anchor), out
+    out = StepOut(state.t, q, qd, tau, wrench, x_zmp, x_feet, fz, f_push, cmd)
+    return State(state.t + cfg.dt, q_new, qd_new, cf.anchor, support, h_filt), out
 
 
 def _rollout(cfg: Config, params: Params, state: State):

@@ -21,7 +21,7 @@ def run_single(duration=3.0, push_force=15.0, push_start=1.8, push_duration=0.2,
 
     dtype = jnp.float64 if float64 else jnp.float32
     n = int(round(duration / dt / record_every)) * record_every
-    cfg = pipeline.Config(dt=dt, n_steps=n, record_every=record_every)
+    cfg = pipeline.Config(dt=dt, n_steps=n, record_every=record_every, controller="pd")
     params = pipeline.default_params()
     params = dataclasses.replace(params, push=dataclasses.replace(
         params.push, force=jnp.asarray(push_force), start=jnp.asarray(push_start),

@@ -18,7 +18,7 @@ def _straight_stance(cfg, params, lift=0.0):
 
 
 def test_standing_robot_settles_at_analytic_sinkage():
-    cfg = pipeline.Config(n_steps=3000, record_every=100, n_contacts=4)
+    cfg = pipeline.Config(n_steps=3000, record_every=100, n_contacts=4, controller="pd")
     params, s0 = _straight_stance(cfg, pipeline.default_params(), lift=0.0)
     sf, out = pipeline.rollout(cfg, params, s0)
     r, g = params.robot, params.ground
@@ -32,7 +32,7 @@ def test_standing_robot_settles_at_analytic_sinkage():
 
 def test_zmp_of_a_static_pose_is_the_com_ground_projection():
     """A bent-knee, leaning pose held by stiff joint servos: once at rest, ZMP == CoM x within 1 mm."""
-    cfg = pipeline.Config(n_steps=3000, record_every=100)
+    cfg = pipeline.Config(n_steps=3000, record_every=100, controller="pd")
     params = pipeline.default_params()
     r = params.robot
     q0 = model.standing_pose(r, 0.58, x=0.3, dx_feet=(-0.04, 0.05))
@@ -46,7 +46,7 @@ def test_zmp_of_a_static_pose_is_the_com_ground_projection():
 
 def test_sliding_robot_decelerates_at_mu_g():
     """Stance on low-friction ground, launched forward at 1 m/s: Coulomb friction decelerates the CoM at mu g."""
-    cfg = pipeline.Config(n_steps=400, record_every=1)
+    cfg = pipeline.Config(n_steps=400, record_every=1, controller="pd")
     params = pipeline.default_params()
     mu = 0.05  # low enough that the friction moment cannot tip the robot onto its toes
     params = dataclasses.replace(params, ground=dataclasses.replace(params.ground, mu=jnp.array(mu)))

@@ -9,7 +9,7 @@ from jaxbiped import integrator, model, pipeline
 
 
 def _free_flight(dt, t_end=0.4):
-    cfg = pipeline.Config(dt=dt, n_steps=int(round(t_end / dt)), record_every=1)
+    cfg = pipeline.Config(dt=dt, n_steps=int(round(t_end / dt)), record_every=1, controller="pd")
     params = pipeline.default_params()
     params = dataclasses.replace(params, pd=pipeline.PDGains(jnp.zeros(6), jnp.zeros(6), jnp.zeros(6)))
     q0 = jnp.array([0.0, 3.0, 0.2, 0.3, 0.5, -0.2, -0.4, 0.8, 0.1])
@@ -34,7 +34,7 @@ def _stand(cfg):
 
 
 def test_vmapped_batch_equals_python_loop():
-    cfg = pipeline.Config(n_steps=300, record_every=30)
+    cfg = pipeline.Config(n_steps=300, record_every=30, controller="pd")
     params, s0 = _stand(cfg)
     forces = jnp.array([0.0, 20.0, -35.0, 50.0])
     push = dataclasses.replace(params.push, start=jnp.array(0.05), duration=jnp.array(0.1))
@@ -50,7 +50,7 @@ def test_vmapped_batch_equals_python_loop():
 
 
 def test_new_values_do_not_recompile():
-    cfg = pipeline.Config(n_steps=20, record_every=10)
+    cfg = pipeline.Config(n_steps=20, record_every=10, controller="pd")
     params, s0 = _stand(cfg)
     pipeline.rollout(cfg, params, s0)
     before = pipeline.rollout._cache_size()
@@ -61,7 +61,7 @@ def test_new_values_do_not_recompile():
 
 
 def test_float32_rollout_runs_and_agrees_with_float64():
-    cfg = pipeline.Config(n_steps=500, record_every=50)
+    cfg = pipeline.Config(n_steps=500, record_every=50, controller="pd")
     params, s0 = _stand(cfg)
     ref = pipeline.rollout(cfg, params, s0)[0].q
     cast = lambda tree: jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), tree)
