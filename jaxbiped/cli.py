@@ -47,7 +47,9 @@ def cmd_simulate(args):
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UsageError(f"--out: cannot create {str(out)!r}: {e.strerror}")
-    res = simulate.run_single(duration=args.duration, push_force=args.push_force, push_start=args.push_start,
+    if args.steps != int(args.steps):
+        raise UsageError(f"--steps must be a whole number, got {args.steps}")
+    res = simulate.run_single(walk_steps=int(args.steps), push_force=args.push_force, push_start=args.push_start,
                               push_duration=args.push_duration, float64=args.float64)
     files = simulate.plot_single(res, out)
     summary = {k: (float(v) if np.ndim(v) == 0 else None) for k, v in res["summary"].items()}
@@ -62,8 +64,8 @@ def build_parser():
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("simulate", help="simulate one run and write plots")
     s.add_argument("--out", default="out/simulate", help="output folder (default: out/simulate)")
-    s.add_argument("--duration", type=_positive("--duration"), default=3.0, help="simulated time [s]")
-    s.add_argument("--push-force", type=_finite("--push-force"), default=15.0, help="push from behind [N]")
+    s.add_argument("--steps", type=_positive("--steps"), default=4, help="walking steps (default 4)")
+    s.add_argument("--push-force", type=_finite("--push-force"), default=0.0, help="push from behind [N] (default 0)")
     s.add_argument("--push-start", type=_finite("--push-start"), default=1.8, help="push start [s]")
     s.add_argument("--push-duration", type=_positive("--push-duration"), default=0.2, help="push duration [s]")
     s.add_argument("--float64", action="store_true", help="simulate in float64 (default float32)")
