@@ -44,10 +44,10 @@ class Impedance:
     Mu, Bu, Ku: (3,) unconstrained-foot impedance over (x, z, angle), same units;
     w_t: () target weight taken by the landing foot [N]; f_confirm: () vertical force that confirms a new
     support foot [N]; f_pressed: () vertical force scale over which the foot counts as pressed [N];
-    tau_filter: () time constant of the first-order low-pass filter on the measured foot wrenches [s]. The
-    filter is what a force sensor has, and it is needed: fed back unfiltered, Eq. (7) cancels the ground force
-    on the base, so the support foot meets the stiff ground with only the leg's inertia and the loop is
-    unstable at dt = 1 ms (the foot chatters and diverges within 20 ms).
+    tau_filter: () time constant of a first-order low-pass filter on the measured foot wrenches [s]; 0 (the
+    default) passes them through. A 10 ms filter was tried and did not stabilize the literal Eq. (7) loop;
+    the loop is stable with the support-constrained Eq. (7) (see ``support_torque``) and no filter.
+    foot_damping: (3,) [1/s] the support foot's commanded task acceleration is -foot_damping * its velocity.
     """
 
     M0: jax.Array
