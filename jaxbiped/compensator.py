@@ -5,6 +5,7 @@ SI units throughout (m, s, kg, N). The simulator's state machine (trigger, hold,
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -90,3 +91,134 @@ def return_poly_eval(coeffs, t, Tr):
     udd = 2 * c[2] + tc * (6 * c[3] + tc * (12 * c[4] + tc * 20 * c[5]))
     done = t >= Tr
     return jnp.where(done, 0.0, u), jnp.where(done, 0.0, ud), jnp.where(done, 0.0, udd)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The compensator in the loop: parameters, state and one update per simulation step.
+# ---------------------------------------------------------------------------------------------------------------
+
+from jaxbiped.model import _f, _pytree_dataclass  # noqa: E402
+
+KINDS = {"none": 0.0, "paper": 1.0, "ref9": 2.0}
+TRIGGERS = {"zmp": 0.0, "height": 1.0, "either": 2.0}
+ORDERS = (3.0, 5.0)
+
+
+@_pytree_dataclass
+class Compensator:
+    """On-line ZMP compensator parameters (every field traced: sweepable, differentiable where continuous).
+
+    kind: () 0 none, 1 the paper's f(d) with a polynomial return, 2 the earlier method of ref. [9]
+      (acts only once the ZMP leaves a boundary near the sole's ends, with the base acceleration that puts the
+      ZMP back on that boundary, notes section 4; its return uses the same polynomial machinery);
+    d0: () dead zone [m]; ds: () saturation distance [m]; amax: () saturation acceleration [m/s^2];
+    order: () 3 cubic or 5 quintic return (data: one batch can mix both);
+    t_return: () return time Tr [s];
+    trigger: () when the return starts: 0 the ZMP is back inside the dead zone (d0, or the boundary for ref [9]),
+      1 the height offset reaches h_max, 2 whichever comes first;
+    h_max: () height limit of the offset [m];
+    d_boundary: () ref. [9]'s boundary, distance from the sole centre [m];
+    a_cancel_max: () bound on ref. [9]'s cancelling acceleration [m/s^2] (it is singular when the base is
+      above the boundary point, notes section 4);
+    f_min: () vertical force on the support foot below which its ZMP is not trusted and nothing acts [N];
+    t_enable: () the compensator acts in single support only from this time after the step's start [s]: in
+      the first instants the load is still moving onto the new support foot, whose ZMP is at its heel by
+      design (the mass is behind it), which is not a disturbance.
+    """
+
+    kind: jax.Array
+    d0: jax.Array
+    ds: jax.Array
+    amax: jax.Array
+    order: jax.Array
+    t_return: jax.Array
+    trigger: jax.Array
+    h_max: jax.Array
+    d_boundary: jax.Array
+    a_cancel_max: jax.Array
+    f_min: jax.Array
+    t_enable: jax.Array
+
+
+def default_compensator(kind="none") -> Compensator:
+    """Notes section 4 dead zone and saturation point for a 20 cm sole (d0 = 4 cm, ds = 9 cm); amax = 1 m/s^2,
+    not the notes' 3: with 3 m/s^2 a 15 N push kept |d| > d0 for 0.15 s, the base rose 5 cm at 0.4 m/s and the
+    robot fell, while it survives the push uncompensated; 1 m/s^2 gives the paper's ~1.5 cm rise. Quintic
+    return over 0.4 s, triggered when the ZMP is back inside d0 or the offset reaches h_max = 1.5 cm,
+    whichever comes first (notes section 8: a height limit bounds the rise, the ZMP trigger avoids returning
+    while the push still acts). Ref. [9]'s boundary is 2 cm inside the toe (8 cm), its acceleration bounded by
+    10 m/s^2."""
+    return Compensator(kind=_f(KINDS[kind]), d0=_f(0.04), ds=_f(0.09), amax=_f(1.0), order=_f(5.0),
+                       t_return=_f(0.4), trigger=_f(2.0), h_max=_f(0.015), d_boundary=_f(0.08),
+                       a_cancel_max=_f(10.0), f_min=_f(20.0), t_enable=_f(0.05))
+
+
+@_pytree_dataclass
+class CompState:
+    """u, ud, udd: () base-height offset from the nominal height [m], its rate [m/s] and acceleration [m/s^2];
+    mode: () 0 idle, 1 acting (integrating f(d)), 2 returning along the polynomial; t_trig: () return start [s];
+    coeffs: (6,) return polynomial in the time since t_trig."""
+
+    u: jax.Array
+    ud: jax.Array
+    udd: jax.Array
+    mode: jax.Array
+    t_trig: jax.Array
+    coeffs: jax.Array
+
+
+def initial_comp_state(dtype) -> CompState:
+    z = jnp.zeros((), dtype)
+    return CompState(z, z, z, z, z, jnp.zeros(6, dtype))
+
+
+def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM, m0, enable=True) -> CompState:
+    """One step of the compensator's state machine; returns the new offset (u, ud, udd) the base tracks.
+
+    t: () time [s]; dt: () step [s]; d: () ZMP of the support foot minus its sole centre (positive toward the
+    toe) [m]; valid: () bool, the support foot carries enough load for d to mean something; x_c: () the support
+    sole's centre x [m]; x0: () base-mass x
+    [m]; SF: () total vertical ground force [N]; SM: () x_zmp * SF [N m] (same origin as x0); m0: () base mass;
+    enable: () bool, the compensator may act (the walk is in single support: in double support the rear
+    support foot rolls onto its toe by design, which is not a disturbance). When it is off while acting, the
+    return starts.
+
+    idle --(|d| > dead zone, kind > 0)--> acting --(trigger)--> returning --(t - t_trig >= Tr)--> idle.
+    While acting, udd = command (semi-implicit Euler into ud, u). At the trigger the polynomial starts from
+    (u, ud, udd) so the quintic is C2 and the cubic C1 (its acceleration jumps, as the paper shows).
+    """
+    a = jnp.abs(d)
+    is9 = c.kind > 1.5
+    on = (c.kind > 0.5) & valid & enable
+    a_paper = zdd_command(d, x0, SF, SM, c.d0, c.ds, c.amax)
+    # ref [9]: beyond the boundary, the acceleration that puts the ZMP exactly on it; bounded (singular pose)
+    x_star = x_c + jnp.sign(d) * c.d_boundary  # the boundary point on d's side
+    den = m0 * (x0 - x_star)
+    den = jnp.where(jnp.abs(den) < 1e-6, 1e-6, den)
+    a9 = jnp.clip((x_star * SF - SM) / den, -c.a_cancel_max, c.a_cancel_max)
+    a9 = jnp.where(a > c.d_boundary, a9, 0.0)
+    a_cmd = jnp.where(on, jnp.where(is9, a9, a_paper), 0.0)
+    dead = jnp.where(is9, c.d_boundary, c.d0)
+
+    idle, acting, returning = cs.mode < 0.5, (cs.mode > 0.5) & (cs.mode < 1.5), cs.mode > 1.5
+    start = idle & on & (a > dead)
+    act = acting | start
+    ud_a = cs.ud + dt * a_cmd
+    u_a = cs.u + dt * ud_a
+    back = (a <= dead) | ~on
+    high = jnp.abs(u_a) >= c.h_max
+    trig_kind = jnp.where(c.trigger < 0.5, back, jnp.where(c.trigger < 1.5, high, back | high))
+    trig = act & trig_kind & ~start
+    coeffs_new = return_poly_coeffs(u_a, ud_a, a_cmd, c.t_return, c.order)
+    coeffs = jnp.where(trig, coeffs_new, cs.coeffs)
+    t_trig = jnp.where(trig, t, cs.t_trig)
+    u_r, ud_r, udd_r = return_poly_eval(coeffs, t - t_trig, c.t_return)
+    done = returning & (t - t_trig >= c.t_return)
+    stay_act = act & ~trig
+    u = jnp.where(stay_act, u_a, jnp.where(trig | returning, u_r, 0.0))
+    ud = jnp.where(stay_act, ud_a, jnp.where(trig | returning, ud_r, 0.0))
+    udd = jnp.where(stay_act, a_cmd, jnp.where(trig | returning, udd_r, 0.0))
+    mode = jnp.where(stay_act, 1.0, jnp.where((trig | returning) & ~done, 2.0, 0.0)).astype(cs.mode.dtype)
+    zero = jnp.zeros_like(u)
+    u, ud, udd = (jnp.where(done, zero, x) for x in (u, ud, udd))
+    return CompState(u, ud, udd, mode, t_trig, coeffs)

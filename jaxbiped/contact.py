@@ -74,13 +74,16 @@ class ContactForces(NamedTuple):
     """Result of the ground model.
 
     f: (2, n, 2) force on each point in W [N]; f_n: (2, n) normal force magnitude [N];
-    anchor: (2, n, 2) updated anchors [m]; active: (2, n) in contact (1.0) or not (0.0).
+    anchor: (2, n, 2) updated anchors [m]; active: (2, n) in contact (1.0) or not (0.0);
+    C: (2, n, 2, 2) the force's derivative with respect to the point's velocity, -df/dv [N s/m] (symmetric,
+    positive semi-definite), for implicit integration of the contact damping (see ``damping_matrix``).
     """
 
     f: jnp.ndarray
     f_n: jnp.ndarray
     anchor: jnp.ndarray
     active: jnp.ndarray
+    C: jnp.ndarray
 
 
 def forces(ground: Ground, pts: ContactPoints, anchor) -> ContactForces:
@@ -105,7 +108,24 @@ def forces(ground: Ground, pts: ContactPoints, anchor) -> ContactForces:
     dragged = pts.p + (f_t / ground.k_t)[..., None] * t
     anchor = jnp.where((active & ~slipping)[..., None], anchor, dragged)
     f = f_n[..., None] * n + f_t[..., None] * t
-    return ContactForces(f, f_n, anchor, active.astype(f.dtype))
+    # Velocity derivative of the force (for implicit damping): the normal damper c_n delta^p where the normal
+    # force is not clipped at 0, the tangential damper c_t where the point sticks (a sliding point's friction
+    # mu f_n does not depend on v_t). Both are zero in the air.
+    c_nn = jnp.where(f_n > 0.0, ground.c_n * safe_pow(delta, ground.p), 0.0)
+    c_tt = jnp.where(active & ~slipping, ground.c_t, 0.0)
+    C = (c_nn[..., None, None] * n[..., :, None] * n[..., None, :]
+         + c_tt[..., None, None] * t[..., :, None] * t[..., None, :])
+    return ContactForces(f, f_n, anchor, active.astype(f.dtype), C)
+
+
+def damping_matrix(pts: ContactPoints, C):
+    """(2, 6, 6) per leg: sum_i J_i^T C_i J_i over the leg's sole points, in the leg's local coordinates
+    [x, z, pitch, hip, knee, ankle]. The contact force's velocity dependence is f(v) ~ f - C (v' - v), so
+    adding dt * this matrix to the mass matrix integrates the contact damping implicitly (linearized backward
+    Euler), which is stable for any damping (the explicit damper is unstable once c dt exceeds twice the
+    foot's small effective mass)."""
+    CJ = jnp.einsum("lnij,lnjk->lnik", C, pts.J)  # (2, n, 2, 6)
+    return jnp.einsum("lnij,lnik->ljk", pts.J, CJ)
 
 
 def generalized_forces(pts: ContactPoints, f):

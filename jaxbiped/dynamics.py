@@ -123,16 +123,24 @@ def chol3_solve(L, y):
     return jnp.stack([x0, x1, x2], axis=-1 if vec else -2)
 
 
-def solve_blocks(blk: Blocks, rhs, damping=None):
-    """Solve (M + diag(damping)) qdd = rhs with M given as blocks. rhs (9,), damping (9,) or None.
+def solve_blocks(blk: Blocks, rhs, damping=None, leg_matrix=None):
+    """Solve (M + diag(damping) + K) qdd = rhs with M given as blocks. rhs (9,), damping (9,) or None;
+    leg_matrix: (2, 6, 6) or None, a symmetric PSD matrix per leg over [x, z, pitch, leg joints] (e.g. the
+    implicit contact damping), which has M's block structure: it couples each leg only with the base.
 
     Schur complement on the base: S = A - sum_l B_l C_l^-1 B_l^T (3x3, SPD).
     """
     C = blk.C
     A = blk.A
+    B = blk.B
     if damping is not None:
         A = A + jnp.diag(damping[:3])
         C = C + jnp.stack([jnp.diag(damping[s]) for s in LEG_SLICES])
+    if leg_matrix is not None:
+        A = A + leg_matrix[0, :3, :3] + leg_matrix[1, :3, :3]
+        B = B + leg_matrix[:, :3, 3:]
+        C = C + leg_matrix[:, 3:, 3:]
+    blk = blk._replace(B=B)
     r_leg = jnp.stack([rhs[s] for s in LEG_SLICES])  # (2, 3)
     Lc = chol3(C)
     Bt = jnp.swapaxes(blk.B, -1, -2)  # (2, 3 leg, 3 base)
@@ -145,12 +153,13 @@ def solve_blocks(blk: Blocks, rhs, damping=None):
     return jnp.concatenate([a_base, a_leg[0], a_leg[1]])
 
 
-def forward_dynamics(robot: Robot, q, qd, Q, damping=None, kin=None):
+def forward_dynamics(robot: Robot, q, qd, Q, damping=None, kin=None, leg_matrix=None):
     """qdd (9,) from the generalized force Q (9,) (S^T tau + J^T f), with optional extra diagonal
-    ``damping`` (9,) on the left (used for implicit damping: pass dt * d and subtract d * qd from Q)."""
+    ``damping`` (9,) and per-leg ``leg_matrix`` (2, 6, 6) on the left (used for implicit damping: pass
+    dt * d and subtract d * qd from Q)."""
     blk = blocks(robot, q, qd, kin)
     rhs = Q - jnp.concatenate([blk.b_base, blk.b_leg[0], blk.b_leg[1]])
-    return solve_blocks(blk, rhs, damping)
+    return solve_blocks(blk, rhs, damping, leg_matrix)
 
 
 class Partition(NamedTuple):

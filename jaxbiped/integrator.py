@@ -1,11 +1,14 @@
-"""Time integration: semi-implicit (symplectic) Euler with implicit joint damping.
+"""Time integration: semi-implicit (symplectic) Euler with implicit joint and contact damping.
 
-    (M + dt D) qdd = Q - b - D qd          D = diag(damping) >= 0 (passive + servo derivative gains)
-    qd' = qd + dt qdd,   q' = q + dt qd'
+    (M + dt D + dt K_c) qdd = Q - b - D qd      D = diag(damping) >= 0 (passive + servo derivative gains)
+    qd' = qd + dt qdd,   q' = q + dt qd'         K_c = sum_i J_i^T C_i J_i, the contact dampers (C_i = -df_i/dv_i)
 
-Damping is implicit because the foot's small inertia makes an explicit damping term unstable at dt = 1 ms for
-gains of a few N m s/rad (perf-notes); MuJoCo's Euler integrator treats joint damping the same way.
-Contact forces are explicit; the default ground is stable at dt = 1 ms (see ``jaxbiped.model.default_ground``).
+Q contains the contact forces evaluated explicitly at (q, qd), dampers included; the dt K_c term on the left
+is the linearized backward-Euler correction of their velocity dependence. Damping is implicit because the
+foot's small inertia makes an explicit damper unstable at dt = 1 ms (perf-notes): for the joints at a few
+N m s/rad, for the ground at the damping that keeps the whole robot from bouncing on the stiff ground
+(ζ ~ 0.5 needs ~3e3 N s/m under a 14 kg robot, while c dt < 2 m_foot allows only 800 N s/m explicitly).
+MuJoCo's Euler integrator treats joint damping the same way. The contact springs stay explicit.
 """
 from __future__ import annotations
 
@@ -14,11 +17,13 @@ import jax.numpy as jnp
 from jaxbiped import dynamics
 
 
-def semi_implicit_euler(robot, q, qd, Q, damping, dt, kin=None):
-    """One step. Q: (9,) generalized force without damping; damping: (9,) diagonal D [N m s/rad or N s/m].
+def semi_implicit_euler(robot, q, qd, Q, damping, dt, kin=None, contact_damping=None):
+    """One step. Q: (9,) generalized force without the joint damping; damping: (9,) diagonal D [N m s/rad or
+    N s/m]; contact_damping: (2, 6, 6) or None, K_c per leg (``contact.damping_matrix``) [N s/m].
 
     Returns (q', qd', qdd)."""
-    qdd = dynamics.forward_dynamics(robot, q, qd, Q - damping * qd, dt * damping, kin=kin)
+    Kc = None if contact_damping is None else dt * contact_damping
+    qdd = dynamics.forward_dynamics(robot, q, qd, Q - damping * qd, dt * damping, kin=kin, leg_matrix=Kc)
     qd_new = qd + dt * qdd
     return q + dt * qd_new, qd_new, qdd
 

@@ -97,13 +97,16 @@ class Robot:
 def default_robot() -> Robot:
     """The proposed robot of gcipm-notes section 9 (the paper gives no numbers).
 
-    Base 10 kg; per leg thigh 0.9 kg, shank 0.7 kg, foot 0.4 kg (14 kg in all); thigh and shank 0.28 m;
+    Base 10 kg; per leg thigh 0.9 kg, shank 0.7 kg, foot 0.4 kg (14 kg in all); thigh and shank 0.30 m
+    (the notes' 0.28 m leaves the knee within 1.7 cm of full extension at the end of single support, so the
+    compensator's 1.5 cm base rise drove the knee into its singularity and the robot fell; 0.30 m leaves
+    5.8 cm);
     ankle 0.06 m above a 0.20 m sole, at its centre. Inertias are those of uniform bars (thigh, shank), a
     0.20 x 0.06 m plate (foot), and a 0.3 x 0.2 m block rounded to 0.1 kg m^2 (base). The base's centre of
     mass is at the hip, so the base height of the gait (Hz = 0.6 m) is the hip height.
     """
     m_seg = jnp.array([0.9, 0.7, 0.4])
-    l = 0.28
+    l = 0.30
     return Robot(
         m_base=_f(10.0),
         I_base=_f(0.1),
@@ -157,17 +160,20 @@ class Ground:
 
 
 def default_ground() -> Ground:
-    """Flat ground. k_n = 4e6 N/m^1.5 sinks ~1 mm under the robot's weight (gcipm-notes section 9) and is
-    stable at dt = 1 ms (perf-notes: 2e6 was, 2e7 was not). Damping: c_n = 2e7 N s/m^2.5 gives ~170 N s/m per
-    point at the 0.4 mm static sinkage of one of 4 points; c_t = 100 N s/m per point keeps the explicit
-    tangential damper stable for the 0.4 kg foot (c dt / m << 2); the notes' 1e3 is not stable explicitly.
+    """Flat ground. k_n = 2e6 N/m^1.5 (the notes' 4e6 halved: sinkage ~0.7 mm per point under the robot's
+    weight on one foot; stable at dt = 1 ms with the controller). Damping is integrated implicitly
+    (``jaxbiped.integrator``), so it is chosen for the physics, not for the explicit stability bound:
+    c_n = 4e7 N s/m^2.5 gives c_n delta^1.5 ~ 700 N s/m per point at that sinkage, about critical damping of
+    the robot bouncing on one foot (with the earlier explicit c_n = 2e6 the support foot rocked heel-to-toe
+    at ~50 Hz after every touch-down and the whole robot hopped off the ground after each support switch);
+    c_t = 1e3 N s/m per point (the notes' value).
     """
     return Ground(
         k_n=_f(2e6),
-        c_n=_f(2e6),
+        c_n=_f(4e7),
         p=_f(1.5),
         k_t=_f(1e5),
-        c_t=_f(100.0),
+        c_t=_f(1000.0),
         mu=_f(0.8),
         slope=_f(0.0),
         step_height=_f(0.0),

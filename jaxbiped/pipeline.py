@@ -15,6 +15,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxbiped import compensator as comp_
 from jaxbiped import contact, controller, gait, integrator
 from jaxbiped import kinematics as kin_
 from jaxbiped.model import Ground, Robot, _f, _pytree_dataclass, default_ground, default_robot
@@ -76,7 +77,7 @@ class PDGains:
 
 @_pytree_dataclass
 class Params:
-    """Everything traced: robot, ground, push, gait, controller gains.
+    """Everything traced: robot, ground, push, gait, controller gains, ZMP compensator.
 
     walk_steps: () number of walking steps (integer-valued float, traced: a sweep may vary it)."""
 
@@ -87,6 +88,7 @@ class Params:
     gait: gait.GaitParams
     imp: controller.Impedance
     walk_steps: jax.Array
+    comp: comp_.Compensator
 
 
 def default_params() -> Params:
@@ -95,7 +97,8 @@ def default_params() -> Params:
     robot = default_robot()
     q0 = standing_pose(robot)
     return Params(robot, default_ground(), no_push(), PDGains(_f([300.0] * 6), _f([5.0] * 6), q0[3:]),
-                  gait.default_gait(), controller.default_impedance(), _f(10.0))
+                  gait.default_gait(), controller.default_impedance(), _f(10.0),
+                  comp_.default_compensator("none"))
 
 
 def walk_initial_pose(params: Params):
@@ -115,7 +118,8 @@ class State:
     t: () time [s]; q: (9,) generalized coordinates, layout in ``jaxbiped.model``; qd: (9,);
     anchor: (2, n_contacts, 2) tangential-spring anchors of the sole points in W [m];
     support: () constrained leg of the walking controller (0.0 left, 1.0 right);
-    h_filt: (2, 3) low-pass filtered foot wrenches the controller reads (its force sensors) [N, N, N m].
+    h_filt: (2, 3) low-pass filtered foot wrenches the controller reads (its force sensors) [N, N, N m];
+    comp: the ZMP compensator's state (base-height offset and its return path).
     """
 
     t: jax.Array
@@ -124,6 +128,7 @@ class State:
     anchor: jax.Array
     support: jax.Array
     h_filt: jax.Array
+    comp: comp_.CompState
 
 
 def initial_state(cfg: Config, params: Params, q0, qd0=None) -> State:
@@ -134,7 +139,8 @@ def initial_state(cfg: Config, params: Params, q0, qd0=None) -> State:
     pts = contact.sole_points(params.robot, q0, qd0, kin, cfg.n_contacts)
     p_ref = q0[None, :2] + kin_.segment_points(kin, 2, kin_.foot_ref_local(params.robot))[:, 0]
     wrench = contact.foot_wrench(pts, contact.forces(params.ground, pts, pts.p).f, p_ref)
-    return State(jnp.zeros((), q0.dtype), q0, qd0, pts.p, jnp.zeros((), q0.dtype), wrench)
+    return State(jnp.zeros((), q0.dtype), q0, qd0, pts.p, jnp.zeros((), q0.dtype), wrench,
+                 comp_.initial_comp_state(q0.dtype))
 
 
 def push_profile(push: Push, t):
@@ -191,14 +197,20 @@ def scheduled_support(gp: gait.GaitParams, t, n_steps):
 class WalkCommand(NamedTuple):
     """Reference and command of the walking controller at one step (for recording)."""
 
-    base_ref: jax.Array  # (3,) x, z, pitch reference of the base
+    base_ref: jax.Array  # (3,) x, z, pitch reference of the base (z includes the compensator's offset)
     a0: jax.Array  # (3,) commanded base acceleration
     support: jax.Array  # () constrained leg
+    comp_u: jax.Array  # () compensator's base-height offset [m]
+    comp_udd: jax.Array  # () compensator's desired extra base vertical acceleration [m/s^2]
+    comp_mode: jax.Array  # () 0 idle, 1 acting, 2 returning
+    d: jax.Array  # () ZMP of the support foot minus its sole centre [m] (what the compensator reads)
 
 
-def walk_controller(params: Params, state: State, kin, wrench):
-    """wrench: (2, 3) the (filtered) measured foot wrenches."""
-    """The paper's impedance controller following the GCIPM walk. Returns (tau (6,), support, WalkCommand)."""
+def walk_controller(params: Params, state: State, kin, wrench, cs: comp_.CompState, d):
+    """The paper's impedance controller following the GCIPM walk, its base height offset by the compensator.
+
+    wrench: (2, 3) the (filtered) measured foot wrenches; cs: the compensator's state for this step; d: ()
+    the measured ZMP deviation (recorded only). Returns (tau (6,), support, WalkCommand)."""
     gp = params.gait
     robot = params.robot
     ref = gait.walk_reference(gp, state.t, params.walk_steps)
@@ -207,9 +219,9 @@ def walk_controller(params: Params, state: State, kin, wrench):
     fz_new = jnp.where(sched > 0.5, wrench[1, 1], wrench[0, 1])
     support = jnp.where(fz_new > params.imp.f_confirm, sched, state.support)
     zero = jnp.zeros_like(ref.base_x)
-    base_ref = (jnp.stack([ref.base_x, ref.base_z, ref.base_pitch]),
-                jnp.stack([ref.base_xd, ref.base_zd, ref.base_pitchd]),
-                jnp.stack([ref.base_xdd, ref.base_zdd, ref.base_pitchdd]))
+    base_ref = (jnp.stack([ref.base_x, ref.base_z + cs.u, ref.base_pitch]),
+                jnp.stack([ref.base_xd, ref.base_zd + cs.ud, ref.base_pitchd]),
+                jnp.stack([ref.base_xdd, ref.base_zdd + cs.udd, ref.base_pitchdd]))
     foot = lambda f, a, b: jnp.stack([getattr(f, a), getattr(f, b), zero])
     foot_ref = tuple(jnp.stack([foot(ref.left, a, b), foot(ref.right, a, b)])
                      for a, b in (("x", "z"), ("xd", "zd"), ("xdd", "zdd")))
@@ -223,7 +235,7 @@ def walk_controller(params: Params, state: State, kin, wrench):
                                         ref.phase.support == 0, u_ds, x_c, x_u, p_ref, ref.phase.tau)
     tau, a0 = controller.impedance_control(robot, params.imp, state.q, state.qd, support, wrench, base_ref,
                                            foot_ref, w_press, force_press=(ref.phase.walking & (ref.phase.support == 0)).astype(w_press.dtype), feet=feet)
-    return tau, support, WalkCommand(base_ref[0], a0, support)
+    return tau, support, WalkCommand(base_ref[0], a0, support, cs.u, cs.udd, cs.mode, d)
 
 
 def step(cfg: Config, params: Params, state: State):
@@ -237,28 +249,43 @@ def step(cfg: Config, params: Params, state: State):
     Q_c = contact.generalized_forces(pts, cf.f)  # (2, 6)
     p_ref = q[None, :2] + kin_.segment_points(kin, 2, kin_.foot_ref_local(robot))[:, 0]
     wrench = contact.foot_wrench(pts, cf.f, p_ref)
-    # 2. controller
+    x_zmp, x_feet, fz_tot, fz = contact.zmp(pts, cf.f)
+    # 2. ZMP compensator: the support foot's own ZMP relative to its sole centre (the paper measures the
+    # reaction force and moment at the support foot); it offsets the base-height reference below.
     support = state.support
+    right = support > 0.5
+    x_c = jnp.where(right, jnp.mean(pts.p[1, :, 0]), jnp.mean(pts.p[0, :, 0]))  # points are evenly spaced
+    fz_c = jnp.where(right, fz[1], fz[0])
+    d = jnp.where(right, x_feet[1], x_feet[0]) - x_c
+    valid = fz_c > params.comp.f_min
+    d = jnp.where(valid, d, 0.0)
+    x0 = q[0] + kin_.rot(q[2], robot.c_base)[0]
+    phase = gait.walk_reference(params.gait, state.t, params.walk_steps).phase
+    ss = (phase.support > 0) & (phase.tau >= params.comp.t_enable)  # single support, load transferred
+    cs = comp_.comp_update(params.comp, state.comp, state.t, cfg.dt, d, valid, x_c, x0, fz_tot, x_zmp * fz_tot,
+                           robot.m_base, enable=ss)
+    # 3. controller
     alpha = cfg.dt / (params.imp.tau_filter + cfg.dt)
     h_filt = state.h_filt + alpha * (wrench - state.h_filt)
     if cfg.controller == "pd":
         tau, kd = pd_controller(params, state)
-        cmd = WalkCommand(jnp.zeros(3, q.dtype), jnp.zeros(3, q.dtype), support)
+        z = jnp.zeros((), q.dtype)
+        cmd = WalkCommand(jnp.zeros(3, q.dtype), jnp.zeros(3, q.dtype), support, z, z, z, d)
     else:
-        tau, support, cmd = walk_controller(params, state, kin, h_filt)
+        tau, support, cmd = walk_controller(params, state, kin, h_filt, cs, d)
         kd = jnp.zeros(6, q.dtype)
     tau = jnp.clip(tau, -robot.torque_limit, robot.torque_limit)
-    # 3. push
+    # 4. push
     Q_push, f_push = push_generalized_force(robot, params.push, q, state.t)
-    # 4. dynamics and integration
+    # 5. dynamics and integration
     Q = Q_push.at[:3].add(Q_c[0, :3] + Q_c[1, :3])
     Q = Q.at[3:6].add(Q_c[0, 3:] + tau[:3]).at[6:9].add(Q_c[1, 3:] + tau[3:])
     damping = jnp.concatenate([jnp.zeros(3, q.dtype), robot.joint_damping + kd])
-    q_new, qd_new, _ = integrator.semi_implicit_euler(robot, q, qd, Q, damping, cfg.dt, kin=kin)
-    # 5. outputs
-    x_zmp, x_feet, _, fz = contact.zmp(pts, cf.f)
+    Kc = contact.damping_matrix(pts, cf.C)
+    q_new, qd_new, _ = integrator.semi_implicit_euler(robot, q, qd, Q, damping, cfg.dt, kin=kin,
+                                                      contact_damping=Kc)
     out = StepOut(state.t, q, qd, tau, wrench, x_zmp, x_feet, fz, f_push, cmd)
-    return State(state.t + cfg.dt, q_new, qd_new, cf.anchor, support, h_filt), out
+    return State(state.t + cfg.dt, q_new, qd_new, cf.anchor, support, h_filt, cs), out
 
 
 def _rollout(cfg: Config, params: Params, state: State):
