@@ -164,7 +164,8 @@ class StepOut(NamedTuple):
 
     t: (); q, qd: (9,); tau: (6,) [N m]; wrench: (2, 3) per-foot (F_x, F_z, M_y) about the foot reference
     point; zmp: () ZMP x of both feet [m]; zmp_feet: (2,); fz: (2,) vertical force per foot [N];
-    f_push: (2,) [N]; cmd: the walking controller's reference and command.
+    f_push: (2,) [N]; sole_x: (2,) x of each sole's centre [m]; sole_angle: (2,) each sole's angle to the
+    horizontal, toe up positive [rad]; cmd: the walking controller's reference and command.
     """
 
     t: jax.Array
@@ -176,6 +177,8 @@ class StepOut(NamedTuple):
     zmp_feet: jax.Array
     fz: jax.Array
     f_push: jax.Array
+    sole_x: jax.Array
+    sole_angle: jax.Array
     cmd: WalkCommand
 
 
@@ -204,13 +207,14 @@ class WalkCommand(NamedTuple):
     comp_udd: jax.Array  # () compensator's desired extra base vertical acceleration [m/s^2]
     comp_mode: jax.Array  # () 0 idle, 1 acting, 2 returning
     d: jax.Array  # () ZMP of the support foot minus its sole centre [m] (what the compensator reads)
+    ss: jax.Array  # () 1.0 in single support after the load transfer (where the compensator may act), else 0
 
 
-def walk_controller(params: Params, state: State, kin, wrench, cs: comp_.CompState, d):
+def walk_controller(params: Params, state: State, kin, wrench, cs: comp_.CompState, d, ss):
     """The paper's impedance controller following the GCIPM walk, its base height offset by the compensator.
 
     wrench: (2, 3) the (filtered) measured foot wrenches; cs: the compensator's state for this step; d: ()
-    the measured ZMP deviation (recorded only). Returns (tau (6,), support, WalkCommand)."""
+    the measured ZMP deviation and ss: () bool, the single-support gate (recorded only). Returns (tau (6,), support, WalkCommand)."""
     gp = params.gait
     robot = params.robot
     ref = gait.walk_reference(gp, state.t, params.walk_steps)
@@ -235,7 +239,7 @@ def walk_controller(params: Params, state: State, kin, wrench, cs: comp_.CompSta
                                         ref.phase.support == 0, u_ds, x_c, x_u, p_ref, ref.phase.tau)
     tau, a0 = controller.impedance_control(robot, params.imp, state.q, state.qd, support, wrench, base_ref,
                                            foot_ref, w_press, force_press=(ref.phase.walking & (ref.phase.support == 0)).astype(w_press.dtype), feet=feet)
-    return tau, support, WalkCommand(base_ref[0], a0, support, cs.u, cs.udd, cs.mode, d)
+    return tau, support, WalkCommand(base_ref[0], a0, support, cs.u, cs.udd, cs.mode, d, ss.astype(a0.dtype))
 
 
 def step(cfg: Config, params: Params, state: State):
@@ -270,9 +274,9 @@ def step(cfg: Config, params: Params, state: State):
     if cfg.controller == "pd":
         tau, kd = pd_controller(params, state)
         z = jnp.zeros((), q.dtype)
-        cmd = WalkCommand(jnp.zeros(3, q.dtype), jnp.zeros(3, q.dtype), support, z, z, z, d)
+        cmd = WalkCommand(jnp.zeros(3, q.dtype), jnp.zeros(3, q.dtype), support, z, z, z, d, ss.astype(q.dtype))
     else:
-        tau, support, cmd = walk_controller(params, state, kin, h_filt, cs, d)
+        tau, support, cmd = walk_controller(params, state, kin, h_filt, cs, d, ss)
         kd = jnp.zeros(6, q.dtype)
     tau = jnp.clip(tau, -robot.torque_limit, robot.torque_limit)
     # 4. push
@@ -284,7 +288,10 @@ def step(cfg: Config, params: Params, state: State):
     Kc = contact.damping_matrix(pts, cf.C)
     q_new, qd_new, _ = integrator.semi_implicit_euler(robot, q, qd, Q, damping, cfg.dt, kin=kin,
                                                       contact_damping=Kc)
-    out = StepOut(state.t, q, qd, tau, wrench, x_zmp, x_feet, fz, f_push, cmd)
+    sole_x = jnp.mean(pts.p[:, :, 0], axis=1)
+    heel_toe = pts.p[:, -1] - pts.p[:, 0]
+    sole_angle = jnp.arctan2(heel_toe[:, 1], heel_toe[:, 0])
+    out = StepOut(state.t, q, qd, tau, wrench, x_zmp, x_feet, fz, f_push, sole_x, sole_angle, cmd)
     return State(state.t + cfg.dt, q_new, qd_new, cf.anchor, support, h_filt, cs), out
 
 
