@@ -59,6 +59,116 @@ def cmd_simulate(args):
         print(f"wrote {f}")
 
 
+def cmd_sweep(args):
+    import time
+
+    from jaxbiped import maps, sweep
+
+    t0 = time.time()
+    try:
+        spec = sweep.load_spec(args.spec)
+        n = spec.n_runs
+        print(f"sweep {spec.name!r}: {n} walks of {spec.duration:g} s in chunks of {spec.chunk_size} "
+              f"({spec.dtype}) -> {args.out}", file=sys.stderr)
+        ds = sweep.run_sweep(spec, args.out, resume=args.resume, progress=not args.quiet)
+    except sweep.SpecError as e:
+        raise UsageError(str(e))
+    print(f"done in {time.time() - t0:.1f} s", file=sys.stderr)
+    if ds is not None:
+        print(maps.summary(args.out))
+        if not args.no_plot:
+            try:
+                files = maps.plot_maps(args.out, out_dir=Path(args.out).parent)
+            except ValueError as e:  # e.g. fewer than two numeric axes: results saved, no map to draw
+                print(f"no stability map: {e}", file=sys.stderr)
+                files = []
+            for f in files:
+                print(f"wrote {f}")
+
+
+def cmd_plot(args):
+    from jaxbiped import maps
+
+    if not Path(args.path).exists():
+        raise UsageError(f"PATH: no sweep results at {args.path!r}")
+    try:
+        files = maps.plot_maps(args.path, out_dir=args.out, x=args.x, y=args.y, facet=args.facet)
+    except ValueError as e:
+        raise UsageError(str(e))
+    except (KeyError, FileNotFoundError) as e:
+        raise UsageError(f"PATH: {args.path!r} is not a finished jaxbiped sweep ({e})")
+    print(maps.summary(args.path))
+    for f in files:
+        print(f"wrote {f}")
+
+
+def cmd_reproduce(args):
+    import time
+
+    from jaxbiped import reproduce
+
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--out: cannot create {str(out)!r}: {e.strerror}")
+    if not 1.2 < args.t_end <= reproduce.T_END:
+        raise UsageError(f"--t-end must be in (1.2, {reproduce.T_END}] s (the walk ends at {reproduce.T_END} s and "
+                         f"the stop transition after it is not stable), got {args.t_end}")
+    t0 = time.time()
+    text, files, _ = reproduce.reproduce(out, float64=args.float64, t_end=args.t_end)
+    print(text)
+    for f in files:
+        print(f"wrote {f}")
+    print(f"done in {time.time() - t0:.1f} s", file=sys.stderr)
+
+
+def _int_list(name, choices=None):
+    def conv(s):
+        try:
+            v = [int(x) for x in s.split(",") if x.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a comma-separated list of whole numbers, got {s!r}")
+        if not v or any(x < 1 for x in v):
+            raise argparse.ArgumentTypeError(f"{name} must list whole numbers >= 1, got {s!r}")
+        return v
+
+    return conv
+
+
+def _dtype_list(s):
+    v = [x.strip() for x in s.split(",") if x.strip()]
+    bad = [x for x in v if x not in ("float32", "float64")]
+    if not v or bad:
+        raise argparse.ArgumentTypeError(f"--dtypes must be a comma-separated list of float32, float64, got {s!r}")
+    return v
+
+
+def cmd_bench(args):
+    import math
+
+    from jaxbiped import bench
+
+    path = None
+    if args.json is not None:
+        path = Path(args.json)
+        if path.is_dir():
+            raise UsageError(f"--json: {str(path)!r} is a folder, expected a file name")
+        if not path.parent.is_dir():
+            raise UsageError(f"--json: folder {str(path.parent)!r} does not exist")
+    records, errors = bench.run(batches=args.batches, dtypes=args.dtypes or bench.DTYPES, quick=args.quick,
+                                flags=False if args.no_flags else None, log=lambda m: print(m, file=sys.stderr))
+    print(bench.format_table(records))
+    if path is not None:
+        clean = [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()}
+                 for r in records]
+        path.write_text(json.dumps(clean, indent=1) + "\n")
+        print(f"wrote {path}", file=sys.stderr)
+    if errors or not records:
+        print("jaxbiped bench: failed: " + "; ".join(errors or ["no records"]), file=sys.stderr)
+        raise SystemExit(1)
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="jaxbiped", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -70,6 +180,48 @@ def build_parser():
     s.add_argument("--push-duration", type=_positive("--push-duration"), default=0.2, help="push duration [s]")
     s.add_argument("--float64", action="store_true", help="simulate in float64 (default float32)")
     s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("sweep", help="run a sweep file (TOML) of closed-loop walks into a Zarr store, then plot maps",
+                       description="Run a declarative sweep (see sweeps/default.toml) and write labeled results "
+                                   "(xarray.open_zarr(PATH)) and stability maps next to PATH.")
+    s.add_argument("spec", help="sweep file (TOML), e.g. sweeps/default.toml")
+    s.add_argument("--out", required=True, help="result store, e.g. out/default.zarr")
+    s.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
+    s.add_argument("--no-plot", action="store_true", help="do not draw the maps at the end")
+    s.add_argument("--quiet", action="store_true", help="no progress line")
+    s.set_defaults(func=cmd_sweep)
+
+    s = sub.add_parser("plot", help="draw stability maps from saved sweep results",
+                       description="Stability maps (PNG and PDF) from a finished sweep store.")
+    s.add_argument("path", help="sweep result store (the --out of `jaxbiped sweep`)")
+    s.add_argument("--out", default=None, help="folder for the figures (default: next to PATH)")
+    s.add_argument("--x", default=None, help="axis on the horizontal (default push.phase)")
+    s.add_argument("--y", default=None, help="axis on the vertical (default push.force)")
+    s.add_argument("--facet", default=None, help="axis of the small multiples (default: the remaining axis)")
+    s.set_defaults(func=cmd_plot)
+
+    s = sub.add_parser("reproduce", help="the paper's simulation study (Figs. 4-8): metrics.json, report.md, figures",
+                       description="Simulate the paper's Sec. 5 cases (nominal walk; a 15 N push with no "
+                                   "compensator, cubic and quintic return, ref. [9]) as one batch, and write "
+                                   "metrics.json, report.md (claims vs our numbers) and fig4-fig8 PNGs.")
+    s.add_argument("--out", default="out/reproduce", help="output folder (default: out/reproduce)")
+    s.add_argument("--float64", action="store_true", help="simulate in float64 (default float32)")
+    s.add_argument("--t-end", type=_positive("--t-end"), default=5.2,
+                   help="end of the simulation [s] (default and maximum 5.2, the end of the 4-step walk; shorter "
+                        "only for quick tests: the report then says it is not the study)")
+    s.set_defaults(func=cmd_reproduce)
+
+    s = sub.add_parser("bench", help="throughput of the closed-loop step (vmapped metrics.evaluate) vs MuJoCo",
+                       description="Env-steps/s of the full closed-loop sweep step at batch 1..16384 in float32 and "
+                                   "float64 (each dtype in a fresh process), MuJoCo's multithreaded rollout of the "
+                                   "exported robot alongside, and an XLA CPU flag experiment at batch 4096.")
+    s.add_argument("--json", default=None, metavar="PATH", help="also write the records as a JSON list to PATH")
+    s.add_argument("--quick", action="store_true", help="batch 1 and 64, 20 steps per call (a smoke test, seconds)")
+    s.add_argument("--batches", type=_int_list("--batches"), default=None,
+                   help="comma-separated batch sizes (default 1,64,256,1024,4096,16384)")
+    s.add_argument("--dtypes", type=_dtype_list, default=None, help="float32,float64 (default both)")
+    s.add_argument("--no-flags", action="store_true", help="skip the XLA flag experiment")
+    s.set_defaults(func=cmd_bench)
     return p
 
 

@@ -1,0 +1,619 @@
+"""Declarative robustness sweeps: TOML spec -> batched parameters -> chunked, vmapped closed-loop walks ->
+labeled, resumable results (Zarr, opened as an xarray Dataset in one line).
+
+Spec (see ``sweeps/default.toml``)::
+
+    [sweep]     name, description, dtype ("float32"|"float64"), seed, chunk_size, dt [s], duration [s],
+                cycle_step (the step at which push.phase 0 starts), mode ("grid" | "random"), samples (random)
+    [defaults]  "dotted.path" = value        parameter overrides for every run
+    [[axis]]    name = "dotted.path", and one of: values = [...], linspace = [start, stop, num],
+                range = [lo, hi] (random mode only)
+    [ensemble]  n = repeats of every point; [ensemble.perturb] "dotted.path" = {normal = sigma} or
+                {uniform = [lo, hi]} (added to the point's value, seeded)
+
+A path names any traced leaf of ``pipeline.Params`` (``push.force``, ``comp.d0``, ``imp.K0[1]``,
+``robot.m_base``, ``ground.mu``, ...), with an optional unit suffix (``push.duration_ms``, ``comp.d0_cm``,
+``push.angle_deg``). Derived paths: ``push.phase`` (gait phase in [0, 1) of the cycle starting at step
+``cycle_step``, sets ``push.start``), ``comp.variant`` ("none", "cubic", "quintic", "ref9": kind and order
+at once), and ``comp.kind`` / ``comp.order`` accept names ("paper", "quintic", ...).
+
+Results: a Zarr store. While running, per-run metrics are written to flat arrays (group ``runs``), one Zarr
+chunk per sweep chunk, each followed by its ``done`` flag, so a killed process loses at most the chunk in
+flight and ``--resume`` continues. At the end the labeled N-D dataset (dims = axes + ``member``, coordinates
+= axis values, attrs = metadata) is written at the store's root: ``xarray.open_zarr(path)``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import re
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+METRICS = ("fell", "diverged", "t_fall", "min_margin_m", "zmp_max_forward_m", "base_rise_max_m",
+           "zdd_desired_max_jump")
+UNITS = {"ms": 1e-3, "mm": 1e-3, "cm": 1e-2, "deg": math.pi / 180.0}
+VARIANTS = {"none": (0.0, 5.0), "cubic": (1.0, 3.0), "quintic": (1.0, 5.0), "ref9": (2.0, 3.0)}
+ORDER_NAMES = {"cubic": 3.0, "quintic": 5.0}
+DERIVED = ("push.phase", "comp.variant")
+
+
+class SpecError(ValueError):
+    """A bad sweep file: the message names the field, the value and what is allowed (one line)."""
+
+
+# --------------------------------------------------------------------------------------------- paths
+_PATH = re.compile(r"^([a-z_][a-z0-9_]*(?:\.[a-zA-Z_][a-zA-Z0-9_]*)*)(?:\[(\d+)\])?$")
+
+
+def split_unit(name):
+    """'push.duration_ms' -> ('push.duration', 1e-3); names without a unit suffix -> (name, 1.0)."""
+    base, _, suf = name.rpartition("_")
+    if base and suf in UNITS:
+        return base, UNITS[suf]
+    return name, 1.0
+
+
+def _resolve(params, path, batch_dims=0):
+    """(attribute chain, index or None, leaf shape) for a dotted path; SpecError if unknown. batch_dims:
+    leading batch axes of the leaves (ignored for the shape checks)."""
+    m = _PATH.match(path)
+    if not m:
+        raise SpecError(f"parameter path {path!r} is malformed (expected e.g. 'push.force' or 'imp.K0[1]')")
+    parts, idx = m.group(1).split("."), m.group(2)
+    obj = params
+    for i, p in enumerate(parts):
+        if not dataclasses.is_dataclass(obj) or p not in {f.name for f in dataclasses.fields(obj)}:
+            where = ".".join(parts[:i]) or "Params"
+            allowed = ", ".join(f.name for f in dataclasses.fields(obj)) if dataclasses.is_dataclass(obj) else "-"
+            raise SpecError(f"unknown parameter path {path!r}: {where} has no field {p!r} (fields: {allowed})")
+        obj = getattr(obj, p)
+    if dataclasses.is_dataclass(obj):
+        raise SpecError(f"parameter path {path!r} names a group, not a value")
+    leaf = np.empty(np.shape(obj)[batch_dims:])
+    if idx is not None:
+        if leaf.ndim != 1 or int(idx) >= leaf.shape[0]:
+            raise SpecError(f"parameter path {path!r}: index {idx} out of range for shape {leaf.shape}")
+        return parts, int(idx), leaf.shape
+    if leaf.ndim != 0:
+        raise SpecError(f"parameter path {path!r} has shape {leaf.shape}: index it, e.g. '{path}[0]'")
+    return parts, None, leaf.shape
+
+
+def check_path(params, path):
+    if path in DERIVED:
+        return
+    _resolve(params, path)
+
+
+def set_path(params, path, value):
+    """Return params with the leaf at ``path`` replaced by ``value`` (array; a batch axis is allowed in
+    front). For indexed paths the other entries keep their (broadcast) values."""
+    import jax.numpy as jnp
+
+    parts, idx, _ = _resolve(params, path, batch_dims=np.ndim(value))
+
+    def rec(obj, i):
+        if i == len(parts):
+            if idx is None:
+                return jnp.asarray(value, obj.dtype)
+            v = jnp.asarray(value, obj.dtype)
+            base = jnp.broadcast_to(obj, v.shape + obj.shape[-1:]) if v.ndim else obj
+            return base.at[..., idx].set(v)
+        return dataclasses.replace(obj, **{parts[i]: rec(getattr(obj, parts[i]), i + 1)})
+
+    return rec(params, 0)
+
+
+def get_path(params, path, batch_dims=0):
+    parts, idx, _ = _resolve(params, path, batch_dims)
+    obj = params
+    for p in parts:
+        obj = getattr(obj, p)
+    return obj if idx is None else obj[..., idx]
+
+
+# --------------------------------------------------------------------------------------------- spec
+@dataclasses.dataclass
+class Axis:
+    name: str  # as written (with unit suffix)
+    path: str  # without suffix
+    values: list  # as written (numbers or strings), for coordinates
+    si: np.ndarray | None  # numeric SI values (None for string axes)
+
+
+@dataclasses.dataclass
+class Spec:
+    name: str
+    description: str
+    dtype: str
+    seed: int
+    chunk_size: int
+    dt: float
+    duration: float
+    cycle_step: float
+    mode: str
+    samples: int
+    defaults: dict
+    axes: list
+    ensemble_n: int
+    perturb: dict
+    text: str  # the file's text (metadata)
+
+    @property
+    def shape(self):
+        if self.mode == "random":
+            return (self.samples, self.ensemble_n)
+        return tuple(len(a.values) for a in self.axes) + (self.ensemble_n,)
+
+    @property
+    def n_runs(self):
+        return int(np.prod(self.shape))
+
+
+def _num(field, v, positive=False, integer=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise SpecError(f"{field} must be a number, got {v!r}")
+    if not math.isfinite(v):
+        raise SpecError(f"{field} must be finite, got {v!r}")
+    if positive and not v > 0:
+        raise SpecError(f"{field} must be > 0, got {v!r}")
+    if integer and int(v) != v:
+        raise SpecError(f"{field} must be a whole number, got {v!r}")
+    return v
+
+
+def _value_to_si(path, v, scale, field):
+    if path == "comp.variant":
+        if v not in VARIANTS:
+            raise SpecError(f"{field}: unknown compensator variant {v!r} (allowed: {', '.join(VARIANTS)})")
+        return v
+    if path == "comp.kind" and isinstance(v, str):
+        from jaxbiped.compensator import KINDS
+
+        if v not in KINDS:
+            raise SpecError(f"{field}: unknown compensator kind {v!r} (allowed: {', '.join(KINDS)})")
+        return KINDS[v]
+    if path == "comp.order":
+        v = ORDER_NAMES.get(v, v) if isinstance(v, str) else v
+        if v not in (3, 5, 3.0, 5.0):
+            raise SpecError(f"{field}: polynomial order must be 3, 5, 'cubic' or 'quintic', got {v!r}")
+        return float(v)
+    if path == "comp.trigger" and isinstance(v, str):
+        from jaxbiped.compensator import TRIGGERS
+
+        if v not in TRIGGERS:
+            raise SpecError(f"{field}: unknown trigger {v!r} (allowed: {', '.join(TRIGGERS)})")
+        return TRIGGERS[v]
+    return _num(field, v) * scale
+
+
+def load_spec(path) -> Spec:
+    """Parse and validate a sweep file. Raises SpecError (one line) on any problem."""
+    from jaxbiped import pipeline
+
+    path = Path(path)
+    if not path.is_file():
+        raise SpecError(f"sweep file {str(path)!r} does not exist")
+    text = path.read_text()
+    try:
+        d = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SpecError(f"sweep file {str(path)!r} is not valid TOML: {e}")
+    return parse_spec(d, text, pipeline.default_params())
+
+
+def parse_spec(d, text, params) -> Spec:
+    known = {"sweep", "defaults", "axis", "ensemble"}
+    for k in d:
+        if k not in known:
+            raise SpecError(f"unknown section [{k}] (allowed: {', '.join(sorted(known))})")
+    sw = d.get("sweep", {})
+    allowed = {"name", "description", "dtype", "seed", "chunk_size", "dt", "duration", "cycle_step", "mode",
+               "samples"}
+    for k in sw:
+        if k not in allowed:
+            raise SpecError(f"unknown field sweep.{k} (allowed: {', '.join(sorted(allowed))})")
+    dtype = sw.get("dtype", "float32")
+    if dtype not in ("float32", "float64"):
+        raise SpecError(f"sweep.dtype must be 'float32' or 'float64', got {dtype!r}")
+    seed = int(_num("sweep.seed", sw.get("seed", 0), integer=True))
+    chunk = int(_num("sweep.chunk_size", sw.get("chunk_size", 256), positive=True, integer=True))
+    dt = _num("sweep.dt", sw.get("dt", 1e-3), positive=True)
+    duration = _num("sweep.duration", sw.get("duration", 6.4), positive=True)
+    cycle_step = _num("sweep.cycle_step", sw.get("cycle_step", 2), integer=True)
+    mode = sw.get("mode", "grid")
+    if mode not in ("grid", "random"):
+        raise SpecError(f"sweep.mode must be 'grid' or 'random', got {mode!r}")
+    samples = int(_num("sweep.samples", sw.get("samples", 1), positive=True, integer=True))
+
+    defaults = {}
+    for k, v in d.get("defaults", {}).items():
+        p, scale = split_unit(k)
+        if p in DERIVED:
+            raise SpecError(f"defaults.{k}: {p} is an axis-only name; set it as an [[axis]]")
+        check_path(params, p)
+        defaults[p] = _value_to_si(p, v, scale, f"defaults.{k}")
+    axes = []
+    raw_axes = d.get("axis", [])
+    if not isinstance(raw_axes, list):
+        raise SpecError("axis must be an array of tables ([[axis]])")
+    seen = set()
+    for i, a in enumerate(raw_axes):
+        field = f"axis[{i}]"
+        if "name" not in a:
+            raise SpecError(f"{field}.name is missing")
+        p, scale = split_unit(a["name"])
+        check_path(params, p)
+        if p in seen:
+            raise SpecError(f"{field}.name {a['name']!r} appears twice")
+        seen.add(p)
+        forms = [k for k in ("values", "linspace", "range") if k in a]
+        if len(forms) != 1:
+            raise SpecError(f"{field} ({a['name']}) needs exactly one of values, linspace, range; got {forms}")
+        if "values" in a:
+            vals = a["values"]
+            if not isinstance(vals, list) or not vals:
+                raise SpecError(f"{field}.values must be a non-empty list, got {vals!r}")
+        elif "linspace" in a:
+            ls = a["linspace"]
+            if not (isinstance(ls, list) and len(ls) == 3):
+                raise SpecError(f"{field}.linspace must be [start, stop, num], got {ls!r}")
+            lo, hi = _num(f"{field}.linspace[0]", ls[0]), _num(f"{field}.linspace[1]", ls[1])
+            n = int(_num(f"{field}.linspace[2]", ls[2], positive=True, integer=True))
+            if n > 1 and not hi > lo:
+                raise SpecError(f"{field}.linspace is empty or reversed: stop {hi!r} must be > start {lo!r}")
+            vals = np.linspace(lo, hi, n).tolist()
+        else:
+            if mode != "random":
+                raise SpecError(f"{field}.range needs sweep.mode = 'random'")
+            r = a["range"]
+            if not (isinstance(r, list) and len(r) == 2):
+                raise SpecError(f"{field}.range must be [lo, hi], got {r!r}")
+            lo, hi = _num(f"{field}.range[0]", r[0]), _num(f"{field}.range[1]", r[1])
+            if not hi > lo:
+                raise SpecError(f"{field}.range is empty or reversed: hi {hi!r} must be > lo {lo!r}")
+            vals = [lo, hi]
+        si = [_value_to_si(p, v, scale, f"{field}.values") for v in vals]
+        numeric = p != "comp.variant"
+        if p == "push.phase" and any(not 0.0 <= v < 1.0 for v in si):
+            raise SpecError(f"{field}: push.phase values must lie in [0, 1), got {vals}")
+        axes.append(Axis(a["name"], p, vals, np.asarray(si, float) if numeric else None))
+    if mode == "random" and any("range" not in a for a in raw_axes):
+        raise SpecError("sweep.mode = 'random' needs a range = [lo, hi] on every axis")
+    ens = d.get("ensemble", {})
+    n_ens = int(_num("ensemble.n", ens.get("n", 1), positive=True, integer=True))
+    perturb = {}
+    for k, v in ens.get("perturb", {}).items():
+        p, scale = split_unit(k)
+        check_path(params, p)
+        if p in DERIVED and p != "push.phase":
+            raise SpecError(f"ensemble.perturb.{k}: {p} cannot be perturbed")
+        if not isinstance(v, dict) or len(v) != 1 or next(iter(v)) not in ("normal", "uniform"):
+            raise SpecError(f"ensemble.perturb.{k} must be {{normal = sigma}} or {{uniform = [lo, hi]}}, got {v!r}")
+        kind, arg = next(iter(v.items()))
+        if kind == "normal":
+            arg = _num(f"ensemble.perturb.{k}.normal", arg) * scale
+            if arg < 0:
+                raise SpecError(f"ensemble.perturb.{k}.normal must be >= 0, got {arg!r}")
+        else:
+            if not (isinstance(arg, list) and len(arg) == 2):
+                raise SpecError(f"ensemble.perturb.{k}.uniform must be [lo, hi], got {arg!r}")
+            arg = [_num(f"ensemble.perturb.{k}.uniform", x) * scale for x in arg]
+            if not arg[1] >= arg[0]:
+                raise SpecError(f"ensemble.perturb.{k}.uniform is reversed: {arg!r}")
+        perturb[p] = (kind, arg)
+    spec = Spec(sw.get("name", "sweep"), sw.get("description", ""), dtype, seed, chunk, dt, duration,
+                float(cycle_step), mode, samples, defaults, axes, n_ens, perturb, text)
+    n_steps = int(round(duration / dt))
+    if n_steps < 1:
+        raise SpecError(f"sweep.duration {duration!r} is shorter than one time step {dt!r}")
+    return spec
+
+
+# --------------------------------------------------------------------------------------------- points
+def point_table(spec: Spec):
+    """{path: (n_runs,) SI values or names} for every axis and perturbed path, in C order of spec.shape."""
+    rng = np.random.default_rng(spec.seed)
+    cols = {}
+    if spec.mode == "random":
+        for a in spec.axes:
+            lo, hi = a.si
+            cols[a.path] = np.repeat(rng.uniform(lo, hi, spec.samples), spec.ensemble_n)
+    else:
+        grids = np.meshgrid(*[np.arange(len(a.values)) for a in spec.axes], np.arange(spec.ensemble_n),
+                            indexing="ij")
+        for a, g in zip(spec.axes, grids):
+            flat = g.ravel()
+            cols[a.path] = (np.asarray(a.values, object)[flat] if a.si is None else a.si[flat])
+    n = spec.n_runs
+    for p, (kind, arg) in spec.perturb.items():
+        noise = rng.normal(0.0, arg, n) if kind == "normal" else rng.uniform(arg[0], arg[1], n)
+        cols.setdefault("__perturb__", {})[p] = noise
+    return cols
+
+
+def build_params(spec: Spec, cols, sl):
+    """Batched ``Params`` for runs ``sl`` (a slice) of the table, in the spec's dtype."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxbiped import pipeline
+
+    dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
+    base = pipeline.default_params()
+    for p, v in spec.defaults.items():
+        base = set_path(base, p, v)
+    idx = np.arange(spec.n_runs)[sl]
+    n = len(idx)
+    batched = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, dtype), (n,) + jnp.shape(x)),
+                                     base)
+    perturb = cols.get("__perturb__", {})
+    gp = base.gait
+    for p, col in cols.items():
+        if p == "__perturb__":
+            continue
+        v = col[idx]
+        if p == "comp.variant":
+            kind = np.array([VARIANTS[x][0] for x in v])
+            order = np.array([VARIANTS[x][1] for x in v])
+            batched = set_path(batched, "comp.kind", kind)
+            batched = set_path(batched, "comp.order", order)
+        elif p == "push.phase":
+            ph = v.astype(float) + perturb.get("push.phase", np.zeros(spec.n_runs))[idx]
+            t0 = float(gp.t_hold + gp.t_start) + spec.cycle_step * float(gp.T)
+            batched = set_path(batched, "push.start", t0 + 2.0 * float(gp.T) * ph)
+        else:
+            batched = set_path(batched, p, v.astype(float) + perturb.get(p, np.zeros(spec.n_runs))[idx])
+    for p, noise in perturb.items():
+        if p == "push.phase" and p not in cols:  # phase jitter without a phase axis: shift the start
+            batched = set_path(batched, "push.start",
+                               np.asarray(get_path(batched, "push.start", 1)) + 2.0 * float(gp.T) * noise[idx])
+        elif p not in cols:
+            batched = set_path(batched, p, np.asarray(get_path(batched, p, 1)) + noise[idx])
+    return pipeline.canonical(batched, dtype)
+
+
+def validate_physics(spec: Spec, cols):
+    """Checks that need the resolved parameters (before anything is compiled)."""
+    from jaxbiped import pipeline
+
+    p = pipeline.default_params()
+    for k, v in spec.defaults.items():
+        p = set_path(p, k, v)
+    gp = p.gait
+    t_walk_end = float(gp.t_hold + gp.t_start + p.walk_steps * gp.T)
+    if "push.phase" in cols:
+        t0 = float(gp.t_hold + gp.t_start) + spec.cycle_step * float(gp.T)
+        latest = t0 + 2.0 * float(gp.T) * float(np.max(cols["push.phase"]))
+    elif "push.start" in cols:
+        latest = float(np.max(cols["push.start"]))
+    else:
+        latest = float(p.push.start)
+    if latest >= t_walk_end:
+        raise SpecError(f"push.start: a push starts at {latest:.3f} s, after the walk ends at {t_walk_end:.3f} s "
+                        f"(walk_steps = {float(p.walk_steps):g}); raise walk_steps or move the push")
+    if latest >= spec.duration:
+        raise SpecError(f"sweep.duration {spec.duration:g} s ends before the latest push starts ({latest:.3f} s)")
+
+
+# --------------------------------------------------------------------------------------------- runner
+def _evaluator(cfg, n_dev):
+    import jax
+
+    from jaxbiped import metrics
+
+    fn = jax.vmap(lambda p: metrics.evaluate_from_params(cfg, p))
+    if n_dev <= 1:
+        return jax.jit(fn)
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+    mesh = Mesh(np.array(jax.devices()[:n_dev]), ("batch",))
+    sh = NamedSharding(mesh, P("batch"))
+    return jax.jit(fn, in_shardings=sh, out_shardings=sh)
+
+
+_EVAL_CACHE = {}
+
+
+def evaluator(cfg, n_dev=1):
+    """The jitted, vmapped (and, with n_dev > 1, batch-sharded) per-run metrics function; cached per
+    (Config, device count), so a sweep of any size compiles once per static configuration."""
+    key = (cfg, n_dev)
+    if key not in _EVAL_CACHE:
+        _EVAL_CACHE[key] = _evaluator(cfg, n_dev)
+    return _EVAL_CACHE[key]
+
+
+def _pad(tree, n):
+    """Pad the batch axis to n by repeating the last run (one compile for a ragged last chunk)."""
+    import jax
+    import jax.numpy as jnp
+
+    def f(x):
+        k = x.shape[0]
+        return x if k == n else jnp.concatenate([x, jnp.repeat(x[-1:], n - k, axis=0)], 0)
+
+    return jax.tree_util.tree_map(f, tree)
+
+
+class Store:
+    """The Zarr result store (see module docstring). Opened exclusively with a lock file."""
+
+    def __init__(self, path, spec: Spec, resume: bool):
+        import zarr
+
+        self.path = Path(path)
+        self.spec = spec
+        self.lock = self.path.with_name(self.path.name + ".lock")
+        meta = self._meta()
+        if self.path.exists():
+            if not resume:
+                raise SpecError(f"output {str(self.path)!r} exists; pass --resume to continue it or choose another path")
+            try:
+                g = zarr.open_group(str(self.path), mode="r+")
+            except Exception as e:  # noqa: BLE001 - any failure to open means it is not ours
+                raise SpecError(f"output {str(self.path)!r} is not a jaxbiped sweep store ({type(e).__name__})")
+            old = json.loads(g.attrs.get("jaxbiped_meta", "{}"))
+            if old.get("spec_text") != meta["spec_text"] or old.get("dtype") != meta["dtype"]:
+                raise SpecError(f"--resume: {str(self.path)!r} was written by a different sweep file or dtype")
+            self.g = g
+        else:
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                g = zarr.open_group(str(self.path), mode="w")
+            except OSError as e:
+                raise SpecError(f"output {str(self.path)!r} cannot be written: {e.strerror}")
+            g.attrs["jaxbiped_meta"] = json.dumps(meta)
+            runs = g.require_group("runs")
+            n, c = spec.n_runs, spec.chunk_size
+            for m in METRICS:
+                dt = bool if m in ("fell", "diverged") else "f8"
+                runs.create_array(m, shape=(n,), chunks=(c,), dtype=dt, fill_value=False if dt is bool else np.nan)
+            runs.create_array("done", shape=(self.n_chunks,), chunks=(1,), dtype=bool, fill_value=False)
+            self.g = g
+
+    @property
+    def n_chunks(self):
+        return -(-self.spec.n_runs // self.spec.chunk_size)
+
+    def _meta(self):
+        import jax
+
+        from jaxbiped import __version__
+
+        return dict(spec_text=self.spec.text, name=self.spec.name, dtype=self.spec.dtype, seed=self.spec.seed,
+                    shape=list(self.spec.shape), jaxbiped_version=__version__, jax_version=jax.__version__,
+                    defaults={k: (v if isinstance(v, str) else float(v)) for k, v in self.spec.defaults.items()})
+
+    def done(self):
+        return np.asarray(self.g["runs/done"][:])
+
+    def write_chunk(self, i, res):
+        sl = slice(i * self.spec.chunk_size, min((i + 1) * self.spec.chunk_size, self.spec.n_runs))
+        for m in METRICS:
+            self.g[f"runs/{m}"][sl] = res[m]
+        self.g["runs/done"][i] = True  # after the data: a chunk killed mid-write is redone on resume
+
+    def finalize(self, cols):
+        """Write the labeled N-D dataset at the store root (xarray)."""
+        import xarray as xr
+
+        spec = self.spec
+        shape = spec.shape
+        data = {m: (self._dims(), np.asarray(self.g[f"runs/{m}"][:]).reshape(shape)) for m in METRICS}
+        fell, div = data["fell"][1], data["diverged"][1]
+        data["success"] = (self._dims(), (~fell & ~div).astype("f8"))
+        coords = {}
+        if spec.mode == "random":
+            for a in spec.axes:
+                coords[a.path] = (("sample",), cols[a.path][:: spec.ensemble_n])
+        else:
+            for a in spec.axes:
+                coords[a.path] = (a.path,), (np.asarray(a.values, str) if a.si is None else a.si)
+        coords["member"] = np.arange(spec.ensemble_n)
+        ds = xr.Dataset({k: v for k, v in data.items()}, coords=coords)
+        ds.attrs["jaxbiped_meta"] = self.g.attrs["jaxbiped_meta"]
+        ds.attrs["description"] = spec.description
+        ds.attrs["units"] = "SI: m, s, N, rad, m/s^2; success = not fell and not diverged"
+        import warnings
+
+        with warnings.catch_warnings():  # fixed-length unicode coordinates have no Zarr v3 spec yet
+            warnings.simplefilter("ignore")
+            ds.to_zarr(str(self.path), mode="a", consolidated=False)
+
+    def _dims(self):
+        if self.spec.mode == "random":
+            return ("sample", "member")
+        return tuple(a.path for a in self.spec.axes) + ("member",)
+
+
+def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, process_index=0, process_count=1,
+              max_chunks=None):
+    """Run (or resume) a sweep into the Zarr store ``out``. Returns the xarray Dataset when complete.
+
+    n_devices: local devices to shard each chunk over (default all; the chunk size must be a multiple).
+    process_index / process_count: this process's share of the chunks (round robin) when several processes
+    write the same store; only process 0 finalizes. max_chunks: stop after this many chunks (testing)."""
+    import jax
+
+    if spec.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    from jaxbiped import pipeline
+
+    cols = point_table(spec)
+    validate_physics(spec, cols)
+    n_dev = len(jax.local_devices()) if n_devices is None else n_devices
+    if spec.chunk_size % n_dev:
+        raise SpecError(f"sweep.chunk_size {spec.chunk_size} must be a multiple of the {n_dev} devices")
+    lock = None
+    out = Path(out)
+    store = Store(out, spec, resume or process_index > 0)
+    if process_count == 1:
+        lock = store.lock
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            os.write(fd, str(os.getpid()).encode())
+            os.close(fd)
+        except FileExistsError:
+            pid = lock.read_text().strip() if lock.exists() else "?"
+            alive = pid.isdigit() and _pid_alive(int(pid))
+            if alive:
+                raise SpecError(f"output {str(out)!r} is being written by another sweep (pid {pid}); wait for it")
+            lock.write_text(str(os.getpid()))  # stale lock of a killed run
+    try:
+        cfg = pipeline.Config(dt=spec.dt, n_steps=int(round(spec.duration / spec.dt)), record_every=1)
+        fn = evaluator(cfg, n_dev)
+        done = store.done()
+        todo = [i for i in range(store.n_chunks) if not done[i] and i % process_count == process_index]
+        if max_chunks is not None:
+            todo = todo[:max_chunks]
+        t_start = time.time()
+        n_done_runs = 0
+        for k, i in enumerate(todo):
+            sl = slice(i * spec.chunk_size, min((i + 1) * spec.chunk_size, spec.n_runs))
+            params = _pad(build_params(spec, cols, sl), spec.chunk_size)
+            t0 = time.time()
+            m = jax.block_until_ready(fn(params))
+            n = sl.stop - sl.start
+            res = {name: np.asarray(getattr(m, name))[:n] for name in METRICS}
+            store.write_chunk(i, res)
+            n_done_runs += n
+            if progress:
+                el = time.time() - t_start
+                rate = n_done_runs / el
+                eta = (len(todo) - k - 1) * spec.chunk_size / rate if rate > 0 else float("nan")
+                print(f"\rchunk {k + 1}/{len(todo)} ({i + 1} of {store.n_chunks}): {rate:7.1f} runs/s, "
+                      f"last {time.time() - t0:.1f} s, ETA {eta:5.0f} s", end="", flush=True,
+                      file=__import__("sys").stderr)
+        if progress and todo:
+            print(file=__import__("sys").stderr)
+        if process_index == 0 and store.done().all():
+            store.finalize(cols)
+            return open_results(out)
+        return None
+    finally:
+        if lock is not None and lock.exists():
+            lock.unlink()
+
+
+def _pid_alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def open_results(path):
+    """The labeled dataset of a finished sweep: ``xarray.open_zarr(path)``."""
+    import xarray as xr
+
+    return xr.open_zarr(str(path), consolidated=False)

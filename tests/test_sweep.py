@@ -1,0 +1,192 @@
+"""Sweep runner: equals a Python loop, chunking and sharding do not change results, resume is exact, the CLI
+runs end to end, and a sweep compiles once."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from jaxbiped import metrics, pipeline, sweep
+
+TINY = """
+[sweep]
+name = "tiny"
+chunk_size = {chunk}
+duration = 1.6
+cycle_step = 0
+dtype = "float64"
+seed = 3
+[defaults]
+walk_steps = 1
+"push.duration_ms" = 150
+"push.start" = 1.2
+[[axis]]
+name = "comp.variant"
+values = ["none", "quintic"]
+[[axis]]
+name = "push.force"
+values = [0.0, 40.0]
+[ensemble]
+n = 2
+[ensemble.perturb]
+"push.phase" = {{uniform = [0.0, 0.05]}}
+"""
+
+
+def _spec(tmp_path, chunk=4, name="tiny.toml"):
+    p = tmp_path / name
+    p.write_text(TINY.format(chunk=chunk))
+    return sweep.load_spec(p)
+
+
+def _arrays(ds):
+    return {m: np.asarray(ds[m].values) for m in sweep.METRICS}
+
+
+def test_spec_points_and_units(tmp_path):
+    spec = _spec(tmp_path)
+    assert spec.shape == (2, 2, 2) and spec.n_runs == 8
+    assert spec.defaults["push.duration"] == pytest.approx(0.15)  # _ms suffix -> SI
+    cols = sweep.point_table(spec)
+    params = sweep.build_params(spec, cols, slice(0, 8))
+    # C order: variant, force, member
+    np.testing.assert_array_equal(np.asarray(params.comp.kind), [0, 0, 0, 0, 1, 1, 1, 1])
+    np.testing.assert_array_equal(np.asarray(params.comp.order), [5] * 8)
+    np.testing.assert_array_equal(np.asarray(params.push.force), [0, 0, 40, 40] * 2)
+    start = np.asarray(params.push.start)
+    assert np.all((start >= 1.2) & (start <= 1.2 + 2 * 0.05))  # phase 0 + jitter of the cycle from step 0
+    assert len(np.unique(start)) == 8  # seeded jitter, different per run
+
+
+def test_sweep_equals_python_loop_and_chunking(tmp_path):
+    spec4 = _spec(tmp_path, chunk=4)
+    ds4 = sweep.run_sweep(spec4, tmp_path / "a.zarr", progress=False)
+    spec3 = _spec(tmp_path, chunk=3, name="tiny3.toml")
+    ds3 = sweep.run_sweep(spec3, tmp_path / "b.zarr", progress=False)
+    a4, a3 = _arrays(ds4), _arrays(ds3)
+    for m in sweep.METRICS:
+        np.testing.assert_array_equal(a4[m], a3[m], err_msg=m)  # chunk size does not change results
+    # a Python loop over the same points, one run at a time
+    cols = sweep.point_table(spec4)
+    cfg = pipeline.Config(dt=spec4.dt, n_steps=int(round(spec4.duration / spec4.dt)), record_every=1)
+    one = jax.jit(lambda p: metrics.evaluate_from_params(cfg, p))
+    batched = sweep.build_params(spec4, cols, slice(0, 8))
+    for i in range(8):
+        p_i = jax.tree_util.tree_map(lambda x: x[i], batched)
+        m = one(p_i)
+        idx = np.unravel_index(i, spec4.shape)
+        for name in sweep.METRICS:
+            np.testing.assert_allclose(np.asarray(getattr(m, name), float), a4[name][idx].astype(float),
+                                       rtol=1e-9, atol=1e-12, err_msg=f"{name} run {i}")
+    # the physics is not trivial: the 40 N pushes fall, the unpushed walks do not
+    assert not a4["fell"][:, 0].any() and a4["fell"][:, 1].all()
+    assert not a4["diverged"].any()
+    assert np.all(ds4["success"].values[:, 0] == 1.0)
+
+
+def test_resume_equals_uninterrupted_and_compiles_once(tmp_path):
+    spec = _spec(tmp_path, chunk=2)
+    full = _arrays(sweep.run_sweep(spec, tmp_path / "full.zarr", progress=False))
+    n_compiled = len(sweep._EVAL_CACHE)
+    fn = next(iter(sweep._EVAL_CACHE.values()))
+    n_traces = fn._cache_size()  # one per chunk shape this process has seen
+    assert sweep.run_sweep(spec, tmp_path / "part.zarr", progress=False, max_chunks=2) is None
+    assert sweep.Store(tmp_path / "part.zarr", spec, resume=True).done().tolist() == [True, True, False, False]
+    with pytest.raises(sweep.SpecError, match="exists; pass --resume"):
+        sweep.run_sweep(spec, tmp_path / "part.zarr", progress=False)
+    resumed = _arrays(sweep.run_sweep(spec, tmp_path / "part.zarr", resume=True, progress=False))
+    for m in sweep.METRICS:
+        np.testing.assert_array_equal(full[m], resumed[m], err_msg=m)
+    # one compiled evaluator per static Config and chunk shape: the partial and resumed sweeps (new values,
+    # same Config and chunk size) reuse the compilation of the first
+    assert len(sweep._EVAL_CACHE) == n_compiled
+    assert fn._cache_size() == n_traces
+
+
+def test_sharded_over_two_devices_equals_unsharded(tmp_path):
+    spec = _spec(tmp_path, chunk=4)
+    ref = _arrays(sweep.run_sweep(spec, tmp_path / "one.zarr", progress=False, n_devices=1))
+    code = textwrap.dedent(f"""
+        import json, jax, numpy as np
+        from jaxbiped import sweep
+        assert len(jax.devices()) == 2
+        spec = sweep.load_spec({str(tmp_path / 'tiny.toml')!r})
+        ds = sweep.run_sweep(spec, {str(tmp_path / 'two.zarr')!r}, progress=False)
+        print(json.dumps({{m: np.asarray(ds[m].values, float).tolist() for m in sweep.METRICS}}))
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    two = json.loads(r.stdout.strip().splitlines()[-1])
+    # the outcomes are identical; the float metrics agree to round-off (the sharded program is compiled for a
+    # per-device batch of 2 and XLA may fuse it differently: 1e-14 relative measured)
+    for m in ("fell", "diverged"):
+        np.testing.assert_array_equal(np.asarray(two[m]), ref[m].astype(float), err_msg=m)
+    for m in sweep.METRICS:
+        np.testing.assert_allclose(np.asarray(two[m]), ref[m].astype(float), rtol=1e-10, atol=1e-13, err_msg=m)
+
+
+def test_cli_sweep_and_plot_end_to_end(tmp_path):
+    spec_file = tmp_path / "map.toml"
+    spec_file.write_text(textwrap.dedent("""
+        [sweep]
+        chunk_size = 4
+        duration = 1.5
+        cycle_step = 0
+        [defaults]
+        walk_steps = 1
+        [[axis]]
+        name = "comp.variant"
+        values = ["none", "quintic"]
+        [[axis]]
+        name = "push.force"
+        linspace = [0.0, 40.0, 2]
+        [[axis]]
+        name = "push.phase"
+        values = [0.0, 0.1]
+    """))
+    out = tmp_path / "res" / "map.zarr"
+    cmd = [sys.executable, "-m", "jaxbiped", "sweep", str(spec_file), "--out", str(out), "--quiet"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "success" in r.stdout
+    for f in ("stability_map.png", "stability_map.pdf", "margin_map.png", "survivable_push.png"):
+        assert (tmp_path / "res" / f).stat().st_size > 1000, f
+    import xarray as xr
+
+    ds = xr.open_zarr(str(out), consolidated=False)  # the one line a scientist types
+    assert dict(ds["success"].sizes) == {"comp.variant": 2, "push.force": 2, "push.phase": 2, "member": 1}
+    meta = json.loads(ds.attrs["jaxbiped_meta"])
+    assert meta["dtype"] == "float32" and "push.phase" in meta["spec_text"]
+    r = subprocess.run([sys.executable, "-m", "jaxbiped", "plot", str(out), "--out", str(tmp_path / "p")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "p" / "stability_map.png").exists()
+    # existing output without --resume: one line, exit 2, no traceback
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "--resume" in r.stderr
+
+
+@pytest.mark.parametrize("body, field", [
+    ('[[axis]]\nname = "push.forse"\nvalues = [1.0]', "push.forse"),
+    ('[[axis]]\nname = "push.force"\nvalues = []', "axis[0].values"),
+    ('[[axis]]\nname = "push.force"\nlinspace = [10.0, 0.0, 3]', "reversed"),
+    ('[[axis]]\nname = "comp.variant"\nvalues = ["septic"]', "septic"),
+    ('[[axis]]\nname = "comp.order"\nvalues = [4]', "order"),
+    ('[sweep]\ndtype = "float16"', "sweep.dtype"),
+    ('[sweep]\nchunk_size = 0', "sweep.chunk_size"),
+    ('[defaults]\n"robot.m_base" = "heavy"', "defaults.robot.m_base"),
+    ('[sweep\nname = 1', "not valid TOML"),
+])
+def test_bad_spec_one_line_error(tmp_path, body, field):
+    p = tmp_path / "bad.toml"
+    p.write_text(body)
+    r = subprocess.run([sys.executable, "-m", "jaxbiped", "sweep", str(p), "--out", str(tmp_path / "o.zarr")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr
+    assert field in r.stderr and len(r.stderr.strip().splitlines()) == 1
