@@ -65,16 +65,32 @@ def cmd_sweep(args):
     from jaxbiped import maps, sweep
 
     t0 = time.time()
+    pi, pc = 0, 1
+    if args.coordinator:
+        # before anything touches a JAX backend (load_spec builds default parameters)
+        if args.num_processes is None or args.process_id is None:
+            raise UsageError("--coordinator needs --num-processes and --process-id")
+        if not 0 <= args.process_id < args.num_processes:
+            raise UsageError(f"--process-id must be in [0, {args.num_processes}), got {args.process_id}")
+        import jax
+
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")  # cross-process barriers on CPU
+        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
+        pi, pc = jax.process_index(), jax.process_count()
     try:
         spec = sweep.load_spec(args.spec)
+        if args.params:
+            # package defaults <- parameter file <- the sweep file's [defaults] <- axes
+            spec.defaults = {**sweep.load_params_file(args.params), **spec.defaults}
         n = spec.n_runs
         print(f"sweep {spec.name!r}: {n} walks of {spec.duration:g} s in chunks of {spec.chunk_size} "
               f"({spec.dtype}) -> {args.out}", file=sys.stderr)
-        ds = sweep.run_sweep(spec, args.out, resume=args.resume, progress=not args.quiet)
+        ds = sweep.run_sweep(spec, args.out, resume=args.resume, progress=not args.quiet, process_index=pi,
+                             process_count=pc)
     except sweep.SpecError as e:
         raise UsageError(str(e))
     print(f"done in {time.time() - t0:.1f} s", file=sys.stderr)
-    if ds is not None:
+    if ds is not None and (not args.coordinator or args.process_id == 0):
         print(maps.summary(args.out))
         if not args.no_plot:
             try:
@@ -189,6 +205,14 @@ def build_parser():
     s.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
     s.add_argument("--no-plot", action="store_true", help="do not draw the maps at the end")
     s.add_argument("--quiet", action="store_true", help="no progress line")
+    s.add_argument("--params", default=None,
+                   help="parameter file (TOML [params] of dotted paths, e.g. from `jaxbiped tune`) applied under "
+                        "the sweep file's [defaults]")
+    s.add_argument("--coordinator", default=None,
+                   help="HOST:PORT of process 0, to split the sweep over several processes (jax.distributed); "
+                        "each process takes every n-th chunk and writes into the same store")
+    s.add_argument("--num-processes", type=int, default=None, help="number of processes (with --coordinator)")
+    s.add_argument("--process-id", type=int, default=None, help="this process's index (with --coordinator)")
     s.set_defaults(func=cmd_sweep)
 
     s = sub.add_parser("plot", help="draw stability maps from saved sweep results",

@@ -28,6 +28,13 @@ def _phase_bands(ax, gp_ratio, horizontal):
         (ax.axvspan if horizontal else ax.axhspan)(a, b, color="k", alpha=0.08, lw=0)
 
 
+def _edges(v):
+    """Axis limits that show the outer cells of a pcolormesh with 'nearest' shading in full."""
+    if len(v) < 2:
+        return v[0] - 0.5, v[0] + 0.5
+    return v[0] - 0.5 * (v[1] - v[0]), v[-1] + 0.5 * (v[-1] - v[-2])
+
+
 def _dims(ds, x, y, facet):
     dims = [d for d in ds["success"].dims if d != "member"]
     if x is None or y is None:
@@ -94,6 +101,8 @@ def plot_maps(path, out_dir=None, x=None, y=None, facet=None, ts_ratio=0.8):
                 _phase_bands(ax, ts_ratio, True)
             if y == "push.phase":
                 _phase_bands(ax, ts_ratio, False)
+            ax.set_xlim(*_edges(xs))
+            ax.set_ylim(*_edges(ys))
             ax.set_xlabel(_label(x))
             if k == 0:
                 ax.set_ylabel(_label(y))
@@ -125,7 +134,9 @@ def plot_maps(path, out_dir=None, x=None, y=None, facet=None, ts_ratio=0.8):
             col = ok[:, j]
             k = np.argmin(col) if not col.all() else len(col)
             best[j] = ys[k - 1] if k > 0 else np.nan
-        ax.plot(xs, best, "o-", ms=3, label=str(f) if f is not None else None)
+        k = facets.index(f)
+        ax.plot(xs, best, marker="os^vD*"[k % 6], ls=["-", "--", ":", "-."][k % 4], ms=4 + (len(facets) - k),
+                mfc="none", lw=1.5, label=str(f) if f is not None else None)
     if x == "push.phase":
         _phase_bands(ax, ts_ratio, True)
     ax.set_xlabel(_label(x))

@@ -118,6 +118,96 @@ def get_path(params, path, batch_dims=0):
     return obj if idx is None else obj[..., idx]
 
 
+# --------------------------------------------------------------------------------------------- parameter files
+def parse_overrides(table, params, where="params"):
+    """{dotted path (unit suffix allowed): value} -> {path: SI value}, validated against ``params``."""
+    out = {}
+    for k, v in table.items():
+        p, scale = split_unit(k)
+        if p in DERIVED:
+            raise SpecError(f"{where}.{k}: {p} is an axis-only name; set it as an [[axis]]")
+        check_path(params, p)
+        out[p] = _value_to_si(p, v, scale, f"{where}.{k}")
+    validate_values(out, where)
+    return out
+
+
+def load_params_file(path):
+    """A parameter file (TOML): a [params] table of dotted paths, e.g. written by ``jaxbiped tune``::
+
+        [params]
+        "comp.d0" = 0.035
+        "comp.amax" = 1.4
+
+    Returns {path: SI value}; SpecError (one line) if the file is missing, malformed or names unknown paths."""
+    from jaxbiped import pipeline
+
+    path = Path(path)
+    if not path.is_file():
+        raise SpecError(f"parameter file {str(path)!r} does not exist")
+    try:
+        d = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise SpecError(f"parameter file {str(path)!r} is not valid TOML: {e}")
+    extra = [k for k in d if k not in ("params", "meta")]
+    if extra or "params" not in d:
+        raise SpecError(f"parameter file {str(path)!r} needs one [params] table (and optionally [meta]), got "
+                        f"{', '.join(d) or 'nothing'}")
+    return parse_overrides(d["params"], pipeline.default_params(), "params")
+
+
+def write_params_file(path, values, meta=None):
+    """Write {path: value} as a parameter file that ``load_params_file`` (and --params) accepts."""
+    lines = []
+    if meta:
+        lines.append("[meta]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in meta.items()]
+        lines.append("")
+    lines.append("[params]")
+    lines += [f'"{k}" = {float(v)!r}' for k, v in values.items()]
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def apply_overrides(params, overrides):
+    """Params with every {path: value} of ``overrides`` set."""
+    for p, v in overrides.items():
+        params = set_path(params, p, v)
+    return params
+
+
+# physical ranges checked before anything is compiled: (low, high, low inclusive) per path prefix/field
+_POSITIVE = ("robot.m_base", "robot.I_base", "robot.m_seg", "robot.I_seg", "robot.l_thigh", "robot.l_shank",
+             "robot.ankle_height", "robot.sole_length", "robot.gravity", "robot.torque_limit", "ground.k_n",
+             "ground.k_t", "ground.p", "gait.S", "gait.T", "gait.Ts", "gait.Hz", "gait.M", "gait.g",
+             "push.duration", "push.ramp", "comp.ds", "comp.t_return", "comp.h_max", "comp.d_boundary",
+             "comp.a_cancel_max", "imp.M0", "imp.Mu")
+_NONNEG = ("ground.c_n", "ground.c_t", "ground.mu", "push.force", "comp.d0", "comp.amax", "comp.f_min",
+           "comp.t_enable", "gait.m", "gait.hf", "imp.B0", "imp.K0", "imp.Bu", "imp.Ku", "walk_steps",
+           "robot.joint_damping")
+
+
+def validate_values(values, where="params"):
+    """One-line SpecError for a value outside its physical range (masses, lengths, stiffness, durations > 0,
+    damping, friction >= 0, compensator codes in their sets)."""
+    for p, v in values.items():
+        if isinstance(v, str):
+            continue
+        base = p.split("[")[0]
+        arr = np.atleast_1d(np.asarray(v, float))
+        if not np.all(np.isfinite(arr)):
+            raise SpecError(f"{where}: {p} must be finite, got {v!r}")
+        if base in _POSITIVE and not np.all(arr > 0):
+            raise SpecError(f"{where}: {p} must be > 0, got {v!r}")
+        if base in _NONNEG and not np.all(arr >= 0):
+            raise SpecError(f"{where}: {p} must be >= 0, got {v!r}")
+        if base == "comp.kind" and not np.all(np.isin(arr, (0.0, 1.0, 2.0))):
+            raise SpecError(f"{where}: comp.kind must be 0 (none), 1 (paper) or 2 (ref9), got {v!r}")
+        if base == "comp.trigger" and not np.all(np.isin(arr, (0.0, 1.0, 2.0))):
+            raise SpecError(f"{where}: comp.trigger must be 0 (zmp), 1 (height) or 2 (either), got {v!r}")
+        if base == "walk_steps" and not np.all(arr == np.round(arr)):
+            raise SpecError(f"{where}: walk_steps must be a whole number, got {v!r}")
+
+
 # --------------------------------------------------------------------------------------------- spec
 @dataclasses.dataclass
 class Axis:
@@ -232,13 +322,7 @@ def parse_spec(d, text, params) -> Spec:
         raise SpecError(f"sweep.mode must be 'grid' or 'random', got {mode!r}")
     samples = int(_num("sweep.samples", sw.get("samples", 1), positive=True, integer=True))
 
-    defaults = {}
-    for k, v in d.get("defaults", {}).items():
-        p, scale = split_unit(k)
-        if p in DERIVED:
-            raise SpecError(f"defaults.{k}: {p} is an axis-only name; set it as an [[axis]]")
-        check_path(params, p)
-        defaults[p] = _value_to_si(p, v, scale, f"defaults.{k}")
+    defaults = parse_overrides(d.get("defaults", {}), params, "defaults")
     axes = []
     raw_axes = d.get("axis", [])
     if not isinstance(raw_axes, list):
@@ -281,6 +365,8 @@ def parse_spec(d, text, params) -> Spec:
             vals = [lo, hi]
         si = [_value_to_si(p, v, scale, f"{field}.values") for v in vals]
         numeric = p != "comp.variant"
+        if numeric and p not in DERIVED:
+            validate_values({p: si}, f"{field} ({a['name']})")
         if p == "push.phase" and any(not 0.0 <= v < 1.0 for v in si):
             raise SpecError(f"{field}: push.phase values must lie in [0, 1), got {vals}")
         axes.append(Axis(a["name"], p, vals, np.asarray(si, float) if numeric else None))
@@ -413,7 +499,7 @@ def _evaluator(cfg, n_dev):
         return jax.jit(fn)
     from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-    mesh = Mesh(np.array(jax.devices()[:n_dev]), ("batch",))
+    mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",))  # this process's devices only
     sh = NamedSharding(mesh, P("batch"))
     return jax.jit(fn, in_shardings=sh, out_shardings=sh)
 
@@ -460,8 +546,9 @@ class Store:
             except Exception as e:  # noqa: BLE001 - any failure to open means it is not ours
                 raise SpecError(f"output {str(self.path)!r} is not a jaxbiped sweep store ({type(e).__name__})")
             old = json.loads(g.attrs.get("jaxbiped_meta", "{}"))
-            if old.get("spec_text") != meta["spec_text"] or old.get("dtype") != meta["dtype"]:
-                raise SpecError(f"--resume: {str(self.path)!r} was written by a different sweep file or dtype")
+            if any(old.get(k) != meta[k] for k in ("spec_text", "dtype", "defaults")):
+                raise SpecError(f"--resume: {str(self.path)!r} was written by a different sweep file, parameter "
+                                f"file or dtype")
             self.g = g
         else:
             try:
@@ -553,7 +640,17 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
         raise SpecError(f"sweep.chunk_size {spec.chunk_size} must be a multiple of the {n_dev} devices")
     lock = None
     out = Path(out)
-    store = Store(out, spec, resume or process_index > 0)
+    if process_count > 1:
+        from jax.experimental import multihost_utils
+
+        # process 0 creates the store; the others open it once it exists
+        if process_index == 0:
+            store = Store(out, spec, resume)
+        multihost_utils.sync_global_devices("jaxbiped-sweep-store-created")
+        if process_index > 0:
+            store = Store(out, spec, True)
+    else:
+        store = Store(out, spec, resume)
     if process_count == 1:
         lock = store.lock
         try:
@@ -593,10 +690,18 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
                       file=__import__("sys").stderr)
         if progress and todo:
             print(file=__import__("sys").stderr)
+        if process_count > 1:
+            # every process has written its chunks before process 0 assembles the labeled dataset
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices("jaxbiped-sweep-chunks-done")
         if process_index == 0 and store.done().all():
             store.finalize(cols)
-            return open_results(out)
-        return None
+        if process_count > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices("jaxbiped-sweep-finalized")
+        return open_results(out) if store.done().all() else None
     finally:
         if lock is not None and lock.exists():
             lock.unlink()

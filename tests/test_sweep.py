@@ -190,3 +190,28 @@ def test_bad_spec_one_line_error(tmp_path, body, field):
     assert r.returncode == 2
     assert "Traceback" not in r.stderr
     assert field in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_two_processes_jax_distributed_equal_one(tmp_path):
+    """Two processes on loopback (jax.distributed) split the chunks of one store; the result equals a
+    single-process run."""
+    import socket
+
+    spec_file = tmp_path / "tiny.toml"
+    spec_file.write_text(TINY.format(chunk=2))
+    ref = _arrays(sweep.run_sweep(sweep.load_spec(spec_file), tmp_path / "one.zarr", progress=False))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "two.zarr"
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    procs = [subprocess.Popen([sys.executable, "-m", "jaxbiped", "sweep", str(spec_file), "--out", str(out),
+                               "--quiet", "--no-plot", "--coordinator", f"127.0.0.1:{port}", "--num-processes",
+                               "2", "--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env=env) for i in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=400)
+        assert p.returncode == 0, err[-2000:]
+    two = _arrays(sweep.open_results(out))
+    for m in sweep.METRICS:
+        np.testing.assert_array_equal(two[m], ref[m], err_msg=m)
