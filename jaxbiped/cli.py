@@ -52,6 +52,8 @@ def cmd_simulate(args):
     res = simulate.run_single(walk_steps=int(args.steps), push_force=args.push_force, push_start=args.push_start,
                               push_duration=args.push_duration, float64=args.float64)
     files = simulate.plot_single(res, out)
+    if args.gif:
+        files.append(simulate.write_gif(res, out / "walk.gif"))
     summary = {k: (float(v) if np.ndim(v) == 0 else None) for k, v in res["summary"].items()}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
@@ -82,9 +84,6 @@ def cmd_sweep(args):
         if args.params:
             # package defaults <- parameter file <- the sweep file's [defaults] <- axes
             spec.defaults = {**sweep.load_params_file(args.params), **spec.defaults}
-        n = spec.n_runs
-        print(f"sweep {spec.name!r}: {n} walks of {spec.duration:g} s in chunks of {spec.chunk_size} "
-              f"({spec.dtype}) -> {args.out}", file=sys.stderr)
         ds = sweep.run_sweep(spec, args.out, resume=args.resume, progress=not args.quiet, process_index=pi,
                              process_count=pc)
     except sweep.SpecError as e:
@@ -185,8 +184,15 @@ def cmd_bench(args):
         raise SystemExit(1)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage block): 'jaxbiped CMD: error: ...', exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser():
-    p = argparse.ArgumentParser(prog="jaxbiped", description=__doc__)
+    p = _Parser(prog="jaxbiped", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("simulate", help="simulate one run and write plots")
     s.add_argument("--out", default="out/simulate", help="output folder (default: out/simulate)")
@@ -195,6 +201,7 @@ def build_parser():
     s.add_argument("--push-start", type=_finite("--push-start"), default=1.8, help="push start [s]")
     s.add_argument("--push-duration", type=_positive("--push-duration"), default=0.2, help="push duration [s]")
     s.add_argument("--float64", action="store_true", help="simulate in float64 (default float32)")
+    s.add_argument("--gif", action="store_true", help="also write a stick-figure animation, OUT/walk.gif")
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("sweep", help="run a sweep file (TOML) of closed-loop walks into a Zarr store, then plot maps",

@@ -209,7 +209,9 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     high = jnp.abs(u_a) >= c.h_max
     trig_kind = jnp.where(c.trigger < 0.5, back, jnp.where(c.trigger < 1.5, high, back | high))
     trig = act & trig_kind & ~start
-    coeffs_new = return_poly_coeffs(u_a, ud_a, a_cmd, c.t_return, c.order)
+    # the quintic starts from the acceleration last applied: a_cmd while the gate is open, but when the gate
+    # just closed (double support begins) a_cmd is 0 and the base was still accelerating at cs.udd
+    coeffs_new = return_poly_coeffs(u_a, ud_a, jnp.where(on, a_cmd, cs.udd), c.t_return, c.order)
     coeffs = jnp.where(trig, coeffs_new, cs.coeffs)
     t_trig = jnp.where(trig, t, cs.t_trig)
     u_r, ud_r, udd_r = return_poly_eval(coeffs, t - t_trig, c.t_return)

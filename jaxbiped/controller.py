@@ -20,11 +20,16 @@ Weight in double support: the pressing force of the unconstrained foot is w = ma
 lever share is the load that puts the reference's point-mass ZMP x_ref - xdd_ref/omega^2 between the feet
 (lever rule). During the GCIPM's own double support the ZMP sits at the support foot and the share is 0, so
 w = w_t as in the paper; in the start transition, where the base accelerates over the rear foot, the share
-moves the load continuously from the rear to the front foot.
+moves the load continuously from the rear to the front foot. The stop transition does the same in the other
+direction (see ``jaxbiped.pipeline.walk_controller``): the last step's double support keeps the load on its
+support foot (no f_transfer ramp, which leads into a next step), the stop's lever share moves it to the front
+foot, the support switches to the front foot at the midpoint (both feet carrying half, the shares continuous
+across the switch), and the rear foot then presses with its share alone (floor 0 instead of w_t).
 
 Support switching: the constrained leg is state. It follows the gait's schedule (rear foot until walking
-starts, then the support foot of each step, then the front foot), but only once the new support foot carries
-more than ``f_confirm`` (confirmed by contact).
+starts, then the support foot of each step, then in the stop the last support foot until the reference ZMP
+passes the midpoint of the feet, then the front foot), but only once the new support foot carries more than
+``f_confirm`` (confirmed by contact).
 """
 from __future__ import annotations
 
@@ -150,22 +155,25 @@ def lever_share(total_weight, x_c, x_u, p):
     return total_weight * jnp.clip((p - x_c) / den, 0.0, 1.0)
 
 
-def pressing_force(imp: Impedance, weight, walking, in_ds, u_ds, x_c, x_u, p_ref, tau=None):
+def pressing_force(imp: Impedance, weight, walking, in_ds, u_ds, x_c, x_u, p_ref, tau=None, w_min=None):
     """Force [N] the unconstrained foot presses with (the w of f_0).
 
     * Walking, single support: 0 (the swing foot is free).
     * Walking, double support: w_t at touch-down, ramped (C1) to ``f_transfer`` of the weight by the end of
       double support over its last ``transfer_window`` fraction, so that the load is on the new support foot when the support switches (an instantaneous
       switch of the whole load throws the robot off the stiff ground).
-    * Standing, start and stop transitions: max(w_t, lever share), the lever share putting the reference's
-      point-mass ZMP p_ref between the feet.
-    walking, in_ds: () bools; u_ds: () fraction of the double support elapsed; x_c, x_u: () feet x [m]."""
+    * Standing, start and stop transitions (and the last step's double support, which leads into the stop):
+      max(w_min, lever share), the lever share putting the reference's point-mass ZMP p_ref between the feet.
+      w_min defaults to w_t; the stop passes 0 once the front foot is constrained (the stop's reference ZMP
+      comes within 3 cm of the front toe, and w_t on the rear foot would push the front foot's ZMP beyond it).
+    walking, in_ds: () bools; u_ds: () fraction of the double support elapsed; x_c, x_u: () feet x [m];
+    w_min: () [N] or None."""
     u = jnp.clip((u_ds - 1.0) / imp.transfer_window + 1.0, 0.0, 1.0)
     walk_ds = imp.w_t + (imp.f_transfer * weight - imp.w_t) * u * u * (3.0 - 2.0 * u)
     # after the switch, the new swing foot releases the rest of the load over t_release instead of at once
     r = jnp.clip(tau / imp.t_release, 0.0, 1.0) if tau is not None else 1.0
     walk_ss = (1.0 - imp.f_transfer) * weight * (1.0 - r * r * (3.0 - 2.0 * r))
-    stand = jnp.maximum(imp.w_t, lever_share(weight, x_c, x_u, p_ref))
+    stand = jnp.maximum(imp.w_t if w_min is None else w_min, lever_share(weight, x_c, x_u, p_ref))
     return jnp.where(walking, jnp.where(in_ds, walk_ds, walk_ss), stand)
 
 

@@ -240,7 +240,7 @@ def walk_reference(gp: GaitParams, t, n_steps) -> WalkRef:
     Base position, velocity and acceleration are continuous at the transition ends; within the walk position and
     velocity are continuous (the acceleration jumps with F at Ts and at step changes, as in the model).
     """
-    t = jnp.asarray(t, dtype=float)
+    t = jnp.asarray(t, dtype=jnp.result_type(gp.T))  # the gait's dtype (a float64 t must not promote a float32 run)
     n = jnp.asarray(n_steps, dtype=t.dtype)
     t0 = gp.t_hold + gp.t_start
     t_end = t0 + n * gp.T

@@ -111,7 +111,9 @@ def leg_jacobian_to_full(J_local, leg: int):
 
 def sole_points_local(robot: Robot, n: int):
     """(n, 2) contact points from heel to toe in the foot frame (n static, >= 2)."""
-    s = jnp.linspace(-0.5, 0.5, n, dtype=robot.sole_length.dtype)
+    # heel to toe at fractions k/(n-1) - 1/2, computed in the robot's dtype (jnp.linspace would compute in
+    # float64 when x64 is enabled and round, so a float32 run would depend on the global x64 flag)
+    s = jnp.arange(n, dtype=robot.sole_length.dtype) / (n - 1) - 0.5
     x = s * robot.sole_length - robot.ankle_x
     return jnp.stack([x, jnp.broadcast_to(-robot.ankle_height, x.shape)], axis=-1)
 

@@ -190,7 +190,7 @@ def standing_pose(robot: Robot, height=0.6, x=0.0, dx_feet=(0.0, 0.0)):
     below the hip (offset horizontally by ``dx_feet`` [m], left and right), soles flat, base upright."""
     from jaxbiped import kinematics
 
-    q = jnp.zeros(N_Q, dtype=jnp.result_type(float)).at[X].set(x).at[Z].set(height)
+    q = jnp.zeros(N_Q, dtype=jnp.result_type(robot.m_base)).at[X].set(x).at[Z].set(height)  # robot's dtype
     for leg, dx in zip((LEFT, RIGHT), dx_feet):
         p_hip_to_ankle = jnp.array([dx, -(height - robot.ankle_height)]) - robot.p_hip
         q = q.at[LEG_SLICES[leg]].set(kinematics.leg_ik(robot, p_hip_to_ankle, 0.0, 0.0))

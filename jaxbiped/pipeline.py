@@ -132,8 +132,9 @@ class State:
 
 
 def initial_state(cfg: Config, params: Params, q0, qd0=None) -> State:
-    """State at t = 0 with the anchors at the sole points (no initial tangential spring force)."""
-    q0 = jnp.asarray(q0, dtype=jnp.result_type(float))
+    """State at t = 0 with the anchors at the sole points (no initial tangential spring force), in the dtype of
+    the parameters (so a float32 run stays float32 when x64 is enabled)."""
+    q0 = jnp.asarray(q0, dtype=jnp.result_type(params.robot.m_base))
     qd0 = jnp.zeros_like(q0) if qd0 is None else jnp.asarray(qd0, q0.dtype)
     kin = kin_.legs(params.robot, q0, qd0)
     pts = contact.sole_points(params.robot, q0, qd0, kin, cfg.n_contacts)
@@ -189,11 +190,25 @@ def pd_controller(params: Params, state: State):
     return tau, pd.kd
 
 
-def scheduled_support(gp: gait.GaitParams, t, n_steps):
+def scheduled_support(gp: gait.GaitParams, t, n_steps, p_ref=None):
     """Constrained leg by the gait's schedule (1.0 right, 0.0 left): the rear (left) foot before walking, the
-    support foot of step k (right for even k) while walking, the front foot after the last step."""
+    support foot of step k (right for even k) while walking; in the stop transition the last step's support
+    (rear) foot until the reference ZMP ``p_ref`` passes the midpoint of the last two footprints, then the
+    front foot (without ``p_ref``: the front foot from the end of the walk).
+
+    Why the stop switches at the midpoint: the last step's double support keeps the load on its support (rear)
+    foot (the GCIPM's DS ZMP sits there; see ``walk_controller``), and the stop quintic moves the reference ZMP
+    from the rear to the front foot (0.28 -> 0.40 m in the first ~70 ms for 4 steps). The lever share moves the
+    load with it, and at the midpoint both feet carry half, so the switch hands over a loaded, flat foot and the
+    new unconstrained (rear) foot keeps pressing with the same force (the lever share is continuous across the
+    switch: the shares of the two feet add up to the weight). For n_steps = 0 the walk ends at step 0's start,
+    where the start transition has already put the reference ZMP on the front foot: the front foot at once."""
     t0 = gp.t_hold + gp.t_start
-    k = jnp.clip(jnp.floor((t - t0) / gp.T), -1.0, n_steps)
+    n = jnp.asarray(n_steps, dtype=t.dtype)
+    k = jnp.clip(jnp.floor((t - t0) / gp.T), -1.0, n)
+    if p_ref is not None:
+        stop_rear = (t >= t0 + n * gp.T) & (n > 0.5) & (p_ref < (n - 0.5) * gp.S)
+        k = jnp.where(stop_rear, n - 1.0, k)
     return jnp.where(jnp.mod(k, 2.0) < 0.5, 1.0, 0.0).astype(t.dtype)
 
 
@@ -213,13 +228,25 @@ class WalkCommand(NamedTuple):
 def walk_controller(params: Params, state: State, kin, wrench, cs: comp_.CompState, d, ss):
     """The paper's impedance controller following the GCIPM walk, its base height offset by the compensator.
 
+    The stop transition (after the last step) moves the load from the rear to the front foot like the start
+    transition moves it forward: the last step's double support presses like a transition (w_t, the load stays
+    on the support foot where the GCIPM's DS ZMP is), the lever share of the stop moves the load to the front
+    foot, ``scheduled_support`` switches the support to the front foot at the midpoint, and the rear foot then
+    presses with its lever share alone, down to 0 when standing over the front foot.
+    Before (the cause of the stop's divergence): the last DS ramped 0.9 of the weight onto the front foot as for
+    a next step and the support switched to it at the end of the walk, where the stop's lever share (reference
+    ZMP still on the rear foot) made the new unconstrained rear foot press with the whole weight (137 N, against
+    0.1 of it at the end of the ramp): the constrained front foot was unloaded (F_z = 0 within 20 ms), its
+    support constraint of Eq. (7) no longer held, and the robot fell (4 steps: falling by t = 5.6 s).
+
     wrench: (2, 3) the (filtered) measured foot wrenches; cs: the compensator's state for this step; d: ()
     the measured ZMP deviation and ss: () bool, the single-support gate (recorded only). Returns (tau (6,), support, WalkCommand)."""
     gp = params.gait
     robot = params.robot
     ref = gait.walk_reference(gp, state.t, params.walk_steps)
+    p_ref = ref.base_x - ref.base_xdd * gp.Hz / gp.g  # point-mass ZMP of the base reference
     # Support switching at the schedule, confirmed by contact: the new support foot must carry f_confirm.
-    sched = scheduled_support(gp, state.t, params.walk_steps)
+    sched = scheduled_support(gp, state.t, params.walk_steps, p_ref)
     fz_new = jnp.where(sched > 0.5, wrench[1, 1], wrench[0, 1])
     support = jnp.where(fz_new > params.imp.f_confirm, sched, state.support)
     zero = jnp.zeros_like(ref.base_x)
@@ -229,16 +256,31 @@ def walk_controller(params: Params, state: State, kin, wrench, cs: comp_.CompSta
     foot = lambda f, a, b: jnp.stack([getattr(f, a), getattr(f, b), zero])
     foot_ref = tuple(jnp.stack([foot(ref.left, a, b), foot(ref.right, a, b)])
                      for a, b in (("x", "z"), ("xd", "zd"), ("xdd", "zdd")))
-    p_ref = ref.base_x - ref.base_xdd * gp.Hz / gp.g  # point-mass ZMP of the base reference
     feet = kin_.feet(robot, state.q, state.qd, kin)
     right = support > 0.5
     x_c = jnp.where(right, feet.x[1, 0], feet.x[0, 0])
     x_u = jnp.where(right, feet.x[0, 0], feet.x[1, 0])
     u_ds = (ref.phase.tau - gp.Ts) / jnp.maximum(gp.T - gp.Ts, 1e-6)
-    w_press = controller.pressing_force(params.imp, robot.total_mass * robot.gravity, ref.phase.walking,
-                                        ref.phase.support == 0, u_ds, x_c, x_u, p_ref, ref.phase.tau)
+    in_ds = ref.phase.walking & (ref.phase.support == 0)
+    # The last step's double support leads into the stop, not into another step: its landing foot presses
+    # like in the transitions (max(w_t, lever share), = w_t there since the GCIPM's DS ZMP sits on the support
+    # foot) instead of taking f_transfer of the weight by the end of DS. Pressing the rear foot with w_t in
+    # the stop after the walking ramp was tried and fails too: the ramp rolls the rear (support) foot onto its
+    # heel (0.2-0.3 rad toe up by the end of DS), and pressed again in the stop it slams flat (~300 N), which
+    # unloads the front foot.
+    last_ds = in_ds & (ref.phase.step_index >= params.walk_steps - 1.0)
+    # In the stop, once the front foot is constrained, the rear foot presses with its lever share alone (no w_t
+    # floor): the stop quintic's reference ZMP overshoots to ~3 cm behind the front toe (x - xdd/omega^2, the
+    # base decelerating), and w_t = 30 N on the rear foot would put the front foot's ZMP ~2 cm beyond its toe
+    # (measured: it tipped 0.17 rad). Standing at rest over the front foot the share is 0: the rear foot rests
+    # on the ground, unloaded.
+    stopping = state.t >= gp.t_hold + gp.t_start + params.walk_steps * gp.T
+    stop_front = stopping & (support == scheduled_support(gp, state.t, params.walk_steps))
+    w_press = controller.pressing_force(params.imp, robot.total_mass * robot.gravity, ref.phase.walking & ~last_ds,
+                                        ref.phase.support == 0, u_ds, x_c, x_u, p_ref, ref.phase.tau,
+                                        w_min=jnp.where(stop_front, 0.0, params.imp.w_t))
     tau, a0 = controller.impedance_control(robot, params.imp, state.q, state.qd, support, wrench, base_ref,
-                                           foot_ref, w_press, force_press=(ref.phase.walking & (ref.phase.support == 0)).astype(w_press.dtype), feet=feet)
+                                           foot_ref, w_press, force_press=in_ds.astype(w_press.dtype), feet=feet)
     return tau, support, WalkCommand(base_ref[0], a0, support, cs.u, cs.udd, cs.mode, d, ss.astype(a0.dtype))
 
 

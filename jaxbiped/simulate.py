@@ -8,10 +8,12 @@ import numpy as np
 
 
 def run_single(duration=None, push_force=15.0, push_start=1.8, push_duration=0.2, float64=False, dt=1e-3,
-               record_every=5, walk_steps=4):
+               record_every=5, walk_steps=4, t_stand=1.0):
     """Walk ``walk_steps`` steps of the GCIPM gait under the paper's impedance controller and take a push from
-    behind at the base centre. The run ends with the last step's double support (the stop transition is not
-    stable yet). Returns a dict of numpy arrays (time series) and a ``summary`` dict of scalars."""
+    behind at the base centre. By default the run goes on through the stop transition and ``t_stand`` [s] of
+    standing still (``duration`` [s] overrides). Returns a dict of numpy arrays (time series; ``stick`` holds
+    the stick figure's points, see ``stick_points``, and ``push_point`` the push's application point in W) and
+    a ``summary`` dict of scalars."""
     import jax
     import jax.numpy as jnp
 
@@ -26,7 +28,7 @@ def run_single(duration=None, push_force=15.0, push_start=1.8, push_duration=0.2
         duration=jnp.asarray(push_duration)))
     gp = params.gait
     if duration is None:
-        duration = float(gp.t_hold + gp.t_start + walk_steps * gp.T)
+        duration = float(gp.t_hold + gp.t_start + walk_steps * gp.T + gp.t_stop) + t_stand
     n = int(round(duration / dt / record_every)) * record_every
     cfg = pipeline.Config(dt=dt, n_steps=n, record_every=record_every)
     s0 = pipeline.canonical(pipeline.initial_state(cfg, params, pipeline.walk_initial_pose(params)), dtype)
@@ -38,8 +40,12 @@ def run_single(duration=None, push_force=15.0, push_start=1.8, push_duration=0.2
     loaded = out.fz > 1.0
     heel = np.where(loaded, feet[:, :, 0] - half, np.inf).min(1)
     toe = np.where(loaded, feet[:, :, 0] + half, -np.inf).max(1)
+    stick = jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(lambda q: stick_points(robot, q)))(
+        jnp.asarray(out.q)))
+    push_point = out.q[:, :2] + np.asarray(jax.vmap(lambda q: kinematics.rot(q[2], params.push.point))(
+        jnp.asarray(out.q)))
     res = dict(t=out.t, q=out.q, zmp=out.zmp, fz=out.fz, f_push=out.f_push, feet=feet, heel=heel, toe=toe,
-               base_ref=out.cmd.base_ref, support=out.cmd.support)
+               base_ref=out.cmd.base_ref, support=out.cmd.support, stick=stick, push_point=push_point)
     ok = np.isfinite(heel) & np.isfinite(toe)
     margin = np.minimum(out.zmp - heel, toe - out.zmp)[ok]
     fell = bool(~np.isfinite(out.q).all() or out.q[:, 1].min() < 0.45)
@@ -106,3 +112,92 @@ def plot_single(res, out_dir):
     fig.savefig(path2, dpi=100)
     plt.close(fig)
     return [path, path2]
+
+
+def stick_points(robot, q):
+    """Points of the stick figure at one configuration q (9,), in W [m] (pure jnp; vmap over samples).
+
+    Returns a dict: ``base`` (5, 2) the closed outline of the base (a 0.12 x 0.30 m block standing on the hip,
+    turned with the pitch), ``legs`` (2, 5, 2) left and right hip, knee, ankle, sole centre (the foot's
+    reference point) and the ankle again, ``soles`` (2, 2, 2) heel and toe of each sole."""
+    import jax.numpy as jnp
+
+    from jaxbiped import kinematics
+
+    kin = kinematics.legs(robot, q)
+    o = q[:2]
+    joints = o[None, None] + kin.joints_rel[:, 1:]  # (2, 3, 2) hip, knee, ankle
+    ref = o[None, None] + kinematics.segment_points(kin, 2, kinematics.foot_ref_local(robot))  # (2, 1, 2)
+    soles = o[None, None] + kinematics.segment_points(kin, 2, kinematics.sole_points_local(robot, 2))  # (2, 2, 2)
+    legs = jnp.concatenate([joints, ref, joints[:, 2:3]], axis=1)
+    box = jnp.asarray([[-0.06, 0.0], [0.06, 0.0], [0.06, 0.30], [-0.06, 0.30], [-0.06, 0.0]], q.dtype)
+    base = o[None] + kinematics.rot(q[2], box + robot.p_hip[None])
+    return dict(base=base, legs=legs, soles=soles)
+
+
+def write_gif(res, path, fps=25, dpi=80, push_scale=0.01, max_frames=400):
+    """Write a stick-figure animation of a run (``run_single``'s result) as a GIF at ``path``.
+
+    Base, both legs (left green, right red, as in ``plot_single``), the soles, the ground, the ZMP as a marker
+    on the ground (while the feet carry load) and the push as an arrow ending at its application point while
+    it acts (``push_scale`` [m/N] long). The recorded samples are decimated to ``fps`` frames per second (real
+    time), at most ``max_frames`` frames (longer runs are decimated further). Returns the path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib import animation
+
+    path = Path(path)
+    t, st = np.asarray(res["t"]), res["stick"]
+    dt_rec = float(t[1] - t[0]) if len(t) > 1 else 1.0 / fps
+    every = max(1, int(round(1.0 / (fps * dt_rec))))
+    idx = np.arange(0, len(t), every)
+    if len(idx) > max_frames:
+        idx = idx[np.linspace(0, len(idx) - 1, max_frames).round().astype(int)]
+    legs, soles, base = st["legs"], st["soles"], st["base"]
+    xs = np.concatenate([legs[..., 0].ravel(), soles[..., 0].ravel(), base[..., 0].ravel()])
+    x_lo, x_hi = np.nanmin(xs) - 0.25, np.nanmax(xs) + 0.25
+    z_hi = max(0.9, float(np.nanmax(base[..., 1])) + 0.1)
+    fig, ax = plt.subplots(figsize=(min(12.0, 1.0 + 3.0 * (x_hi - x_lo) / (z_hi + 0.08)), 3.6))
+    ax.set_xlim(x_lo, x_hi)
+    ax.set_ylim(-0.08, z_hi)
+    ax.set_aspect("equal")
+    ax.axhline(0.0, color="0.3", lw=1.2)
+    ax.fill_between([x_lo, x_hi], -0.08, 0.0, color="0.85", hatch="///", edgecolor="0.6", lw=0)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("z [m]")
+    colors = ("C2", "C3")
+    leg_lines = [ax.plot([], [], "-o", color=c, lw=2.5, ms=4, label=n)[0] for c, n in zip(colors, ("left", "right"))]
+    sole_lines = [ax.plot([], [], "-", color=c, lw=4, solid_capstyle="butt")[0] for c in colors]
+    base_line, = ax.plot([], [], "-", color="C0", lw=2)
+    zmp_mark, = ax.plot([], [], "k^", ms=8, label="ZMP")
+    text = ax.text(0.01, 0.97, "", transform=ax.transAxes, va="top", fontsize=9)
+    ax.legend(loc="upper right", fontsize=7)
+    f_push, p_push = np.asarray(res["f_push"]), np.asarray(res["push_point"])
+    fz = np.asarray(res["fz"]).sum(1)
+    arrow = [None]
+    fig.tight_layout()
+
+    def draw(i):
+        for leg in (0, 1):
+            leg_lines[leg].set_data(legs[i, leg, :, 0], legs[i, leg, :, 1])
+            sole_lines[leg].set_data(soles[i, leg, :, 0], soles[i, leg, :, 1])
+        base_line.set_data(base[i, :, 0], base[i, :, 1])
+        on = fz[i] > 1.0  # the ZMP is drawn just below the ground line, pointing at it
+        zmp_mark.set_data([res["zmp"][i]] if on else [], [-0.035] if on else [])
+        if arrow[0] is not None:
+            arrow[0].remove()
+            arrow[0] = None
+        F = f_push[i]
+        if np.hypot(*F) > 1e-3:
+            d = push_scale * F
+            arrow[0] = ax.annotate("", xy=p_push[i], xytext=p_push[i] - d,
+                                   arrowprops=dict(arrowstyle="-|>", color="C1", lw=2))
+        text.set_text(f"t = {t[i]:.2f} s" + (f"   push {np.hypot(*F):.0f} N" if arrow[0] is not None else ""))
+        return [*leg_lines, *sole_lines, base_line, zmp_mark, text]
+
+    anim = animation.FuncAnimation(fig, draw, frames=idx, blit=False)
+    anim.save(path, writer=animation.PillowWriter(fps=fps), dpi=dpi)
+    plt.close(fig)
+    return path

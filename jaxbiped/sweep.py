@@ -29,6 +29,7 @@ import json
 import math
 import os
 import re
+import sys
 import time
 import tomllib
 from pathlib import Path
@@ -396,6 +397,7 @@ def parse_spec(d, text, params) -> Spec:
         perturb[p] = (kind, arg)
     spec = Spec(sw.get("name", "sweep"), sw.get("description", ""), dtype, seed, chunk, dt, duration,
                 float(cycle_step), mode, samples, defaults, axes, n_ens, perturb, text)
+    spec.chunk_size = min(chunk, spec.n_runs)  # a small sweep is one chunk, not one padded to chunk_size
     n_steps = int(round(duration / dt))
     if n_steps < 1:
         raise SpecError(f"sweep.duration {duration!r} is shorter than one time step {dt!r}")
@@ -635,9 +637,12 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
 
     cols = point_table(spec)
     validate_physics(spec, cols)
+    from jaxbiped import validate
+
+    validate.check(jax.tree_util.tree_map(np.asarray, build_params(spec, cols, slice(None))), spec.dt,
+                   duration=spec.duration)
     n_dev = len(jax.local_devices()) if n_devices is None else n_devices
-    if spec.chunk_size % n_dev:
-        raise SpecError(f"sweep.chunk_size {spec.chunk_size} must be a multiple of the {n_dev} devices")
+    pad_to = -(-spec.chunk_size // n_dev) * n_dev  # each chunk is padded to a multiple of the device count
     lock = None
     out = Path(out)
     if process_count > 1:
@@ -668,13 +673,17 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
         fn = evaluator(cfg, n_dev)
         done = store.done()
         todo = [i for i in range(store.n_chunks) if not done[i] and i % process_count == process_index]
+        if progress:
+            print(f"sweep {spec.name!r}: {spec.n_runs} walks of {spec.duration:g} s in {store.n_chunks} chunks of "
+                  f"{spec.chunk_size} ({spec.dtype}, {n_dev} device(s)) -> {out}; {int(done.sum())} chunks done "
+                  f"before, {len(todo)} to run here", file=sys.stderr)
         if max_chunks is not None:
             todo = todo[:max_chunks]
         t_start = time.time()
         n_done_runs = 0
         for k, i in enumerate(todo):
             sl = slice(i * spec.chunk_size, min((i + 1) * spec.chunk_size, spec.n_runs))
-            params = _pad(build_params(spec, cols, sl), spec.chunk_size)
+            params = _pad(build_params(spec, cols, sl), pad_to)
             t0 = time.time()
             m = jax.block_until_ready(fn(params))
             n = sl.stop - sl.start
@@ -687,9 +696,9 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
                 eta = (len(todo) - k - 1) * spec.chunk_size / rate if rate > 0 else float("nan")
                 print(f"\rchunk {k + 1}/{len(todo)} ({i + 1} of {store.n_chunks}): {rate:7.1f} runs/s, "
                       f"last {time.time() - t0:.1f} s, ETA {eta:5.0f} s", end="", flush=True,
-                      file=__import__("sys").stderr)
+                      file=sys.stderr)
         if progress and todo:
-            print(file=__import__("sys").stderr)
+            print(file=sys.stderr)
         if process_count > 1:
             # every process has written its chunks before process 0 assembles the labeled dataset
             from jax.experimental import multihost_utils

@@ -1,32 +1,46 @@
-"""Closed-loop walking: the impedance controller follows the GCIPM walk for 10 steps on compliant ground."""
+"""Closed-loop walking: the impedance controller follows the GCIPM walk for 10 steps on compliant ground, stops
+(the stop transition) and stands still for 1 s."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxbiped import kinematics, pipeline
+from jaxbiped import gait, kinematics, pipeline
+
+T_STAND = 1.0  # standing after the stop transition [s]
 
 
 @pytest.fixture(scope="module")
 def walk():
     params = pipeline.default_params()  # 10 steps
     gp = params.gait
-    # Through the 10 steps and the last double support. The stop transition that follows is not yet stable
-    # (the new support foot tips when the stop quintic starts; see the README's status table).
+    # Through the 10 steps, the stop transition and 1 s of standing still.
     t_end = float(gp.t_hold + gp.t_start + params.walk_steps * gp.T)
-    cfg = pipeline.Config(n_steps=int(round(t_end * 1000 / 10)) * 10, record_every=10)
+    t_rest = t_end + float(gp.t_stop)
+    cfg = pipeline.Config(n_steps=int(round((t_rest + T_STAND) * 1000 / 10)) * 10, record_every=10)
     s0 = pipeline.initial_state(cfg, params, pipeline.walk_initial_pose(params))
     sf, out = pipeline.rollout(cfg, params, s0)
     feet = jax.jit(jax.vmap(lambda q: kinematics.feet(params.robot, q, jnp.zeros_like(q)).x))(out.q)
-    return params, cfg, sf, jax.tree_util.tree_map(np.asarray, out), np.asarray(feet)
+    return params, cfg, sf, jax.tree_util.tree_map(np.asarray, out), np.asarray(feet), t_end, t_rest
+
+
+def _zmp_margin(params, out, feet):
+    """ZMP margin [m] to the support polygon (the hull of the feet that carry load) and the on-ground mask."""
+    half = float(params.robot.sole_length) / 2
+    loaded = out.fz > 1.0
+    heel = np.where(loaded, feet[:, :, 0] - half, np.inf).min(1)
+    toe = np.where(loaded, feet[:, :, 0] + half, -np.inf).max(1)
+    margin = np.minimum(out.zmp - heel, toe - out.zmp)
+    on_ground = out.fz.sum(1) > 0.5 * float(params.robot.total_mass * params.robot.gravity)
+    return margin, on_ground
 
 
 def test_walks_ten_steps_without_falling(walk):
-    params, cfg, sf, out, feet = walk
+    params, cfg, sf, out, feet, t_end, t_rest = walk
     n = int(params.walk_steps)
     assert n >= 10
     assert np.all(np.isfinite(out.q))
-    # the base follows its reference: height within 5 mm, x within 5 mm, pitch within 1 degree
+    # the base follows its reference (walk, stop and standing): height and x within 5 mm, pitch within 1 degree
     assert np.max(np.abs(out.q[:, 1] - out.cmd.base_ref[:, 1])) < 5e-3
     assert np.max(np.abs(out.q[:, 0] - out.cmd.base_ref[:, 0])) < 5e-3
     assert np.max(np.abs(out.q[:, 2])) < np.radians(1.0)
@@ -36,12 +50,38 @@ def test_walks_ten_steps_without_falling(walk):
     assert abs(float(sf.q[0]) - float(out.cmd.base_ref[-1, 0])) < 5e-3
 
 
-def test_support_foot_does_not_slip_and_zmp_stays_inside(walk):
-    params, cfg, sf, out, feet = walk
-    sup = out.cmd.support.astype(int)
-    half = float(params.robot.sole_length) / 2
+def test_stops_and_stands_still(walk):
+    """The stop transition: the base comes to rest over the front foot and the robot stands still for 1 s
+    (measured: base within 0.1 mm of its reference in the stop, ZMP >= 3.5 cm inside, no foot moves)."""
+    params, cfg, sf, out, feet, t_end, t_rest = walk
+    n = int(params.walk_steps)
     t = out.t
-    walking = (t > 0.0) & (t < t[-1])
+    stop, stand = t >= t_end, t >= t_rest
+    assert t[-1] >= t_rest + T_STAND - 0.02
+    x_end = float(gait.final_base_x(params.gait, n))
+    np.testing.assert_allclose(out.cmd.base_ref[stand, 0], x_end, atol=1e-6)  # the reference is at rest
+    assert np.max(np.abs(out.q[stop, :2] - out.cmd.base_ref[stop, :2])) < 1e-3
+    assert np.max(np.abs(out.q[stand, 0] - x_end)) < 1e-3
+    # still: the base and the joints at rest in the last half second
+    assert np.max(np.abs(out.qd[t >= t_rest + 0.5])) < 1e-2
+    # the support switches to the front foot in the stop and stays there
+    front = 1.0 if n % 2 == 0 else 0.0  # the last step lands the right foot (1.0) for even n
+    assert np.all(out.cmd.support[t >= t_end + 0.2] == front)
+    # no foot moves in the stop and while standing (flat, < 1 mm in x and z)
+    assert np.max(np.ptp(feet[stop, :, 0], axis=0)) < 1e-3
+    assert np.max(np.abs(feet[stop, :, 1])) < 2e-3
+    assert np.max(np.abs(feet[stop, :, 2])) < 0.02
+    # on the ground all the time, the ZMP well inside the support polygon
+    margin, on_ground = _zmp_margin(params, out, feet)
+    assert np.all(on_ground[stop])
+    assert margin[stop].min() > 0.02
+
+
+def test_support_foot_does_not_slip_and_zmp_stays_inside(walk):
+    params, cfg, sf, out, feet, t_end, t_rest = walk
+    sup = out.cmd.support.astype(int)
+    t = out.t
+    walking = (t > 0.0) & (t <= t[-1])  # the whole run: walk, stop and standing
     # support-foot slip: while a foot supports flat on the ground (not rolling at toe-off), its x stays put
     for leg in (0, 1):
         on = (sup == leg) & walking & (np.abs(feet[:, leg, 2]) < 0.005)
@@ -52,14 +92,10 @@ def test_support_foot_does_not_slip_and_zmp_stays_inside(walk):
         for seg in np.split(np.arange(len(idx)), breaks + 1):
             if len(seg) > 5:
                 assert np.ptp(x[seg[3:]]) < 1e-3  # < 1 mm of slip over a stance (after touch-down)
-    # ZMP inside the support polygon (the hull of the feet that carry load)
-    loaded = out.fz > 1.0
-    heel = np.where(loaded, feet[:, :, 0] - half, np.inf).min(1)
-    toe = np.where(loaded, feet[:, :, 0] + half, -np.inf).max(1)
-    margin = np.minimum(out.zmp - heel, toe - out.zmp)
-    on_ground = out.fz.sum(1) > 0.5 * float(params.robot.total_mass * params.robot.gravity)
+    margin, on_ground = _zmp_margin(params, out, feet)
     # Known defect (issue note): right after each support switch the robot hops off the stiff ground for
-    # 10-20 ms. Bound it so that it cannot grow unnoticed: under 3 % of the samples after settling (2.3 % measured).
+    # 10-20 ms. Bound it so that it cannot grow unnoticed: under 3 % of the samples after settling (0.8 %
+    # measured over the walk, the stop and 1 s of standing; none in the stop).
     assert np.mean(~on_ground[5:]) < 0.03
     # The ZMP reaches the sole edge (margin ~ 0, -0.5 mm measured against the flat-foot bounds) when the rear
     # foot rolls onto its toe at the support switch: it is inside or on the edge, never beyond 1 mm.

@@ -1,0 +1,443 @@
+"""Throughput benchmark: the full closed-loop step of a sweep against MuJoCo's multithreaded batch rollout.
+
+What is timed
+-------------
+* ``jaxbiped``: ``jax.jit(jax.vmap(metrics.evaluate))``, exactly what a sweep runs: per env and step the walking
+  controller (impedance control of the GCIPM walk), the ZMP compensator, the compliant ground with its
+  tangential anchors, a push, the forward dynamics, semi-implicit Euler and the in-scan robustness metrics.
+  The batch starts from one mid-walk state (single support of the first step, reached by a warm-up rollout) and
+  every env gets its own push (force, direction, start inside the timed window), so the batch is not degenerate.
+  float32 and float64 each run in their own worker process (``jax_enable_x64`` must be set before JAX starts).
+* ``mujoco``: ``mujoco.rollout`` of the same robot exported by :func:`jaxbiped.mjcf.to_mjcf` (same contact points,
+  same time step, Euler), with MuJoCo's own position servos on the 6 leg joints (gains of ``Params.pd``) holding
+  the walk's initial pose: a joint-PD standing task, initial base speeds varied over the batch. One ``MjData``
+  per thread, ``nthread`` = the CPUs this process may use. MuJoCo computes in float64 only.
+
+The MuJoCo task is a cheaper controller (a PD servo inside the actuator model) than jaxbiped's walking
+controller + compensator + metrics, and MuJoCo's rollout also writes the full physics state of every step to
+memory; the comparison is "what a sweep costs per env-step" in each engine.
+
+Definitions: env-steps/s = batch * n_steps / wall time of one call (median of ``repeats`` calls, after a first
+call that is not timed). ``compile_s``: jaxbiped, trace + lower + XLA compile (ahead of time, excludes the first
+execution); MuJoCo, the MJCF -> MjModel compile. ``peak_rss_mb``: ``ru_maxrss`` of the worker process that ran
+the record, read right after it (the batches of one worker run in ascending order, so it is the peak over this
+batch and the smaller ones before it, compilation included). n_steps per call is chosen so that a call takes
+about ``target_s`` seconds (resized and recompiled once if the first call misses by more than a factor ~2.5).
+
+Run: ``jaxbiped bench [--json PATH] [--quick]``; from Python :func:`run`.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+BATCHES = (1, 64, 256, 1024, 4096, 16384)
+QUICK_BATCHES = (1, 64)
+DTYPES = ("float32", "float64")
+QUICK_STEPS = 20
+TARGET_S = 1.0
+REPEATS = 3
+FLAG_BATCH = 4096
+FUSION = "--xla_cpu_use_fusion_emitters=false"
+VWIDTH = "--xla_cpu_prefer_vector_width=512"
+FLAG_VARIANTS = (("default", ""), ("no_fusion_emitters", FUSION), ("vector_width_512", VWIDTH),
+                 ("both", f"{FUSION} {VWIDTH}"))
+WARM_T = 1.6  # [s] warm-up walk: the first step's single support (t_hold + t_start = 1.2 s, T = 1 s)
+DT = 1e-3
+N_CONTACTS = 4
+# Guesses of env-steps/s used to size the first call (resized after it if far off).
+_RATE_GUESS = {"jaxbiped": {1: 3e4, 64: 2.5e5, 256: 3e5, 1024: 3.3e5, 4096: 3.3e5, 16384: 3.3e5},
+               "mujoco": {1: 1.4e5, 64: 2.4e5, 256: 2.4e5, 1024: 2.4e5, 4096: 2.4e5, 16384: 2.4e5}}
+_RESULT = "BENCH_RESULT "
+RECORD_FIELDS = ("engine", "dtype", "batch", "env_steps_per_s", "compile_s", "peak_rss_mb", "n_steps")
+
+
+def _guess(engine, batch):
+    table = _RATE_GUESS[engine]
+    return table[min(table, key=lambda b: abs(math.log(b) - math.log(batch)))]
+
+
+def _steps_for(rate, batch, target_s, lo=10, hi=200_000):
+    return int(min(hi, max(lo, round(target_s * rate / batch))))
+
+
+def _peak_rss_mb():
+    import resource
+
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kilobytes on Linux
+    return kb / 1024.0 if sys.platform != "darwin" else kb / 2**20
+
+
+def _cpu_s():
+    """User + system CPU seconds of this process, all threads."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _loadavg():
+    """1-minute system load average (other processes competing for the cores make every number here slower)."""
+    try:
+        return os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return None
+
+
+def _log(msg):
+    print(msg, file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------------- jaxbiped
+def _warm_state_file(path, quick):
+    """Write the batch's start state (npz of the State's leaves, float32): mid-walk after a warm-up rollout, or
+    the walk's initial standing pose in quick mode."""
+    import jax
+    import numpy as np
+
+    from jaxbiped import pipeline
+
+    params = pipeline.default_params()
+    cfg = pipeline.Config(dt=DT, n_steps=int(round(WARM_T / DT)), record_every=100, n_contacts=N_CONTACTS)
+    s0 = jax.jit(lambda p: pipeline.initial_state(cfg, p, pipeline.walk_initial_pose(p)))(params)
+    if not quick:
+        s0, _ = pipeline.rollout(cfg, params, s0)
+    leaves = jax.tree_util.tree_leaves(s0)
+    if not all(np.all(np.isfinite(np.asarray(x))) for x in leaves):
+        raise RuntimeError("warm-up walk diverged")
+    np.savez(path, *[np.asarray(x) for x in leaves])
+
+
+def _jaxbiped_worker(spec):
+    """Run in a fresh process (XLA_FLAGS and x64 are read when JAX starts). Returns a list of records."""
+    import jax
+
+    dtype_name = spec["dtype"]
+    if dtype_name == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import dataclasses
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxbiped import metrics, pipeline
+
+    dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
+    controller = spec.get("controller", "walk")
+    params = pipeline.canonical(pipeline.default_params(), dtype)
+    cfg0 = pipeline.Config(dt=DT, n_steps=1, record_every=1, n_contacts=N_CONTACTS, controller=controller)
+    template = jax.eval_shape(lambda p: pipeline.initial_state(cfg0, p, pipeline.walk_initial_pose(p)), params)
+    treedef = jax.tree_util.tree_structure(template)
+    with np.load(spec["state_file"]) as z:
+        leaves = [z[f"arr_{i}"] for i in range(len(z.files))]
+    s0 = pipeline.canonical(jax.tree_util.tree_unflatten(treedef, leaves), dtype)
+    t0 = float(s0.t)
+    records = []
+
+    def one_step_cost():
+        # One unbatched step of evaluate's loop body, new state kept (evaluate with n_steps = 1 would let XLA
+        # drop the dynamics: the metrics of a step read only its input state).
+        def one(s, acc):
+            s_new, out = pipeline.step(cfg0, params, s)
+            acc = metrics.update(acc, params, out, jnp.zeros((), bool))
+            stop = acc.m.fell | acc.m.diverged
+            return jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), s, s_new), acc
+
+        return _cost(jax.jit(one).lower(s0, metrics.init(dtype)).compile(), 1)
+
+    def build(n_steps):
+        cfg = dataclasses.replace(cfg0, n_steps=n_steps)
+
+        def run(force, angle, start, s):
+            push = dataclasses.replace(params.push, force=force, angle=angle, start=start,
+                                       duration=jnp.asarray(0.1, dtype))
+            return metrics.evaluate(cfg, dataclasses.replace(params, push=push), s)
+
+        return jax.jit(jax.vmap(run, (0, 0, 0, None)))
+
+    def inputs(batch, n_steps):
+        rng = np.random.default_rng(batch)
+        span = n_steps * DT
+        force = rng.uniform(0.0, 80.0, batch)
+        angle = np.where(rng.random(batch) < 0.5, 0.0, np.pi) + rng.uniform(-0.3, 0.3, batch)
+        start = t0 + rng.uniform(0.0, 0.5 * span, batch)
+        return tuple(jnp.asarray(a, dtype) for a in (force, angle, start)) + (s0,)
+
+    for batch in spec["batches"]:
+        fixed = spec.get("n_steps")
+        n_steps = fixed or _steps_for(_guess("jaxbiped", batch) * (0.6 if dtype_name == "float64" else 1.0),
+                                      batch, spec["target_s"])
+        for attempt in range(2):
+            args = inputs(batch, n_steps)
+            tc = time.perf_counter()
+            compiled = build(n_steps).lower(*args).compile()
+            compile_s = time.perf_counter() - tc
+            tf = time.perf_counter()
+            m = jax.block_until_ready(compiled(*args))
+            first_s = time.perf_counter() - tf
+            if fixed or attempt or 0.4 * spec["target_s"] <= first_s <= 2.5 * spec["target_s"]:
+                break
+            n_steps = _steps_for(batch * n_steps / first_s, batch, spec["target_s"])
+            _log(f"  jaxbiped {dtype_name} batch {batch}: first call {first_s:.2f} s, resizing to {n_steps} steps")
+        times = []
+        cpu0 = _cpu_s()
+        for _ in range(spec["repeats"]):
+            tr = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            times.append(time.perf_counter() - tr)
+        cpu = _cpu_s() - cpu0
+        cpu_util = cpu / sum(times)
+        med = statistics.median(times)
+        rec = dict(engine="jaxbiped", dtype=dtype_name, batch=batch, env_steps_per_s=batch * n_steps / med,
+                   compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps, first_call_s=first_s,
+                   times_s=times, env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu_util,
+                   env_steps_per_cpu_s=batch * n_steps * len(times) / cpu,
+                   controller=controller, xla_flags=os.environ.get("XLA_FLAGS", ""),
+                   backend=jax.default_backend(), jax_version=jax.__version__,
+                   fell_fraction=float(np.mean(np.asarray(m.fell))),
+                   diverged_fraction=float(np.mean(np.asarray(m.diverged))),
+                   experiment=spec.get("experiment", "main"), loadavg_1m=_loadavg())
+        # XLA's cost analysis counts a while loop's body once (not times its trip count): per env-step = / batch.
+        loop = " while(" in compiled.as_text()
+        rec.update({f"hlo_{k}_per_env_step": v for k, v in _cost(compiled, batch * (1 if loop else n_steps)).items()})
+        records.append(rec)
+        _log(f"  jaxbiped {dtype_name:7s} batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "
+             f"(n_steps {n_steps}, compile {compile_s:.1f} s, median of {times})")
+    if spec.get("one_step_cost"):
+        cost = one_step_cost()
+        for r in records:
+            r.update({f"hlo_{k}_one_step": v for k, v in cost.items()})
+    return records
+
+
+def _cost(compiled, n_env_steps):
+    """HLO cost analysis (flops, transcendentals, bytes accessed) divided by the env-steps of one call."""
+    try:
+        ca = compiled.cost_analysis()
+    except Exception:  # not every backend implements it
+        return {}
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else {}
+    out = {}
+    for key, name in (("flops", "flops"), ("transcendentals", "transcendentals"), ("bytes accessed", "bytes")):
+        if ca and key in ca:
+            out[name] = float(ca[key]) / n_env_steps
+    return out
+
+
+# ------------------------------------------------------------------------------------------------------ mujoco
+def _mujoco_worker(spec):
+    import mujoco
+    import numpy as np
+    from mujoco import rollout
+
+    from jaxbiped import mjcf, pipeline
+
+    params = pipeline.default_params()
+    tc = time.perf_counter()
+    m = mjcf.load_model(params.robot, ground=params.ground, n_contacts=N_CONTACTS, dt=DT, actuators="position",
+                        kp=np.asarray(params.pd.kp, float), kv=np.asarray(params.pd.kd, float))
+    compile_s = time.perf_counter() - tc
+    q0 = np.asarray(pipeline.walk_initial_pose(params), float)
+    nthread = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    d = mujoco.MjData(m)
+    d.qpos[:] = q0
+    sspec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    nstate = mujoco.mj_stateSize(m, sspec)
+    x = np.empty(nstate)
+    mujoco.mj_getState(m, d, x, sspec)
+    datas = [mujoco.MjData(m) for _ in range(nthread)]
+    qvel_adr = 1 + m.nq  # FULLPHYSICS: time, qpos, qvel, ...
+    records = []
+    with rollout.Rollout(nthread=nthread) as pool:
+        for batch in spec["batches"]:
+            rng = np.random.default_rng(batch)
+            x0 = np.tile(x, (batch, 1))
+            x0[:, qvel_adr] = rng.uniform(-0.3, 0.3, batch)  # base x speed [m/s]
+            ctrl = np.tile(q0[3:], (batch, 1, 1))
+            fixed = spec.get("n_steps")
+            n_steps = fixed or _steps_for(_guess("mujoco", batch), batch, spec["target_s"])
+            cap = max(10, int(512e6 / (8 * nstate * batch)))  # the state output array <= 512 MB
+            for attempt in range(2):
+                n_steps = min(n_steps, cap)
+                out = np.empty((batch, n_steps, nstate))
+                tf = time.perf_counter()
+                pool.rollout(m, datas, x0, ctrl, nstep=n_steps, state=out)
+                first_s = time.perf_counter() - tf
+                if fixed or attempt or 0.4 * spec["target_s"] <= first_s <= 2.5 * spec["target_s"]:
+                    break
+                n_steps = _steps_for(batch * n_steps / first_s, batch, spec["target_s"])
+            times = []
+            cpu0 = _cpu_s()
+            for _ in range(spec["repeats"]):
+                tr = time.perf_counter()
+                pool.rollout(m, datas, x0, ctrl, nstep=n_steps, state=out)
+                times.append(time.perf_counter() - tr)
+            cpu = _cpu_s() - cpu0
+            cpu_util = cpu / sum(times)
+            med = statistics.median(times)
+            fin = np.isfinite(out[:, -1]).all(axis=1)
+            records.append(dict(engine="mujoco", dtype="float64", batch=batch, env_steps_per_s=batch * n_steps / med,
+                                compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps,
+                                first_call_s=first_s, times_s=times,
+                                env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu_util,
+                                env_steps_per_cpu_s=batch * n_steps * len(times) / cpu,
+                                controller="position servo (PD)",
+                                nthread=nthread, mujoco_version=mujoco.__version__,
+                                diverged_fraction=float(1.0 - fin.mean()), experiment="main",
+                                loadavg_1m=_loadavg()))
+            _log(f"  mujoco   float64 batch {batch:6d}: {records[-1]['env_steps_per_s']:.3e} env-steps/s "
+                 f"(n_steps {n_steps}, {nthread} threads, median of {times})")
+    return records
+
+
+# ---------------------------------------------------------------------------------------------- orchestration
+def _spawn(kind, spec, xla_flags=None):
+    """Run a worker in a fresh interpreter; returns (records, error message or None)."""
+    env = dict(os.environ)
+    if xla_flags is not None:
+        env["XLA_FLAGS"] = xla_flags
+    cmd = [sys.executable, "-m", "jaxbiped.bench", "--worker", kind, json.dumps(spec)]
+    p = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=None, text=True)
+    for line in reversed(p.stdout.splitlines()):
+        if line.startswith(_RESULT):
+            return json.loads(line[len(_RESULT):]), None
+    return [], f"{kind} worker exited with status {p.returncode} ({spec.get('dtype', '')} {spec['batches']})"
+
+
+def mujoco_available():
+    try:
+        import mujoco  # noqa: F401
+        from mujoco import rollout  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, target_s=TARGET_S,
+        repeats=REPEATS, log=print):
+    """Run the benchmark; returns the list of records (see the module docstring and ``RECORD_FIELDS``).
+
+    quick: batches 1 and 64, ``QUICK_STEPS`` steps per call, from the initial pose, no flag experiment.
+    flags: run the XLA flag experiment at batch ``FLAG_BATCH`` float32 (default: not quick)."""
+    if batches is None:
+        batches = QUICK_BATCHES if quick else BATCHES
+    batches = sorted(set(int(b) for b in batches))
+    if flags is None:
+        flags = not quick
+    base = dict(target_s=target_s, repeats=repeats, n_steps=QUICK_STEPS if quick else None)
+    records, errors = [], []
+    with tempfile.TemporaryDirectory(prefix="jaxbiped-bench-") as tmp:
+        state_file = os.path.join(tmp, "state.npz")
+        _warm_state_file(state_file, quick)
+        for dt_name in dtypes:
+            log(f"jaxbiped {dt_name}: batches {batches}")
+            recs, err = _spawn("jaxbiped", dict(base, dtype=dt_name, batches=batches, state_file=state_file,
+                                                one_step_cost=not quick))
+            records += recs
+            errors += [err] if err else []
+        if use_mujoco and mujoco_available():
+            log(f"mujoco: batches {batches}")
+            recs, err = _spawn("mujoco", dict(base, batches=batches))
+            records += recs
+            errors += [err] if err else []
+        elif use_mujoco:
+            log("mujoco: not installed, skipped")
+        if flags:
+            prior = os.environ.get("XLA_FLAGS", "")
+            for name, fl in FLAG_VARIANTS:
+                log(f"XLA flag experiment {name!r}: XLA_FLAGS={fl!r}, float32 batch {FLAG_BATCH}")
+                recs, err = _spawn("jaxbiped", dict(base, dtype="float32", batches=[FLAG_BATCH],
+                                                    state_file=state_file, experiment=f"xla_flags:{name}"),
+                                   xla_flags=(prior + " " + fl).strip())
+                records += recs
+                errors += [err] if err else []
+            log(f"reference: the joint PD controller instead of the walking controller, float32 batch {FLAG_BATCH}")
+            recs, err = _spawn("jaxbiped", dict(base, dtype="float32", batches=[FLAG_BATCH], state_file=state_file,
+                                                controller="pd", experiment="controller:pd"))
+            records += recs
+            errors += [err] if err else []
+    mj = {r["batch"]: r["env_steps_per_s"] for r in records if r["engine"] == "mujoco"}
+    default_flag = next((r["env_steps_per_s"] for r in records if r["experiment"] == "xla_flags:default"), None)
+    for r in records:
+        if r["engine"] == "jaxbiped":
+            r["ratio"] = r["env_steps_per_s"] / mj[r["batch"]] if r["batch"] in mj else None
+            if r["experiment"].startswith(("xla_flags:", "controller:")) and default_flag:
+                r["speedup_vs_default_flags"] = r["env_steps_per_s"] / default_flag
+    for e in errors:
+        log(f"error: {e}")
+    return records, errors
+
+
+def format_table(records):
+    """The main table (engines x dtypes x batches) and the flag experiment, as text."""
+    lines = []
+    loads = [r["loadavg_1m"] for r in records if r.get("loadavg_1m") is not None]
+    if loads:
+        lines.append(f"{os.cpu_count()} CPUs; 1-min load average during the run {min(loads):.1f}-{max(loads):.1f} "
+                     "(this run's own worker counts ~1-2)")
+        lines.append("")
+    main = [r for r in records if r["experiment"] == "main"]
+    if main:
+        lines.append("| engine | dtype | batch | n_steps/call | env-steps/s (median) | best of repeats | cores busy "
+                     "| env-steps per CPU-s | compile s | peak RSS MB | HLO flops/env-step | jaxbiped/mujoco |")
+        lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+        order = {"jaxbiped": 0, "mujoco": 1}
+        for r in sorted(main, key=lambda r: (r["batch"], order[r["engine"]], r["dtype"])):
+            ratio = f"{r['ratio']:.2f}x" if r.get("ratio") else ""
+            best = f"{r['env_steps_per_s_best']:.3g}" if r.get("env_steps_per_s_best") else ""
+            util = f"{r['cpu_util']:.2f}" if r.get("cpu_util") else ""
+            per_cpu = f"{r['env_steps_per_cpu_s']:.3g}" if r.get("env_steps_per_cpu_s") else ""
+            flops = f"{r['hlo_flops_per_env_step']:.0f}" if r.get("hlo_flops_per_env_step") else ""
+            lines.append(f"| {r['engine']} | {r['dtype']} | {r['batch']} | {r['n_steps']} | "
+                         f"{r['env_steps_per_s']:.3g} | {best} | {util} | {per_cpu} | {r['compile_s']:.2f} | "
+                         f"{r['peak_rss_mb']:.0f} | {flops} | {ratio} |")
+    fl = [r for r in records if r["experiment"].startswith(("xla_flags:", "controller:"))]
+    if fl:
+        lines.append("")
+        lines.append(f"XLA CPU flags, jaxbiped float32 batch {FLAG_BATCH} (each in a fresh process):")
+        lines.append("")
+        lines.append("| variant | XLA_FLAGS | env-steps/s (median) | vs default | best of repeats | compile s "
+                     "| HLO flops/env-step |")
+        lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
+        for r in fl:
+            sp = r.get("speedup_vs_default_flags")
+            flops = r.get("hlo_flops_per_env_step")
+            best = f"{r['env_steps_per_s_best']:.3g}" if r.get("env_steps_per_s_best") else ""
+            name = r["experiment"].split(":", 1)[1]
+            name = name if r["experiment"].startswith("xla_flags:") else f"{name} controller (not walking)"
+            lines.append(f"| {name} | `{r['xla_flags'] or '(none)'}` | "
+                         f"{r['env_steps_per_s']:.3g} | {f'{sp:.2f}x' if sp else ''} | {best} | "
+                         f"{r['compile_s']:.2f} | {f'{flops:.0f}' if flops else ''} |")
+    cost = {}
+    for r in main:
+        if r["engine"] == "jaxbiped" and "hlo_flops_one_step" in r:
+            cost[r["dtype"]] = r
+    if cost:
+        lines.append("")
+        lines.append("HLO cost analysis of one closed-loop step + metrics update (one env, unbatched, new state kept): "
+                     + "; ".join(f"{k}: {v['hlo_flops_one_step']:.0f} flops, "
+                                 f"{v.get('hlo_transcendentals_one_step', float('nan')):.0f} transcendentals"
+                                 for k, v in sorted(cost.items())))
+    return "\n".join(lines)
+
+
+def _worker_main(kind, spec_json):
+    spec = json.loads(spec_json)
+    recs = _jaxbiped_worker(spec) if kind == "jaxbiped" else _mujoco_worker(spec)
+    print(_RESULT + json.dumps(recs), flush=True)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 4 and sys.argv[1] == "--worker":
+        _worker_main(sys.argv[2], sys.argv[3])
+    else:
+        print("usage: jaxbiped bench [--json PATH] [--quick] (this module's --worker mode is internal)",
+              file=sys.stderr)
+        sys.exit(2)
