@@ -215,3 +215,33 @@ def test_two_processes_jax_distributed_equal_one(tmp_path):
     two = _arrays(sweep.open_results(out))
     for m in sweep.METRICS:
         np.testing.assert_array_equal(two[m], ref[m], err_msg=m)
+
+
+def test_random_mode_is_seeded_and_labeled(tmp_path):
+    spec_text = textwrap.dedent("""
+        [sweep]
+        mode = "random"
+        samples = 5
+        seed = 42
+        duration = 1.8
+        cycle_step = 0
+        [defaults]
+        walk_steps = 1
+        [[axis]]
+        name = "push.force"
+        range = [0.0, 40.0]
+        [[axis]]
+        name = "push.phase"
+        range = [0.0, 0.1]
+    """)
+    (tmp_path / "r.toml").write_text(spec_text)
+    spec = sweep.load_spec(tmp_path / "r.toml")
+    a, b = sweep.point_table(spec), sweep.point_table(spec)
+    np.testing.assert_array_equal(a["push.force"], b["push.force"])  # seeded: the same points twice
+    assert np.all((a["push.force"] >= 0) & (a["push.force"] <= 40)) and len(np.unique(a["push.force"])) == 5
+    ds = sweep.run_sweep(spec, tmp_path / "r.zarr", progress=False)
+    assert dict(ds["success"].sizes) == {"sample": 5, "member": 1}
+    np.testing.assert_allclose(ds["push.force"].values, a["push.force"])
+    # the forces decide: the larger pushes are the falls
+    f, ok = ds["push.force"].values, ds["success"].values[:, 0]
+    assert ok[f < 10].all() and not ok[f > 35].any()
