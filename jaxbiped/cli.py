@@ -49,8 +49,15 @@ def cmd_simulate(args):
         raise UsageError(f"--out: cannot create {str(out)!r}: {e.strerror}")
     if args.steps != int(args.steps):
         raise UsageError(f"--steps must be a whole number, got {args.steps}")
-    res = simulate.run_single(walk_steps=int(args.steps), push_force=args.push_force, push_start=args.push_start,
-                              push_duration=args.push_duration, float64=args.float64)
+    from jaxbiped import sweep
+
+    try:
+        overrides = sweep.load_params_file(args.params) if args.params else None
+        res = simulate.run_single(walk_steps=int(args.steps), push_force=args.push_force,
+                                  push_start=args.push_start, push_duration=args.push_duration,
+                                  float64=args.float64, overrides=overrides)
+    except sweep.SpecError as e:
+        raise UsageError(str(e))
     files = simulate.plot_single(res, out)
     if args.gif:
         files.append(simulate.write_gif(res, out / "walk.gif"))
@@ -130,8 +137,14 @@ def cmd_reproduce(args):
     if not 1.2 < args.t_end <= reproduce.T_END:
         raise UsageError(f"--t-end must be in (1.2, {reproduce.T_END}] s (the walk ends at {reproduce.T_END} s and "
                          f"the stop transition after it is not stable), got {args.t_end}")
+    from jaxbiped import sweep
+
+    try:
+        overrides = sweep.load_params_file(args.params) if args.params else None
+    except sweep.SpecError as e:
+        raise UsageError(str(e))
     t0 = time.time()
-    text, files, _ = reproduce.reproduce(out, float64=args.float64, t_end=args.t_end)
+    text, files, _ = reproduce.reproduce(out, float64=args.float64, t_end=args.t_end, overrides=overrides)
     print(text)
     for f in files:
         print(f"wrote {f}")
@@ -191,11 +204,45 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+def cmd_tune(args):
+    import os
+
+    from jaxbiped import sweep, tune
+
+    if not args.keep_xla_flags:
+        # XLA's CPU fusion emitters off: the tuning update (reverse mode through the closed-loop step) compiles in
+        # ~30 s instead of ~50 s and runs ~1.6x faster (README "Tuning the compensator"). Read when the JAX
+        # backend starts, which has not happened yet in this process.
+        prev = os.environ.get("XLA_FLAGS", "")
+        if "xla_cpu_use_fusion_emitters" not in prev:
+            os.environ["XLA_FLAGS"] = (prev + " " + tune.XLA_FLAG).strip()
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {str(out)!r} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--out: cannot create {str(out)!r}: {e.strerror}")
+    if args.iterations is not None and (args.iterations < 1 or args.iterations != int(args.iterations)):
+        raise UsageError(f"--iterations must be a whole number >= 1, got {args.iterations}")
+    try:
+        spec = tune.load_tune_spec(args.spec)
+        files = tune.run(spec, out, iterations=None if args.iterations is None else int(args.iterations),
+                         learning_rate=args.lr, optimizer=args.optimizer, heldout=not args.no_heldout,
+                         log=lambda m: print(m, file=sys.stderr, flush=True))
+    except sweep.SpecError as e:
+        raise UsageError(str(e))
+    for f in files.values():
+        print(f"wrote {f}")
+
+
 def build_parser():
     p = _Parser(prog="jaxbiped", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("simulate", help="simulate one run and write plots")
     s.add_argument("--out", default="out/simulate", help="output folder (default: out/simulate)")
+    s.add_argument("--params", default=None, help="parameter file (TOML [params] of dotted paths, e.g. from "
+                                                  "`jaxbiped tune`; set \"comp.kind\" = 1 to switch the compensator on)")
     s.add_argument("--steps", type=_positive("--steps"), default=4, help="walking steps (default 4)")
     s.add_argument("--push-force", type=_finite("--push-force"), default=0.0, help="push from behind [N] (default 0)")
     s.add_argument("--push-start", type=_finite("--push-start"), default=1.8, help="push start [s]")
@@ -240,6 +287,8 @@ def build_parser():
     s.add_argument("--t-end", type=_positive("--t-end"), default=5.2,
                    help="end of the simulation [s] (default and maximum 5.2, the end of the 4-step walk; shorter "
                         "only for quick tests: the report then says it is not the study)")
+    s.add_argument("--params", default=None, help="parameter file (e.g. tuned gains): its comp.* entries apply "
+                                                  "to every compensated case (not kind/order)")
     s.set_defaults(func=cmd_reproduce)
 
     s = sub.add_parser("bench", help="throughput of the closed-loop step (vmapped metrics.evaluate) vs MuJoCo",
@@ -253,6 +302,23 @@ def build_parser():
     s.add_argument("--dtypes", type=_dtype_list, default=None, help="float32,float64 (default both)")
     s.add_argument("--no-flags", action="store_true", help="skip the XLA flag experiment")
     s.set_defaults(func=cmd_bench)
+
+    s = sub.add_parser("tune", help="tune the compensator's gains by gradient descent through the closed-loop walk",
+                       description="Minimize a smooth push-robustness objective over a batch of pushes by optax "
+                                   "(gradients through the closed-loop rollout), write DIR/tuned_params.toml (for "
+                                   "--params), DIR/objective.png, DIR/history.json, and evaluate default vs tuned "
+                                   "gains on held-out pushes: DIR/evaluation.json, DIR/stability_map.png.")
+    s.add_argument("spec", help="tuning spec (TOML), e.g. sweeps/tune.toml")
+    s.add_argument("--out", required=True, help="output folder, e.g. out/tune (its tune outputs are replaced)")
+    s.add_argument("--iterations", type=_positive("--iterations"), default=None,
+                   help="optimizer iterations (default: the spec's tune.iterations)")
+    s.add_argument("--lr", type=_positive("--lr"), default=None, help="learning rate (default: the spec's)")
+    s.add_argument("--optimizer", choices=("adam", "adamw", "sgd", "rmsprop", "adabelief", "lion"), default=None,
+                   help="optax optimizer (default: the spec's tune.optimizer, adam)")
+    s.add_argument("--no-heldout", action="store_true", help="skip the held-out evaluation and the stability map")
+    s.add_argument("--keep-xla-flags", action="store_true",
+                   help=f"do not add {'--xla_cpu_use_fusion_emitters=false'} to XLA_FLAGS")
+    s.set_defaults(func=cmd_tune)
     return p
 
 

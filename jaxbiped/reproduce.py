@@ -52,19 +52,27 @@ METRIC_FIELDS = ("fell", "diverged", "t_fall", "min_margin_m", "zmp_max_forward_
                  "zdd_desired_max_jump")
 
 
-def case_params(base=None, cases=CASES):
-    """Params stacked along a leading axis, one row per case (same order as ``cases``)."""
+def case_params(base=None, cases=CASES, overrides=None):
+    """Params stacked along a leading axis, one row per case (same order as ``cases``). overrides: {dotted
+    path: value} (a parameter file, e.g. tuned gains); ``comp.*`` entries apply to every case's compensator
+    except its kind and order, which define the case."""
     import jax
     import jax.numpy as jnp
 
     from jaxbiped import compensator, pipeline
 
+    from jaxbiped import sweep
+
+    overrides = overrides or {}
+    comp_over = {k: v for k, v in overrides.items() if k.startswith("comp.") and k not in ("comp.kind", "comp.order")}
     base = pipeline.default_params() if base is None else base
+    base = sweep.apply_overrides(base, {k: v for k, v in overrides.items() if not k.startswith("comp.")})
     base = dataclasses.replace(base, walk_steps=jnp.asarray(float(WALK_STEPS)))
     rows = []
     for name in cases:
         force, kind, order = CASE_SPEC[name]
         comp = dataclasses.replace(compensator.default_compensator(kind), order=jnp.asarray(order))
+        comp = sweep.apply_overrides(dataclasses.replace(base, comp=comp), comp_over).comp
         push = dataclasses.replace(base.push, force=jnp.asarray(force), angle=jnp.asarray(0.0),
                                    start=jnp.asarray(PUSH_START), duration=jnp.asarray(PUSH_DURATION),
                                    point=jnp.zeros(2))
@@ -102,7 +110,7 @@ def run_batch(cfg, params_b):
     return _batch_jit(cfg, params_b)
 
 
-def run_study(t_end=T_END, float64=False, record_every=1):
+def run_study(t_end=T_END, float64=False, record_every=1, overrides=None):
     """Simulate the five cases. Returns a dict: cfg, params (stacked), out (StepOut of numpy arrays, leading
     axis = case), metrics (Metrics of numpy arrays), feet (case, sample, leg, 3) foot reference points (x, z,
     angle), wall_s (simulation wall time incl. compilation), dtype."""
@@ -115,7 +123,7 @@ def run_study(t_end=T_END, float64=False, record_every=1):
 
     dtype = jnp.float64 if float64 else jnp.float32
     cfg = study_config(t_end, record_every=record_every)
-    params_b = pipeline.canonical(case_params(), dtype)
+    params_b = pipeline.canonical(case_params(overrides=overrides), dtype)
     t0 = time.time()
     out, m = run_batch(cfg, params_b)
     jax.block_until_ready((out, m))
@@ -727,12 +735,12 @@ def plot_figures(res, out_dir):
     return files
 
 
-def reproduce(out_dir, float64=False, t_end=T_END, record_every=1):
+def reproduce(out_dir, float64=False, t_end=T_END, record_every=1, overrides=None):
     """Run the study and write metrics.json, report.md and the figures into out_dir. Returns (report text,
     list of written paths, the results dict)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    res = run_study(t_end=t_end, float64=float64, record_every=record_every)
+    res = run_study(t_end=t_end, float64=float64, record_every=record_every, overrides=overrides)
     rows = summarize(res)
     res["rows"] = rows
     cl = claims(res, rows)

@@ -8,12 +8,14 @@ import numpy as np
 
 
 def run_single(duration=None, push_force=15.0, push_start=1.8, push_duration=0.2, float64=False, dt=1e-3,
-               record_every=5, walk_steps=4, t_stand=1.0):
+               record_every=5, walk_steps=4, t_stand=1.0, overrides=None):
     """Walk ``walk_steps`` steps of the GCIPM gait under the paper's impedance controller and take a push from
     behind at the base centre. By default the run goes on through the stop transition and ``t_stand`` [s] of
     standing still (``duration`` [s] overrides). Returns a dict of numpy arrays (time series; ``stick`` holds
     the stick figure's points, see ``stick_points``, and ``push_point`` the push's application point in W) and
-    a ``summary`` dict of scalars."""
+    a ``summary`` dict of scalars. overrides: {dotted path: value} applied first (a parameter file, e.g. tuned
+    compensator gains with ``"comp.kind" = 1``); the push arguments and walk_steps are set after them.
+    Raises ``jaxbiped.sweep.SpecError`` for inconsistent parameters (before compiling)."""
     import jax
     import jax.numpy as jnp
 
@@ -22,7 +24,9 @@ def run_single(duration=None, push_force=15.0, push_start=1.8, push_duration=0.2
     from jaxbiped import kinematics, pipeline
 
     dtype = jnp.float64 if float64 else jnp.float32
-    params = pipeline.default_params()
+    from jaxbiped import sweep, validate
+
+    params = sweep.apply_overrides(pipeline.default_params(), overrides or {})
     params = dataclasses.replace(params, walk_steps=jnp.asarray(float(walk_steps)), push=dataclasses.replace(
         params.push, force=jnp.asarray(push_force), start=jnp.asarray(push_start),
         duration=jnp.asarray(push_duration)))
@@ -31,6 +35,7 @@ def run_single(duration=None, push_force=15.0, push_start=1.8, push_duration=0.2
         duration = float(gp.t_hold + gp.t_start + walk_steps * gp.T + gp.t_stop) + t_stand
     n = int(round(duration / dt / record_every)) * record_every
     cfg = pipeline.Config(dt=dt, n_steps=n, record_every=record_every)
+    validate.check(jax.tree_util.tree_map(np.asarray, params), dt, duration=duration)
     s0 = pipeline.canonical(pipeline.initial_state(cfg, params, pipeline.walk_initial_pose(params)), dtype)
     _, out = pipeline.rollout(cfg, params, s0)
     out = jax.tree_util.tree_map(np.asarray, out)

@@ -64,8 +64,9 @@ from jaxbiped import sweep
 from jaxbiped.sweep import SpecError
 
 TUNABLE = ("comp.d0", "comp.ds", "comp.amax", "comp.t_return", "comp.h_max")
-OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief", "lion")
+OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief", "lion")  # optax names
 TERMS = ("zmp", "tilt", "rise")
+XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"  # set by `jaxbiped tune` (faster compile and run on CPU)
 
 
 # --------------------------------------------------------------------------------------------- spec

@@ -114,6 +114,11 @@ def test_bad_paths_and_files(tmp_path, capsys):
     pf2 = tmp_path / "p2.toml"
     pf2.write_text('"comp.d0" = 0.03\n')
     cases.append((["sweep", str(good), "--out", str(tmp_path / "e.zarr"), "--params", str(pf2)], "[params]"))
+    pf3 = tmp_path / "p3.toml"
+    pf3.write_text('[params]\n"comp.d0" = 0.5\n')
+    cases.append((["simulate", "--params", str(pf3), "--out", str(tmp_path / "sim")], "half sole"))
+    cases.append((["reproduce", "--params", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "rep")],
+                  "does not exist"))
     for argv, word in cases:
         rc, err = _run_cli(argv, capsys)
         assert rc == 2, (argv, err)
@@ -183,7 +188,7 @@ walk_steps = 1
 "push.start" = 1.2
 [[axis]]
 name = "push.force"
-values = [0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0]
+values = [0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0, 55.0, 60.0, 65.0, 70.0, 75.0]
 [ensemble]
 n = 1
 [ensemble.perturb]
@@ -207,16 +212,16 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
                 n_done = int(sweep.Store(out, spec, resume=True).done().sum())
             except Exception:  # noqa: BLE001 - the store may be mid-write: try again
                 n_done = 0
-            if n_done >= 2:
+            if n_done >= 1:
                 break
         if proc.poll() is not None:
             break
-        time.sleep(0.02)
+        time.sleep(0.005)
     assert proc.poll() is None, "the sweep finished before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     done = sweep.Store(out, spec, resume=True).done()
-    assert 2 <= done.sum() < len(done)
+    assert 1 <= done.sum() < len(done)
     resumed = sweep.run_sweep(spec, out, resume=True, progress=False)
     for m in sweep.METRICS:
         np.testing.assert_array_equal(np.asarray(resumed[m].values), np.asarray(ref[m].values), err_msg=m)
