@@ -114,8 +114,9 @@ def _warm_state_file(path, quick):
     np.savez(path, *[np.asarray(x) for x in leaves])
 
 
-def _jaxbiped_worker(spec):
-    """Run in a fresh process (XLA_FLAGS and x64 are read when JAX starts). Returns a list of records."""
+def _jaxbiped_session(spec):
+    """Set up in a fresh process (XLA_FLAGS and x64 are read when JAX starts). Returns (measure(batch) -> record,
+    extra() -> dict of HLO costs of one unbatched step)."""
     import jax
 
     dtype_name = spec["dtype"]
@@ -138,7 +139,6 @@ def _jaxbiped_worker(spec):
         leaves = [z[f"arr_{i}"] for i in range(len(z.files))]
     s0 = pipeline.canonical(jax.tree_util.tree_unflatten(treedef, leaves), dtype)
     t0 = float(s0.t)
-    records = []
 
     def one_step_cost():
         # One unbatched step of evaluate's loop body, new state kept (evaluate with n_steps = 1 would let XLA
@@ -169,7 +169,7 @@ def _jaxbiped_worker(spec):
         start = t0 + rng.uniform(0.0, 0.5 * span, batch)
         return tuple(jnp.asarray(a, dtype) for a in (force, angle, start)) + (s0,)
 
-    for batch in spec["batches"]:
+    def measure(batch):
         fixed = spec.get("n_steps")
         n_steps = fixed or _steps_for(_guess("jaxbiped", batch) * (0.6 if dtype_name == "float64" else 1.0),
                                       batch, spec["target_s"])
@@ -192,11 +192,10 @@ def _jaxbiped_worker(spec):
             jax.block_until_ready(compiled(*args))
             times.append(time.perf_counter() - tr)
         cpu = _cpu_s() - cpu0
-        cpu_util = cpu / sum(times)
         med = statistics.median(times)
         rec = dict(engine="jaxbiped", dtype=dtype_name, batch=batch, env_steps_per_s=batch * n_steps / med,
                    compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps, first_call_s=first_s,
-                   times_s=times, env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu_util,
+                   times_s=times, env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu / sum(times),
                    env_steps_per_cpu_s=batch * n_steps * len(times) / cpu,
                    controller=controller, xla_flags=os.environ.get("XLA_FLAGS", ""),
                    backend=jax.default_backend(), jax_version=jax.__version__,
@@ -206,14 +205,14 @@ def _jaxbiped_worker(spec):
         # XLA's cost analysis counts a while loop's body once (not times its trip count): per env-step = / batch.
         loop = " while(" in compiled.as_text()
         rec.update({f"hlo_{k}_per_env_step": v for k, v in _cost(compiled, batch * (1 if loop else n_steps)).items()})
-        records.append(rec)
         _log(f"  jaxbiped {dtype_name:7s} batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "
-             f"(n_steps {n_steps}, compile {compile_s:.1f} s, median of {times})")
-    if spec.get("one_step_cost"):
-        cost = one_step_cost()
-        for r in records:
-            r.update({f"hlo_{k}_one_step": v for k, v in cost.items()})
-    return records
+             f"(n_steps {n_steps}, compile {compile_s:.1f} s, times {', '.join(f'{t:.3f}' for t in times)} s)")
+        return rec
+
+    def extra():
+        return {f"hlo_{k}_one_step": v for k, v in one_step_cost().items()}
+
+    return measure, extra
 
 
 def _cost(compiled, n_env_steps):
@@ -232,7 +231,7 @@ def _cost(compiled, n_env_steps):
 
 
 # ------------------------------------------------------------------------------------------------------ mujoco
-def _mujoco_worker(spec):
+def _mujoco_session(spec):
     import mujoco
     import numpy as np
     from mujoco import rollout
@@ -252,63 +251,96 @@ def _mujoco_worker(spec):
     nstate = mujoco.mj_stateSize(m, sspec)
     x = np.empty(nstate)
     mujoco.mj_getState(m, d, x, sspec)
-    datas = [mujoco.MjData(m) for _ in range(nthread)]
+    datas = [mujoco.MjData(m) for _ in range(nthread)]  # one MjData per thread
     qvel_adr = 1 + m.nq  # FULLPHYSICS: time, qpos, qvel, ...
-    records = []
-    with rollout.Rollout(nthread=nthread) as pool:
-        for batch in spec["batches"]:
-            rng = np.random.default_rng(batch)
-            x0 = np.tile(x, (batch, 1))
-            x0[:, qvel_adr] = rng.uniform(-0.3, 0.3, batch)  # base x speed [m/s]
-            ctrl = np.tile(q0[3:], (batch, 1, 1))
-            fixed = spec.get("n_steps")
-            n_steps = fixed or _steps_for(_guess("mujoco", batch), batch, spec["target_s"])
-            cap = max(10, int(512e6 / (8 * nstate * batch)))  # the state output array <= 512 MB
-            for attempt in range(2):
-                n_steps = min(n_steps, cap)
-                out = np.empty((batch, n_steps, nstate))
-                tf = time.perf_counter()
-                pool.rollout(m, datas, x0, ctrl, nstep=n_steps, state=out)
-                first_s = time.perf_counter() - tf
-                if fixed or attempt or 0.4 * spec["target_s"] <= first_s <= 2.5 * spec["target_s"]:
-                    break
-                n_steps = _steps_for(batch * n_steps / first_s, batch, spec["target_s"])
-            times = []
-            cpu0 = _cpu_s()
-            for _ in range(spec["repeats"]):
-                tr = time.perf_counter()
-                pool.rollout(m, datas, x0, ctrl, nstep=n_steps, state=out)
-                times.append(time.perf_counter() - tr)
-            cpu = _cpu_s() - cpu0
-            cpu_util = cpu / sum(times)
-            med = statistics.median(times)
-            fin = np.isfinite(out[:, -1]).all(axis=1)
-            records.append(dict(engine="mujoco", dtype="float64", batch=batch, env_steps_per_s=batch * n_steps / med,
-                                compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps,
-                                first_call_s=first_s, times_s=times,
-                                env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu_util,
-                                env_steps_per_cpu_s=batch * n_steps * len(times) / cpu,
-                                controller="position servo (PD)",
-                                nthread=nthread, mujoco_version=mujoco.__version__,
-                                diverged_fraction=float(1.0 - fin.mean()), experiment="main",
-                                loadavg_1m=_loadavg()))
-            _log(f"  mujoco   float64 batch {batch:6d}: {records[-1]['env_steps_per_s']:.3e} env-steps/s "
-                 f"(n_steps {n_steps}, {nthread} threads, median of {times})")
-    return records
+    pool = rollout.Rollout(nthread=nthread)
+
+    def measure(batch):
+        rng = np.random.default_rng(batch)
+        x0 = np.tile(x, (batch, 1))
+        x0[:, qvel_adr] = rng.uniform(-0.3, 0.3, batch)  # base x speed [m/s]
+        ctrl = np.tile(q0[3:], (batch, 1, 1))  # servo targets: hold the pose
+        fixed = spec.get("n_steps")
+        n_steps = fixed or _steps_for(_guess("mujoco", batch), batch, spec["target_s"])
+        cap = max(10, int(512e6 / (8 * nstate * batch)))  # the state output array <= 512 MB
+        for attempt in range(2):
+            n_steps = min(n_steps, cap)
+            out = np.empty((batch, n_steps, nstate))
+            tf = time.perf_counter()
+            pool.rollout(m, datas, x0, ctrl, nstep=n_steps, state=out)
+            first_s = time.perf_counter() - tf
+            if fixed or attempt or 0.4 * spec["target_s"] <= first_s <= 2.5 * spec["target_s"]:
+                break
+            n_steps = _steps_for(batch * n_steps / first_s, batch, spec["target_s"])
+        times = []
+        cpu0 = _cpu_s()
+        for _ in range(spec["repeats"]):
+            tr = time.perf_counter()
+            pool.rollout(m, datas, x0, ctrl, nstep=n_steps, state=out)
+            times.append(time.perf_counter() - tr)
+        cpu = _cpu_s() - cpu0
+        med = statistics.median(times)
+        fin = np.isfinite(out[:, -1]).all(axis=1)
+        rec = dict(engine="mujoco", dtype="float64", batch=batch, env_steps_per_s=batch * n_steps / med,
+                   compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps,
+                   first_call_s=first_s, times_s=times,
+                   env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu / sum(times),
+                   env_steps_per_cpu_s=batch * n_steps * len(times) / cpu,
+                   controller="position servo (PD)", nthread=nthread, mujoco_version=mujoco.__version__,
+                   diverged_fraction=float(1.0 - fin.mean()), experiment="main", loadavg_1m=_loadavg())
+        _log(f"  mujoco   float64 batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "
+             f"(n_steps {n_steps}, {nthread} threads, times {', '.join(f'{t:.3f}' for t in times)} s)")
+        return rec
+
+    return measure, lambda: {}
 
 
 # ---------------------------------------------------------------------------------------------- orchestration
-def _spawn(kind, spec, xla_flags=None):
-    """Run a worker in a fresh interpreter; returns (records, error message or None)."""
-    env = dict(os.environ)
-    if xla_flags is not None:
-        env["XLA_FLAGS"] = xla_flags
-    cmd = [sys.executable, "-m", "jaxbiped.bench", "--worker", kind, json.dumps(spec)]
-    p = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=None, text=True)
-    for line in reversed(p.stdout.splitlines()):
-        if line.startswith(_RESULT):
-            return json.loads(line[len(_RESULT):]), None
-    return [], f"{kind} worker exited with status {p.returncode} ({spec.get('dtype', '')} {spec['batches']})"
+class _Worker:
+    """A worker process (fresh interpreter) that measures one batch size per request, so that the engines can
+    be measured batch by batch, close in time (under the same load from other processes)."""
+
+    def __init__(self, kind, spec, xla_flags=None):
+        env = dict(os.environ)
+        if xla_flags is not None:
+            env["XLA_FLAGS"] = xla_flags
+        self.name = f"{kind} {spec.get('dtype', '')} {spec.get('experiment', '')}".strip()
+        self.error = None
+        cmd = [sys.executable, "-m", "jaxbiped.bench", "--worker", kind, json.dumps(spec)]
+        self.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None,
+                                     text=True, bufsize=1)
+        self._answer("start")  # wait until it is set up: workers set up one at a time, not during a measurement
+
+    def _answer(self, request):
+        try:
+            for line in self.proc.stdout:
+                if line.startswith(_RESULT):
+                    return json.loads(line[len(_RESULT):])
+        except OSError:
+            pass
+        self.error = f"{self.name} worker exited with status {self.proc.wait()} at request {request}"
+        return None
+
+    def ask(self, request):
+        """Send one request (dict); returns its answer, or None (and sets ``error``) if the worker died."""
+        if self.error:
+            return None
+        try:
+            self.proc.stdin.write(json.dumps(request) + "\n")
+            self.proc.stdin.flush()
+        except OSError:
+            self.error = f"{self.name} worker exited with status {self.proc.wait()} at request {request}"
+            return None
+        return self._answer(request)
+
+    def close(self):
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        rc = self.proc.wait()
+        if rc and not self.error:
+            self.error = f"{self.name} worker exited with status {rc}"
 
 
 def mujoco_available():
@@ -336,33 +368,40 @@ def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, t
     with tempfile.TemporaryDirectory(prefix="jaxbiped-bench-") as tmp:
         state_file = os.path.join(tmp, "state.npz")
         _warm_state_file(state_file, quick)
-        for dt_name in dtypes:
-            log(f"jaxbiped {dt_name}: batches {batches}")
-            recs, err = _spawn("jaxbiped", dict(base, dtype=dt_name, batches=batches, state_file=state_file,
-                                                one_step_cost=not quick))
-            records += recs
-            errors += [err] if err else []
+        workers = [_Worker("jaxbiped", dict(base, dtype=d, state_file=state_file)) for d in dtypes]
         if use_mujoco and mujoco_available():
-            log(f"mujoco: batches {batches}")
-            recs, err = _spawn("mujoco", dict(base, batches=batches))
-            records += recs
-            errors += [err] if err else []
+            workers.append(_Worker("mujoco", dict(base)))
         elif use_mujoco:
             log("mujoco: not installed, skipped")
+        try:
+            for batch in batches:
+                log(f"batch {batch}: " + ", ".join(w.name for w in workers))
+                for w in workers:
+                    rec = w.ask({"batch": batch})
+                    records += [rec] if rec else []
+            if not quick:
+                for w, d in zip(workers, dtypes):
+                    cost = w.ask({"extra": True})
+                    for r in records:
+                        if cost and r["engine"] == "jaxbiped" and r["dtype"] == d:
+                            r.update(cost)
+        finally:
+            for w in workers:
+                w.close()
+                errors += [w.error] if w.error else []
         if flags:
             prior = os.environ.get("XLA_FLAGS", "")
-            for name, fl in FLAG_VARIANTS:
-                log(f"XLA flag experiment {name!r}: XLA_FLAGS={fl!r}, float32 batch {FLAG_BATCH}")
-                recs, err = _spawn("jaxbiped", dict(base, dtype="float32", batches=[FLAG_BATCH],
-                                                    state_file=state_file, experiment=f"xla_flags:{name}"),
-                                   xla_flags=(prior + " " + fl).strip())
-                records += recs
-                errors += [err] if err else []
-            log(f"reference: the joint PD controller instead of the walking controller, float32 batch {FLAG_BATCH}")
-            recs, err = _spawn("jaxbiped", dict(base, dtype="float32", batches=[FLAG_BATCH], state_file=state_file,
-                                                controller="pd", experiment="controller:pd"))
-            records += recs
-            errors += [err] if err else []
+            variants = [(f"xla_flags:{name}", "walk", (prior + " " + fl).strip()) for name, fl in FLAG_VARIANTS]
+            variants.append(("controller:pd", "pd", None))
+            for experiment, controller, fl in variants:
+                log(f"{experiment}: XLA_FLAGS={fl if fl is not None else prior!r}, controller {controller}, "
+                    f"float32 batch {FLAG_BATCH}")
+                w = _Worker("jaxbiped", dict(base, dtype="float32", state_file=state_file, experiment=experiment,
+                                             controller=controller), xla_flags=fl)
+                rec = w.ask({"batch": FLAG_BATCH})
+                w.close()
+                records += [rec] if rec else []
+                errors += [w.error] if w.error else []
     mj = {r["batch"]: r["env_steps_per_s"] for r in records if r["engine"] == "mujoco"}
     default_flag = next((r["env_steps_per_s"] for r in records if r["experiment"] == "xla_flags:default"), None)
     for r in records:
@@ -429,9 +468,14 @@ def format_table(records):
 
 
 def _worker_main(kind, spec_json):
+    """Worker loop: one JSON request per stdin line ({"batch": B} or {"extra": true}), one answer per line."""
     spec = json.loads(spec_json)
-    recs = _jaxbiped_worker(spec) if kind == "jaxbiped" else _mujoco_worker(spec)
-    print(_RESULT + json.dumps(recs), flush=True)
+    measure, extra = _jaxbiped_session(spec) if kind == "jaxbiped" else _mujoco_session(spec)
+    print(_RESULT + json.dumps("ready"), flush=True)
+    for line in sys.stdin:
+        req = json.loads(line)
+        ans = extra() if req.get("extra") else measure(int(req["batch"]))
+        print(_RESULT + json.dumps(ans), flush=True)
 
 
 if __name__ == "__main__":

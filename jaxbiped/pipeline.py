@@ -225,7 +225,7 @@ class WalkCommand(NamedTuple):
     ss: jax.Array  # () 1.0 in single support after the load transfer (where the compensator may act), else 0
 
 
-def walk_controller(params: Params, state: State, kin, wrench, cs: comp_.CompState, d, ss):
+def walk_controller(params: Params, state: State, kin, wrench, cs: comp_.CompState, d, ss, ref=None):
     """The paper's impedance controller following the GCIPM walk, its base height offset by the compensator.
 
     The stop transition (after the last step) moves the load from the rear to the front foot like the start
@@ -243,7 +243,7 @@ def walk_controller(params: Params, state: State, kin, wrench, cs: comp_.CompSta
     the measured ZMP deviation and ss: () bool, the single-support gate (recorded only). Returns (tau (6,), support, WalkCommand)."""
     gp = params.gait
     robot = params.robot
-    ref = gait.walk_reference(gp, state.t, params.walk_steps)
+    ref = gait.walk_reference(gp, state.t, params.walk_steps) if ref is None else ref
     p_ref = ref.base_x - ref.base_xdd * gp.Hz / gp.g  # point-mass ZMP of the base reference
     # Support switching at the schedule, confirmed by contact: the new support foot must carry f_confirm.
     sched = scheduled_support(gp, state.t, params.walk_steps, p_ref)
@@ -306,7 +306,8 @@ def step(cfg: Config, params: Params, state: State):
     valid = fz_c > params.comp.f_min
     d = jnp.where(valid, d, 0.0)
     x0 = q[0] + kin_.rot(q[2], robot.c_base)[0]
-    phase = gait.walk_reference(params.gait, state.t, params.walk_steps).phase
+    ref = gait.walk_reference(params.gait, state.t, params.walk_steps)  # evaluated once per step
+    phase = ref.phase
     ss = (phase.support > 0) & (phase.tau >= params.comp.t_enable)  # single support, load transferred
     cs = comp_.comp_update(params.comp, state.comp, state.t, cfg.dt, d, valid, x_c, x0, fz_tot, x_zmp * fz_tot,
                            robot.m_base, enable=ss)
@@ -318,7 +319,7 @@ def step(cfg: Config, params: Params, state: State):
         z = jnp.zeros((), q.dtype)
         cmd = WalkCommand(jnp.zeros(3, q.dtype), jnp.zeros(3, q.dtype), support, z, z, z, d, ss.astype(q.dtype))
     else:
-        tau, support, cmd = walk_controller(params, state, kin, h_filt, cs, d, ss)
+        tau, support, cmd = walk_controller(params, state, kin, h_filt, cs, d, ss, ref)
         kd = jnp.zeros(6, q.dtype)
     tau = jnp.clip(tau, -robot.torque_limit, robot.torque_limit)
     # 4. push

@@ -679,6 +679,15 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
                   f"before, {len(todo)} to run here", file=sys.stderr)
         if max_chunks is not None:
             todo = todo[:max_chunks]
+        compile_s = 0.0
+        if todo:
+            # compile ahead of the first chunk, so that compile time and simulation speed are reported apart
+            t_c = time.time()
+            sl0 = slice(todo[0] * spec.chunk_size, min((todo[0] + 1) * spec.chunk_size, spec.n_runs))
+            fn.lower(_pad(build_params(spec, cols, sl0), pad_to)).compile()
+            compile_s = time.time() - t_c
+            if progress:
+                print(f"compiled in {compile_s:.1f} s", file=sys.stderr)
         t_start = time.time()
         n_done_runs = 0
         for k, i in enumerate(todo):
@@ -698,7 +707,10 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
                       f"last {time.time() - t0:.1f} s, ETA {eta:5.0f} s", end="", flush=True,
                       file=sys.stderr)
         if progress and todo:
-            print(file=sys.stderr)
+            el = time.time() - t_start
+            print(f"\nsimulated {n_done_runs} walks in {el:.1f} s ({n_done_runs / max(el, 1e-9):.1f} walks/s, "
+                  f"{n_done_runs * int(round(spec.duration / spec.dt)) / max(el, 1e-9) / 1e6:.3f} M env-steps/s); "
+                  f"compile {compile_s:.1f} s", file=sys.stderr)
         if process_count > 1:
             # every process has written its chunks before process 0 assembles the labeled dataset
             from jax.experimental import multihost_utils

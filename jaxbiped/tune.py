@@ -86,8 +86,9 @@ class TunedParam:
 
 @dataclasses.dataclass(frozen=True)
 class Objective:
-    """Weights w, safety thresholds ``safe`` [m, rad] and normalizing scales [m, rad] of the three terms (see the
-    module docstring); smooth: the softplus corner width in units of the scale."""
+    """Weights w, safety thresholds ``safe`` [m, rad], normalizing scales [m, rad] and saturation points ``fail``
+    [m, rad] of the three terms (see the module docstring); smooth: the softplus corner width in units of the
+    scale; freeze_factor: a run is frozen once it is this many times beyond ``metrics.fall_test``'s thresholds."""
 
     zmp_weight: float = 1.0
     zmp_safe: float = 0.07
@@ -99,6 +100,10 @@ class Objective:
     rise_safe: float = 0.015
     rise_scale: float = 0.01
     smooth: float = 0.25
+    zmp_fail: float = 0.10
+    tilt_fail: float = 0.35
+    rise_fail: float = 0.06
+    freeze_factor: float = 2.0
 
 
 @dataclasses.dataclass
@@ -348,7 +353,8 @@ def _sp(x, s):
 
 
 def step_cost(ob: Objective, params, out):
-    """(3,) per-step costs (zmp, tilt, rise), before weighting, from one ``StepOut``."""
+    """(3,) per-step costs (zmp, tilt, rise), before weighting, from one ``StepOut``: the smooth hinge
+    sp((e - safe) / scale), saturated smoothly at cap = (fail - safe) / scale by cap * tanh(. / cap)."""
     import jax.numpy as jnp
 
     weight = params.robot.total_mass * params.robot.gravity
@@ -357,9 +363,33 @@ def step_cost(ob: Objective, params, out):
     e_tilt = jnp.sum(load * jnp.abs(out.sole_angle))
     e_rise = jnp.abs(out.q[1] - params.gait.Hz)
     s = ob.smooth
-    return jnp.stack([_sp((e_zmp - ob.zmp_safe) / ob.zmp_scale, s),
-                      _sp((e_tilt - ob.tilt_safe) / ob.tilt_scale, s),
-                      _sp((e_rise - ob.rise_safe) / ob.rise_scale, s)])
+
+    def term(e, safe, scale, fail):
+        cap = (fail - safe) / scale
+        return cap * jnp.tanh(_sp((e - safe) / scale, s) / cap)
+
+    return jnp.stack([term(e_zmp, ob.zmp_safe, ob.zmp_scale, ob.zmp_fail),
+                      term(e_tilt, ob.tilt_safe, ob.tilt_scale, ob.tilt_fail),
+                      term(e_rise, ob.rise_safe, ob.rise_scale, ob.rise_fail)])
+
+
+def freeze_test(ob: Objective, params, out):
+    """A run is frozen (its state kept, its last cost paid to the window's end) once it is ``freeze_factor``
+    times beyond ``metrics.fall_test``'s thresholds, or diverged: by then its saturated cost no longer changes
+    with the gains, so freezing it adds no discontinuity, and the physics of a robot lying on the ground (and
+    its gradients) stay out of the objective."""
+    import jax.numpy as jnp
+
+    from jaxbiped import metrics
+
+    f = ob.freeze_factor
+    q = out.q
+    _, diverged = metrics.fall_test(params, out)
+    weight = params.robot.total_mass * params.robot.gravity
+    loaded = out.fz > metrics.LOADED * weight
+    tilt = jnp.max(jnp.where(loaded, jnp.abs(out.sole_angle), 0.0))
+    return (diverged | (jnp.abs(q[1] - params.gait.Hz) > f * metrics.FALL_DZ)
+            | (jnp.abs(q[2]) > f * metrics.FALL_PITCH) | (tilt > f * metrics.FALL_TILT))
 
 
 def term_weights(ob: Objective):
@@ -367,22 +397,23 @@ def term_weights(ob: Objective):
 
 
 def window_cost(cfg, ob: Objective, n_chunks, chunk, params, state, checkpoint=True):
-    """Time-averaged (3,) cost terms over n_chunks * chunk steps from ``state``, and whether the run fell.
-    One run (vmap it). The step is scanned in chunks, each under ``jax.checkpoint`` (bounded reverse-mode
-    memory); a fallen or diverged run is frozen as in ``metrics.evaluate``."""
+    """Time-averaged (3,) cost terms over n_chunks * chunk steps from ``state``, and whether the run fell
+    (``metrics.fall_test``). One run (vmap it). The step is scanned in chunks, each under ``jax.checkpoint``
+    (bounded reverse-mode memory); a run far beyond a fall is frozen (``freeze_test``)."""
     import jax
     import jax.numpy as jnp
 
     from jaxbiped import metrics, pipeline
 
     def one(carry, _):
-        s, acc, stop = carry
+        s, acc, stop, fell_any = carry
         s_new, out = pipeline.step(cfg, params, s)
         c = step_cost(ob, params, out)
         fell, div = metrics.fall_test(params, out)
-        stop = stop | fell | div
+        fell_any = fell_any | fell | div
+        stop = stop | freeze_test(ob, params, out)
         s = jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), s, s_new)
-        return (s, acc + c, stop), None
+        return (s, acc + c, stop, fell_any), None
 
     def run_chunk(carry):
         return jax.lax.scan(one, carry, None, length=chunk)[0]
@@ -394,9 +425,10 @@ def window_cost(cfg, ob: Objective, n_chunks, chunk, params, state, checkpoint=T
         return run_chunk(carry), None
 
     dtype = state.q.dtype
-    carry = (state, jnp.zeros(3, dtype), jnp.zeros((), bool))
-    (s, acc, stop), _ = jax.lax.scan(outer, carry, None, length=n_chunks)
-    return acc / (n_chunks * chunk), stop
+    f = jnp.zeros((), bool)
+    carry = (state, jnp.zeros(3, dtype), f, f)
+    (s, acc, stop, fell), _ = jax.lax.scan(outer, carry, None, length=n_chunks)
+    return acc / (n_chunks * chunk), fell
 
 
 def prefix_states(spec: TuneSpec, params):
