@@ -6,7 +6,9 @@ What is timed
   controller (impedance control of the GCIPM walk), the ZMP compensator, the compliant ground with its
   tangential anchors, a push, the forward dynamics, semi-implicit Euler and the in-scan robustness metrics.
   The batch starts from one mid-walk state (single support of the first step, reached by a warm-up rollout) and
-  every env gets its own push (force, direction, start inside the timed window), so the batch is not degenerate.
+  every env gets its own push (0-30 N for 0.1 s, from behind or in front, starting inside the timed window), so
+  the batch is not degenerate: a part of it falls (``fell_fraction`` in the records; a fallen run is frozen but
+  still computed, as in a sweep).
   float32 and float64 each run in their own worker process (``jax_enable_x64`` must be set before JAX starts).
 * ``mujoco``: ``mujoco.rollout`` of the same robot exported by :func:`jaxbiped.mjcf.to_mjcf` (same contact points,
   same time step, Euler), with MuJoCo's own position servos on the 6 leg joints (gains of ``Params.pd``) holding
@@ -23,6 +25,19 @@ execution); MuJoCo, the MJCF -> MjModel compile. ``peak_rss_mb``: ``ru_maxrss`` 
 the record, read right after it (the batches of one worker run in ascending order, so it is the peak over this
 batch and the smaller ones before it, compilation included). n_steps per call is chosen so that a call takes
 about ``target_s`` seconds (resized and recompiled once if the first call misses by more than a factor ~2.5).
+
+Shared machines: the workers (one per dtype, one for MuJoCo) stay up and take turns batch by batch, so the
+engines compared at a batch size ran minutes apart at most. Other processes still decide whether an engine gets
+one core or two (XLA's CPU runtime and MuJoCo's pool both use a free second core), so each record also has
+``env_steps_per_s_best`` (the fastest call), ``cpu_util`` (CPU seconds / wall seconds over the timed calls:
+the cores it got), ``env_steps_per_cpu_s`` (the steadier per-core throughput), ``ratio_per_cpu_s`` and
+``loadavg_1m``. ``hlo_flops_per_env_step`` (also transcendentals, bytes) is XLA's cost analysis of the timed
+executable divided by the batch: the analysis counts a while loop's body once, i.e. one step.
+``hlo_*_one_step``: the same for one unbatched step (full run only).
+
+The XLA flag experiment (full run; ``FLAG_VARIANTS`` at batch ``FLAG_BATCH`` float32, plus the PD controller as
+a reference for what the walking controller costs) runs each variant in its own process, XLA_FLAGS being read
+when JAX starts, and times them in ``FLAG_ROUNDS`` interleaved rounds. The package's flags are not changed.
 
 Run: ``jaxbiped bench [--json PATH] [--quick]``; from Python :func:`run`.
 """
@@ -44,12 +59,15 @@ QUICK_STEPS = 20
 TARGET_S = 1.0
 REPEATS = 3
 FLAG_BATCH = 4096
+FLAG_ROUNDS = 3
 FUSION = "--xla_cpu_use_fusion_emitters=false"
 VWIDTH = "--xla_cpu_prefer_vector_width=512"
 FLAG_VARIANTS = (("default", ""), ("no_fusion_emitters", FUSION), ("vector_width_512", VWIDTH),
                  ("both", f"{FUSION} {VWIDTH}"))
 WARM_T = 1.6  # [s] warm-up walk: the first step's single support (t_hold + t_start = 1.2 s, T = 1 s)
 DT = 1e-3
+PUSH_MAX_N = 30.0  # pushes of 0-30 N for 0.1 s, from behind or in front: ~40 % of the runs fall within 3 s
+WALK_STEPS = 1000.0
 N_CONTACTS = 4
 # Guesses of env-steps/s used to size the first call (resized after it if far off).
 _RATE_GUESS = {"jaxbiped": {1: 3e4, 64: 2.5e5, 256: 3e5, 1024: 3.3e5, 4096: 3.3e5, 16384: 3.3e5},
@@ -131,7 +149,9 @@ def _jaxbiped_session(spec):
 
     dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
     controller = spec.get("controller", "walk")
-    params = pipeline.canonical(pipeline.default_params(), dtype)
+    params = pipeline.default_params()
+    # A walk long enough for every call (batch 1 runs ~30 s of simulated time): no stop transition in the window.
+    params = pipeline.canonical(dataclasses.replace(params, walk_steps=jnp.asarray(WALK_STEPS)), dtype)
     cfg0 = pipeline.Config(dt=DT, n_steps=1, record_every=1, n_contacts=N_CONTACTS, controller=controller)
     template = jax.eval_shape(lambda p: pipeline.initial_state(cfg0, p, pipeline.walk_initial_pose(p)), params)
     treedef = jax.tree_util.tree_structure(template)
@@ -164,12 +184,14 @@ def _jaxbiped_session(spec):
     def inputs(batch, n_steps):
         rng = np.random.default_rng(batch)
         span = n_steps * DT
-        force = rng.uniform(0.0, 80.0, batch)
+        force = rng.uniform(0.0, PUSH_MAX_N, batch)
         angle = np.where(rng.random(batch) < 0.5, 0.0, np.pi) + rng.uniform(-0.3, 0.3, batch)
         start = t0 + rng.uniform(0.0, 0.5 * span, batch)
         return tuple(jnp.asarray(a, dtype) for a in (force, angle, start)) + (s0,)
 
-    def measure(batch):
+    cache = {}  # batch -> the compiled call, reused when a batch is measured again (interleaved rounds)
+
+    def prepare(batch):
         fixed = spec.get("n_steps")
         n_steps = fixed or _steps_for(_guess("jaxbiped", batch) * (0.6 if dtype_name == "float64" else 1.0),
                                       batch, spec["target_s"])
@@ -185,6 +207,12 @@ def _jaxbiped_session(spec):
                 break
             n_steps = _steps_for(batch * n_steps / first_s, batch, spec["target_s"])
             _log(f"  jaxbiped {dtype_name} batch {batch}: first call {first_s:.2f} s, resizing to {n_steps} steps")
+        return compiled, args, n_steps, compile_s, first_s, m
+
+    def measure(batch):
+        if batch not in cache:
+            cache[batch] = prepare(batch)
+        compiled, args, n_steps, compile_s, first_s, m = cache[batch]
         times = []
         cpu0 = _cpu_s()
         for _ in range(spec["repeats"]):
@@ -196,7 +224,7 @@ def _jaxbiped_session(spec):
         rec = dict(engine="jaxbiped", dtype=dtype_name, batch=batch, env_steps_per_s=batch * n_steps / med,
                    compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps, first_call_s=first_s,
                    times_s=times, env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu / sum(times),
-                   env_steps_per_cpu_s=batch * n_steps * len(times) / cpu,
+                   env_steps_per_cpu_s=batch * n_steps * len(times) / cpu, cpu_s=cpu,
                    controller=controller, xla_flags=os.environ.get("XLA_FLAGS", ""),
                    backend=jax.default_backend(), jax_version=jax.__version__,
                    fell_fraction=float(np.mean(np.asarray(m.fell))),
@@ -285,7 +313,7 @@ def _mujoco_session(spec):
                    compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps,
                    first_call_s=first_s, times_s=times,
                    env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu / sum(times),
-                   env_steps_per_cpu_s=batch * n_steps * len(times) / cpu,
+                   env_steps_per_cpu_s=batch * n_steps * len(times) / cpu, cpu_s=cpu,
                    controller="position servo (PD)", nthread=nthread, mujoco_version=mujoco.__version__,
                    diverged_fraction=float(1.0 - fin.mean()), experiment="main", loadavg_1m=_loadavg())
         _log(f"  mujoco   float64 batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "
@@ -343,6 +371,44 @@ class _Worker:
             self.error = f"{self.name} worker exited with status {rc}"
 
 
+def _flag_experiment(base, state_file, log, rounds=FLAG_ROUNDS):
+    """jaxbiped float32 at batch FLAG_BATCH under each XLA_FLAGS variant (one process each, XLA reads the flags
+    at start) and with the PD controller: all compiled first, then timed in ``rounds`` interleaved rounds so
+    that the variants share the same background load; one record per variant with the times of all rounds."""
+    prior = os.environ.get("XLA_FLAGS", "")
+    variants = [(f"xla_flags:{name}", "walk", (prior + " " + fl).strip()) for name, fl in FLAG_VARIANTS]
+    variants.append(("controller:pd", "pd", prior))
+    workers, recs, errors = [], {}, []
+    try:
+        for experiment, controller, fl in variants:
+            log(f"{experiment}: XLA_FLAGS={fl!r}, controller {controller}, float32 batch {FLAG_BATCH}")
+            workers.append((experiment, _Worker("jaxbiped", dict(base, dtype="float32", state_file=state_file,
+                                                                 experiment=experiment, controller=controller),
+                                                xla_flags=fl)))
+        for k in range(rounds):
+            log(f"flag experiment: round {k + 1} of {rounds}")
+            for experiment, w in workers:
+                rec = w.ask({"batch": FLAG_BATCH})
+                if rec is None:
+                    continue
+                if experiment in recs:  # pool the rounds: median and best over all timed calls
+                    prev = recs[experiment]
+                    rec["times_s"] = prev["times_s"] + rec["times_s"]
+                    rec["cpu_s"] += prev["cpu_s"]
+                n = rec["batch"] * rec["n_steps"]
+                rec["env_steps_per_s"] = n / statistics.median(rec["times_s"])
+                rec["env_steps_per_s_best"] = n / min(rec["times_s"])
+                rec["cpu_util"] = rec["cpu_s"] / sum(rec["times_s"])
+                rec["env_steps_per_cpu_s"] = n * len(rec["times_s"]) / rec["cpu_s"]
+                rec["rounds"] = k + 1
+                recs[experiment] = rec
+    finally:
+        for _, w in workers:
+            w.close()
+            errors += [w.error] if w.error else []
+    return [recs[e] for e, _ in workers if e in recs], errors
+
+
 def mujoco_available():
     try:
         import mujoco  # noqa: F401
@@ -354,7 +420,8 @@ def mujoco_available():
 
 def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, target_s=TARGET_S,
         repeats=REPEATS, log=print):
-    """Run the benchmark; returns the list of records (see the module docstring and ``RECORD_FIELDS``).
+    """Run the benchmark; returns (records, errors): the list of records (see the module docstring and
+    ``RECORD_FIELDS``) and a list of one-line messages of workers that failed (their records are missing).
 
     quick: batches 1 and 64, ``QUICK_STEPS`` steps per call, from the initial pose, no flag experiment.
     flags: run the XLA flag experiment at batch ``FLAG_BATCH`` float32 (default: not quick)."""
@@ -390,25 +457,19 @@ def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, t
                 w.close()
                 errors += [w.error] if w.error else []
         if flags:
-            prior = os.environ.get("XLA_FLAGS", "")
-            variants = [(f"xla_flags:{name}", "walk", (prior + " " + fl).strip()) for name, fl in FLAG_VARIANTS]
-            variants.append(("controller:pd", "pd", None))
-            for experiment, controller, fl in variants:
-                log(f"{experiment}: XLA_FLAGS={fl if fl is not None else prior!r}, controller {controller}, "
-                    f"float32 batch {FLAG_BATCH}")
-                w = _Worker("jaxbiped", dict(base, dtype="float32", state_file=state_file, experiment=experiment,
-                                             controller=controller), xla_flags=fl)
-                rec = w.ask({"batch": FLAG_BATCH})
-                w.close()
-                records += [rec] if rec else []
-                errors += [w.error] if w.error else []
+            recs, errs = _flag_experiment(base, state_file, log)
+            records += recs
+            errors += errs
     mj = {r["batch"]: r["env_steps_per_s"] for r in records if r["engine"] == "mujoco"}
-    default_flag = next((r["env_steps_per_s"] for r in records if r["experiment"] == "xla_flags:default"), None)
+    mj_cpu = {r["batch"]: r["env_steps_per_cpu_s"] for r in records if r["engine"] == "mujoco"}
+    default = next((r for r in records if r["experiment"] == "xla_flags:default"), None)
     for r in records:
         if r["engine"] == "jaxbiped":
             r["ratio"] = r["env_steps_per_s"] / mj[r["batch"]] if r["batch"] in mj else None
-            if r["experiment"].startswith(("xla_flags:", "controller:")) and default_flag:
-                r["speedup_vs_default_flags"] = r["env_steps_per_s"] / default_flag
+            r["ratio_per_cpu_s"] = r["env_steps_per_cpu_s"] / mj_cpu[r["batch"]] if r["batch"] in mj_cpu else None
+            if r["experiment"].startswith(("xla_flags:", "controller:")) and default:
+                r["speedup_vs_default_flags"] = r["env_steps_per_s"] / default["env_steps_per_s"]
+                r["speedup_per_cpu_s_vs_default_flags"] = r["env_steps_per_cpu_s"] / default["env_steps_per_cpu_s"]
     for e in errors:
         log(f"error: {e}")
     return records, errors
@@ -425,35 +486,42 @@ def format_table(records):
     main = [r for r in records if r["experiment"] == "main"]
     if main:
         lines.append("| engine | dtype | batch | n_steps/call | env-steps/s (median) | best of repeats | cores busy "
-                     "| env-steps per CPU-s | compile s | peak RSS MB | HLO flops/env-step | jaxbiped/mujoco |")
-        lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+                     "| env-steps per CPU-s | compile s | peak RSS MB | HLO flops/env-step | jaxbiped/mujoco "
+                     "| jaxbiped/mujoco per CPU-s |")
+        lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
         order = {"jaxbiped": 0, "mujoco": 1}
         for r in sorted(main, key=lambda r: (r["batch"], order[r["engine"]], r["dtype"])):
             ratio = f"{r['ratio']:.2f}x" if r.get("ratio") else ""
+            ratio_cpu = f"{r['ratio_per_cpu_s']:.2f}x" if r.get("ratio_per_cpu_s") else ""
             best = f"{r['env_steps_per_s_best']:.3g}" if r.get("env_steps_per_s_best") else ""
             util = f"{r['cpu_util']:.2f}" if r.get("cpu_util") else ""
             per_cpu = f"{r['env_steps_per_cpu_s']:.3g}" if r.get("env_steps_per_cpu_s") else ""
             flops = f"{r['hlo_flops_per_env_step']:.0f}" if r.get("hlo_flops_per_env_step") else ""
             lines.append(f"| {r['engine']} | {r['dtype']} | {r['batch']} | {r['n_steps']} | "
                          f"{r['env_steps_per_s']:.3g} | {best} | {util} | {per_cpu} | {r['compile_s']:.2f} | "
-                         f"{r['peak_rss_mb']:.0f} | {flops} | {ratio} |")
+                         f"{r['peak_rss_mb']:.0f} | {flops} | {ratio} | {ratio_cpu} |")
     fl = [r for r in records if r["experiment"].startswith(("xla_flags:", "controller:"))]
     if fl:
         lines.append("")
-        lines.append(f"XLA CPU flags, jaxbiped float32 batch {FLAG_BATCH} (each in a fresh process):")
+        rounds = max(r.get("rounds", 1) for r in fl)
+        calls = max(len(r.get("times_s", ())) for r in fl)
+        lines.append(f"XLA CPU flags, jaxbiped float32 batch {FLAG_BATCH} (each variant in its own process; "
+                     f"{rounds} interleaved round(s), {calls} timed calls in all):")
         lines.append("")
-        lines.append("| variant | XLA_FLAGS | env-steps/s (median) | vs default | best of repeats | compile s "
-                     "| HLO flops/env-step |")
-        lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
+        lines.append("| variant | XLA_FLAGS | env-steps/s (median) | vs default | best of repeats | cores busy "
+                     "| env-steps per CPU-s | vs default per CPU-s | compile s | HLO flops/env-step |")
+        lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
         for r in fl:
             sp = r.get("speedup_vs_default_flags")
+            sp_cpu = r.get("speedup_per_cpu_s_vs_default_flags")
             flops = r.get("hlo_flops_per_env_step")
             best = f"{r['env_steps_per_s_best']:.3g}" if r.get("env_steps_per_s_best") else ""
             name = r["experiment"].split(":", 1)[1]
             name = name if r["experiment"].startswith("xla_flags:") else f"{name} controller (not walking)"
             lines.append(f"| {name} | `{r['xla_flags'] or '(none)'}` | "
                          f"{r['env_steps_per_s']:.3g} | {f'{sp:.2f}x' if sp else ''} | {best} | "
-                         f"{r['compile_s']:.2f} | {f'{flops:.0f}' if flops else ''} |")
+                         f"{r.get('cpu_util', float('nan')):.2f} | {r.get('env_steps_per_cpu_s', float('nan')):.3g} | "
+                         f"{f'{sp_cpu:.2f}x' if sp_cpu else ''} | {r['compile_s']:.2f} | {f'{flops:.0f}' if flops else ''} |")
     cost = {}
     for r in main:
         if r["engine"] == "jaxbiped" and "hlo_flops_one_step" in r:

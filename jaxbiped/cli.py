@@ -151,7 +151,7 @@ def cmd_reproduce(args):
     print(f"done in {time.time() - t0:.1f} s", file=sys.stderr)
 
 
-def _int_list(name, choices=None):
+def _int_list(name):
     def conv(s):
         try:
             v = [int(x) for x in s.split(",") if x.strip()]
@@ -184,6 +184,13 @@ def cmd_bench(args):
             raise UsageError(f"--json: {str(path)!r} is a folder, expected a file name")
         if not path.parent.is_dir():
             raise UsageError(f"--json: folder {str(path.parent)!r} does not exist")
+        existed = path.exists()
+        try:  # fail now, not after minutes of benchmarking
+            path.open("a").close()
+        except OSError as e:
+            raise UsageError(f"--json: cannot write {str(path)!r}: {e.strerror}")
+        if not existed:
+            path.unlink()
     records, errors = bench.run(batches=args.batches, dtypes=args.dtypes or bench.DTYPES, quick=args.quick,
                                 flags=False if args.no_flags else None, log=lambda m: print(m, file=sys.stderr))
     print(bench.format_table(records))
@@ -205,17 +212,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def cmd_tune(args):
-    import os
-
     from jaxbiped import sweep, tune
 
-    if not args.keep_xla_flags:
-        # XLA's CPU fusion emitters off: the tuning update (reverse mode through the closed-loop step) compiles in
-        # ~30 s instead of ~50 s and runs ~1.6x faster (README "Tuning the compensator"). Read when the JAX
-        # backend starts, which has not happened yet in this process.
-        prev = os.environ.get("XLA_FLAGS", "")
-        if "xla_cpu_use_fusion_emitters" not in prev:
-            os.environ["XLA_FLAGS"] = (prev + " " + tune.XLA_FLAG).strip()
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {str(out)!r} exists and is not a folder")
@@ -228,7 +226,7 @@ def cmd_tune(args):
     try:
         spec = tune.load_tune_spec(args.spec)
         files = tune.run(spec, out, iterations=None if args.iterations is None else int(args.iterations),
-                         learning_rate=args.lr, optimizer=args.optimizer, heldout=not args.no_heldout,
+                         learning_rate=args.lr, optimizer=args.optimizer, heldout=not args.no_heldout, grad=args.grad,
                          log=lambda m: print(m, file=sys.stderr, flush=True))
     except sweep.SpecError as e:
         raise UsageError(str(e))
@@ -316,8 +314,9 @@ def build_parser():
     s.add_argument("--optimizer", choices=("adam", "adamw", "sgd", "rmsprop", "adabelief", "lion"), default=None,
                    help="optax optimizer (default: the spec's tune.optimizer, adam)")
     s.add_argument("--no-heldout", action="store_true", help="skip the held-out evaluation and the stability map")
-    s.add_argument("--keep-xla-flags", action="store_true",
-                   help=f"do not add {'--xla_cpu_use_fusion_emitters=false'} to XLA_FLAGS")
+    s.add_argument("--grad", choices=("ad", "fd"), default=None,
+                   help="gradient of every tuned gain: ad = reverse mode through the rollout, fd = central differences "
+                        "of the objective (h_max is always fd: its reverse-mode gradient is 0); default: the spec's")
     s.set_defaults(func=cmd_tune)
     return p
 

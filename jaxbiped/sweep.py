@@ -162,7 +162,9 @@ def write_params_file(path, values, meta=None):
     lines = []
     if meta:
         lines.append("[meta]")
-        lines += [f"{k} = {json.dumps(v)}" for k, v in meta.items()]
+        # TOML values: numbers and strings as themselves, anything else (dicts, lists) as a JSON string
+        lines += [f"{k} = {json.dumps(v if isinstance(v, (int, float, str)) and not isinstance(v, bool) else json.dumps(v))}"
+                  for k, v in meta.items()]
         lines.append("")
     lines.append("[params]")
     lines += [f'"{k}" = {float(v)!r}' for k, v in values.items()]

@@ -7,7 +7,8 @@ did not endanger the walk" over a batch of pushes, by gradient descent on the pa
 
 Objective (per run, averaged over the batch; every term is dimensionless and >= 0)::
 
-    J = sum_k  w_k * (1/T_w) * integral over the window of  sp((e_k(t) - safe_k) / scale_k)
+    J = sum_k  w_k * (1/T_w) * integral over the window of  c_k(t)
+    c_k = cap_k - sp(cap_k - sp((e_k(t) - safe_k) / scale_k)),   cap_k = (fail_k - safe_k) / scale_k
     sp(x) = s * softplus(x / s)          (a smooth hinge; s = ``smooth``, the width of its round corner)
 
     e_zmp  = |d|, the support foot's ZMP minus its sole centre, in single support after the load transfer (the
@@ -15,13 +16,20 @@ Objective (per run, averaged over the batch; every term is dimensionless and >= 
              safe = 7 cm of the 10 cm half sole
     e_tilt = sum over both soles of  min(F_z / weight, 1) * |sole angle|   (a loaded sole tipping over its toe
              or heel: the fall proxy; a fall in ``metrics.fall_test`` is a loaded sole beyond 0.35 rad)
-    e_rise = |z_base - Hz|, the base-height excursion (what the compensator spends); safe = 1.5 cm
+    e_rise = |z_base - Hz|, the base-height excursion (what the compensator spends); safe = 2 cm
 
-A run that falls (``metrics.fall_test``) is frozen there, as in ``metrics.evaluate``: its last, large cost is
-paid for the rest of the window, so an earlier fall costs more and the gradient still reaches the gains through
-the state at the fall.
+Each hinge is clamped smoothly at its "failed" value (``fail``: ZMP 9.5 cm, tilt 0.2 rad, rise 6 cm), beyond
+which its gradient vanishes exponentially. A run that falls (``metrics.fall_test``) is frozen there, as in
+``metrics.evaluate``, and pays its last cost to the end of the window under ``stop_gradient``: a fall counts
+in J, but no gradient comes from a robot lying on the ground. An earlier design that let the frozen cost carry
+gradient, unclamped, had per-run gradient norms up to ~15 from the falls, pointing the wrong way (toward
+switching the compensator off, which makes more runs fall: measured by scanning the gains).
 
-Gradient handling (measured; see README "Tuning the compensator"):
+What the gradient can and cannot see (measured; see README "Tuning the compensator"): J is piecewise smooth in
+the gains, with a jump (~0.17 for 24 runs) wherever a run starts or stops falling. Reverse mode is the exact
+derivative of the smooth pieces (checked against central differences in float64); it does not see the jumps.
+
+Gradient handling:
 
 * Only a window around the push is differentiated. The walk up to ``lead`` seconds before each push is run once,
   without gradients, with the compensator idle; the saved states are the start of every window. This is exact,
@@ -31,17 +39,18 @@ Gradient handling (measured; see README "Tuning the compensator"):
 * The window's scan is split into chunks of ``chunk`` steps, each under ``jax.checkpoint``: reverse mode keeps
   one state per chunk and recomputes a chunk's steps in the backward pass, so memory grows with
   window / chunk, not with the window's length in steps.
-* The global gradient norm is clipped (``optax.clip_by_global_norm``) and a non-finite update is skipped
-  (``optax.apply_if_finite``): the window still crosses touch-downs and a fall's contact chaos, where single
-  runs' gradients are orders of magnitude larger than the smooth part's.
-* Gradients with respect to the discrete parts of the compensator's state machine: the dead-zone start
-  (|d| > d0) and the ZMP trigger (|d| <= d0) are events whose time does not move under automatic
-  differentiation, but f(d) and f'(d) vanish at d0, so the command is continuous across them and d0's gradient
-  (through f's shape) is the exact derivative of the time-discretized objective between events. The height
-  trigger |u| >= h_max is a pure comparison: the automatic gradient with respect to ``h_max`` is exactly 0. A
-  parameter given ``grad = "fd"`` in the spec gets its gradient from a central finite difference of the batch
-  objective instead (two extra forward windows per iteration, in the same jitted update); the default spec
-  does so for ``h_max``.
+* Per-run gradients (vmap of value_and_grad, the same work as the batch gradient) are norm-clipped at
+  ``clip_run`` before the batch mean, so no single run near a fall (norms up to ~20 against a median ~0.05)
+  steers the update; optax then clips the mean's norm (``clip_by_global_norm``) and skips a non-finite update
+  (``apply_if_finite``).
+* The discrete parts of the compensator's state machine: the dead-zone start (|d| > d0) and the ZMP trigger
+  (|d| <= d0) are events whose time does not move under automatic differentiation, but f(d) and f'(d) vanish
+  at d0, so the command is continuous across them and d0's gradient (through f's shape) is the exact
+  derivative of the time-discretized objective between events. The height trigger |u| >= h_max is a pure
+  comparison: the automatic gradient with respect to ``h_max`` is exactly 0. A parameter given
+  ``grad = "fd"`` in the spec gets its gradient from a central difference of each run's objective instead
+  (z step ``fd_step``; the 2k perturbed points in one vmapped forward pass of the same jitted update); the
+  default spec does so for ``h_max``, ``--grad fd`` for every gain.
 
 Reparametrization (no clipping): every tuned value lives in an open interval, value = lo + (hi - lo) *
 sigmoid(z), and optax updates the unconstrained z; ``comp.ds`` is tuned as its gap above d0, so ds > d0 always.
@@ -52,7 +61,6 @@ import dataclasses
 import json
 import math
 import shutil
-import sys
 import time
 import tomllib
 from pathlib import Path
@@ -66,7 +74,16 @@ from jaxbiped.sweep import SpecError
 TUNABLE = ("comp.d0", "comp.ds", "comp.amax", "comp.t_return", "comp.h_max")
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief", "lion")  # optax names
 TERMS = ("zmp", "tilt", "rise")
-XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"  # set by `jaxbiped tune` (faster compile and run on CPU)
+# XLA CPU option for the jitted tuning functions (per compilation, not global): with the fusion emitters off the
+# reverse-mode update compiles in ~30 s instead of ~50 s and runs ~1.6x faster on CPU (measured, 2 cores).
+CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def _jit(f):
+    import jax
+
+    opts = CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
+    return jax.jit(f, compiler_options=opts)
 
 
 # --------------------------------------------------------------------------------------------- spec
@@ -96,14 +113,14 @@ class Objective:
     tilt_weight: float = 1.0
     tilt_safe: float = 0.05
     tilt_scale: float = 0.05
-    rise_weight: float = 0.5
-    rise_safe: float = 0.015
+    rise_weight: float = 0.2
+    rise_safe: float = 0.02
     rise_scale: float = 0.01
     smooth: float = 0.25
-    zmp_fail: float = 0.10
-    tilt_fail: float = 0.35
+    zmp_fail: float = 0.095
+    tilt_fail: float = 0.2
     rise_fail: float = 0.06
-    freeze_factor: float = 2.0
+    freeze_factor: float = 1.0
 
 
 @dataclasses.dataclass
@@ -153,7 +170,8 @@ def _num(field, v, positive=False, integer=False):
 
 
 def _axes(table, where):
-    allowed = ("push.force", "push.phase", "push.angle", "push.duration", "push.point[0]", "push.point[1]")
+    allowed = ("push.force", "push.phase", "push.start", "push.angle", "push.duration", "push.point[0]",
+               "push.point[1]")
     out = {}
     for k, v in table.items():
         p, scale = sweep.split_unit(k)
@@ -246,6 +264,12 @@ def parse_tune_spec(d, text="") -> TuneSpec:
         if k.endswith("_weight") and v < 0:
             raise SpecError(f"objective.{k} must be >= 0, got {v!r}")
     objective = Objective(**{k: float(v) for k, v in ob.items()})
+    for t in TERMS:
+        safe, fail = getattr(objective, f"{t}_safe"), getattr(objective, f"{t}_fail")
+        if not fail > safe:
+            raise SpecError(f"objective.{t}_fail ({fail:g}) must be > objective.{t}_safe ({safe:g})")
+    if not objective.freeze_factor > 0:
+        raise SpecError(f"objective.freeze_factor must be > 0, got {objective.freeze_factor:g}")
     train = _axes(_table(d, "train"), "train")
     heldout = _axes(_table(d, "heldout"), "heldout")
     spec = TuneSpec(
@@ -261,6 +285,15 @@ def parse_tune_spec(d, text="") -> TuneSpec:
     if lead <= 0.5 * float(base.push.ramp):
         raise SpecError(f"tune.lead {lead:g} s must exceed half the push's ramp ({0.5 * float(base.push.ramp):g} s)")
     return spec
+
+
+def with_grad(spec: TuneSpec, grad):
+    """The spec with every tuned parameter's gradient source set to ``grad`` ("ad" | "fd"), except h_max, whose
+    reverse-mode gradient is identically 0 (it stays "fd")."""
+    if grad not in ("ad", "fd"):
+        raise SpecError(f"grad must be 'ad' or 'fd', got {grad!r}")
+    ps = tuple(dataclasses.replace(p, grad="fd" if p.path == "comp.h_max" else grad) for p in spec.params)
+    return dataclasses.replace(spec, params=ps)
 
 
 def load_tune_spec(path) -> TuneSpec:
@@ -354,7 +387,8 @@ def _sp(x, s):
 
 def step_cost(ob: Objective, params, out):
     """(3,) per-step costs (zmp, tilt, rise), before weighting, from one ``StepOut``: the smooth hinge
-    sp((e - safe) / scale), saturated smoothly at cap = (fail - safe) / scale by cap * tanh(. / cap)."""
+    x = sp((e - safe) / scale), clamped smoothly at cap = (fail - safe) / scale by cap - sp(cap - x) (beyond
+    the cap its gradient vanishes exponentially: a run deep in a fall adds its cost but no gradient)."""
     import jax.numpy as jnp
 
     weight = params.robot.total_mass * params.robot.gravity
@@ -366,7 +400,7 @@ def step_cost(ob: Objective, params, out):
 
     def term(e, safe, scale, fail):
         cap = (fail - safe) / scale
-        return cap * jnp.tanh(_sp((e - safe) / scale, s) / cap)
+        return cap - _sp(cap - _sp((e - safe) / scale, s), s)
 
     return jnp.stack([term(e_zmp, ob.zmp_safe, ob.zmp_scale, ob.zmp_fail),
                       term(e_tilt, ob.tilt_safe, ob.tilt_scale, ob.tilt_fail),
@@ -409,6 +443,7 @@ def window_cost(cfg, ob: Objective, n_chunks, chunk, params, state, checkpoint=T
         s, acc, stop, fell_any = carry
         s_new, out = pipeline.step(cfg, params, s)
         c = step_cost(ob, params, out)
+        c = jnp.where(stop, jax.lax.stop_gradient(c), c)  # frozen: its cost counts, its gradient does not
         fell, div = metrics.fall_test(params, out)
         fell_any = fell_any | fell | div
         stop = stop | freeze_test(ob, params, out)
@@ -436,17 +471,31 @@ def prefix_states(spec: TuneSpec, params):
     over the batch: each run stops at its own step count). Also returns the largest |d| the compensator saw in
     single support before the window (it must stay below d0 for the prefix not to depend on the gains) and its
     mode at the end (must be idle)."""
+    import jax.numpy as jnp
+
+    starts = np.asarray(params.push.start, float)
+    n_pre = np.round((starts - spec.lead) / spec.dt).astype(int)
+    if np.any(n_pre < 1):
+        raise SpecError("a push starts before tune.lead: move it later")
+    fn = _prefix_fn(float(spec.dt), int(n_pre.max()))
+    s, dmax = fn(params, jnp.asarray(n_pre))
+    return s, np.asarray(dmax), np.asarray(s.comp.mode)
+
+
+_PREFIX_CACHE = {}
+
+
+def _prefix_fn(dt, n_max):
+    """The jitted, vmapped prefix walk (cached per time step and length)."""
     import jax
     import jax.numpy as jnp
 
     from jaxbiped import pipeline
 
-    cfg = pipeline.Config(dt=spec.dt, n_steps=1, record_every=1)
-    starts = np.asarray(params.push.start, float)
-    n_pre = np.round((starts - spec.lead) / spec.dt).astype(int)
-    if np.any(n_pre < 1):
-        raise SpecError("a push starts before tune.lead: move it later")
-    n_max = int(n_pre.max())
+    key = (dt, n_max)
+    if key in _PREFIX_CACHE:
+        return _PREFIX_CACHE[key]
+    cfg = pipeline.Config(dt=dt, n_steps=1, record_every=1)
 
     def one(p, n):
         s0 = pipeline.initial_state(cfg, p, pipeline.walk_initial_pose(p))
@@ -463,8 +512,8 @@ def prefix_states(spec: TuneSpec, params):
         (s, dmax), _ = jax.lax.scan(body, (s0, jnp.zeros((), s0.q.dtype)), jnp.arange(n_max))
         return s, dmax
 
-    s, dmax = jax.jit(jax.vmap(one))(params, jnp.asarray(n_pre))
-    return s, np.asarray(dmax), np.asarray(s.comp.mode)
+    _PREFIX_CACHE[key] = _jit(jax.vmap(one))
+    return _PREFIX_CACHE[key]
 
 
 def batch_params(spec: TuneSpec, which="train", defaults=None):
@@ -476,8 +525,6 @@ def batch_params(spec: TuneSpec, which="train", defaults=None):
 
 def make_run_objective(spec: TuneSpec, checkpoint=True):
     """J_i(z, params_i, state_i) -> (J_i, (terms_i (3,), fell_i)) for ONE run (unbatched); not jitted."""
-    import jax.numpy as jnp
-
     from jaxbiped import pipeline
 
     cfg = pipeline.Config(dt=spec.dt, n_steps=spec.n_window, record_every=1)
@@ -526,6 +573,7 @@ class StepInfo(NamedTuple):
     fell: object  # (B,) bool
     grad: object  # (n,) the gradient handed to optax (per-run clipped, batch mean)
     grad_raw: object  # (n,) the batch mean gradient before the per-run clip
+    run_grads: object  # (B, n) per-run gradients before the clip
     run_grad_norm: object  # (B,) per-run gradient norms before the clip
     J_runs: object  # (B,) per-run objectives
 
@@ -545,25 +593,31 @@ def make_train_step(spec: TuneSpec, opt):
     vg = jax.vmap(jax.value_and_grad(Ji, has_aux=True), in_axes=(None, 0, 0))
     fwd = jax.vmap(Ji, in_axes=(None, 0, 0))
     fd_idx = [i for i, p in enumerate(spec.params) if p.grad == "fd"]
+    any_ad = len(fd_idx) < len(spec.params)
     h = spec.fd_step
     c = spec.clip_run
 
     def train_step(z, opt_state, params, states):
-        (v, (terms, fell)), g = vg(z, params, states)
-        for i in fd_idx:
-            e = jnp.zeros_like(z).at[i].set(h)
-            jp, _ = fwd(z + e, params, states)
-            jm, _ = fwd(z - e, params, states)
-            g = g.at[:, i].set((jp - jm) / (2.0 * h))
+        if any_ad:
+            (v, (terms, fell)), g = vg(z, params, states)
+        else:  # all by finite differences: no reverse pass
+            v, (terms, fell) = fwd(z, params, states)
+            g = jnp.zeros(v.shape + z.shape, z.dtype)
+        if fd_idx:  # all 2k perturbed points in one vmapped forward pass (one copy of the window in the graph)
+            E = jnp.zeros((len(fd_idx), z.shape[0]), z.dtype).at[jnp.arange(len(fd_idx)), jnp.asarray(fd_idx)].set(h)
+            Z = jnp.concatenate([z[None] + E, z[None] - E], axis=0)
+            Jpm = jax.vmap(lambda zz: fwd(zz, params, states)[0])(Z)  # (2k, B)
+            k = len(fd_idx)
+            g = g.at[:, jnp.asarray(fd_idx)].set(((Jpm[:k] - Jpm[k:]) / (2.0 * h)).T)
         n = jnp.sqrt(jnp.sum(g * g, axis=1))
         scale = jnp.where(n > c, c / jnp.where(n > 0, n, 1.0), 1.0)
         g_mean = jnp.mean(g * scale[:, None], axis=0)
         updates, opt_state = opt.update(g_mean, opt_state, z)
         z = optax.apply_updates(z, updates)
-        info = StepInfo(jnp.mean(v), jnp.mean(terms, axis=0), fell, g_mean, jnp.mean(g, axis=0), n, v)
+        info = StepInfo(jnp.mean(v), jnp.mean(terms, axis=0), fell, g_mean, jnp.mean(g, axis=0), g, n, v)
         return z, opt_state, info
 
-    return jax.jit(train_step)
+    return _jit(train_step)
 
 
 # --------------------------------------------------------------------------------------------- the run
@@ -575,7 +629,10 @@ class TuneResult:
     history: list  # per iteration: dict(it, J, terms, fell, grad_norm, gains)
     best_iteration: int
     wall_s: float
-    step_fn: object
+    step_fn: object  # the jitted update (z, opt_state, params, states) -> (z, opt_state, StepInfo)
+    opt: object  # the optax transformation (opt.init(z) gives a state for step_fn)
+    params: object  # batched training Params
+    states: object  # batched window start states
     d_prefix_max: float
 
 
@@ -633,7 +690,7 @@ def tune(spec: TuneSpec, iterations=None, learning_rate=None, optimizer=None, lo
         z, opt_state = z_new, opt_state_new
     zb = best[1] if best[1] is not None else np.asarray(initial_z(spec))
     return TuneResult(zb, gains(spec, zb), gains(spec, initial_z(spec)), hist, best[2], time.time() - t0, step_fn,
-                      float(dmax.max()))
+                      opt, params, states, float(dmax.max()))
 
 
 # --------------------------------------------------------------------------------------------- evaluation
@@ -672,6 +729,18 @@ def summarize(ds):
         min_margin_m=dict(mean_over_survivors=stat(np.mean, marg, fin), worst_over_survivors=stat(np.min, marg, fin)),
         base_rise_max_m=dict(mean_over_survivors=stat(np.mean, rise, ok), max_over_survivors=stat(np.max, rise, ok)),
         success_by_force={f"{f:g}": float(s) for f, s in zip(forces, by_force)})
+
+
+def write_tuned_params(path, spec: TuneSpec, tuned: dict, meta: dict):
+    """Write the tuned gains (with the spec's numeric comp.* defaults, e.g. kind and order, so that the file alone
+    selects the tuned compensator) as a parameter file for ``--params`` (``sweep.write_params_file``). meta
+    values must be numbers or strings (TOML scalars); anything else is written as its str()."""
+    values = {**{k: v for k, v in spec.defaults.items() if k.startswith("comp.") and not isinstance(v, str)},
+              **tuned}
+    meta = {k: (v if isinstance(v, (int, float, str)) and not isinstance(v, bool) else str(v))
+            for k, v in meta.items()}
+    sweep.write_params_file(path, values, meta)
+    return Path(path)
 
 
 def plot_objective(hist, spec: TuneSpec, path):
@@ -731,6 +800,8 @@ def plot_compare(ds_a, ds_b, path, labels=("default gains", "tuned gains"), trai
     fig.colorbar(dm, ax=axs[2], label="success difference")
     for ax in axs:
         maps._phase_bands(ax, 0.8, True)
+        ax.set_xlim(*maps._edges(x))
+        ax.set_ylim(*maps._edges(y))
         ax.set_xlabel(maps._label("push.phase"))
         ax.set_ylabel(maps._label("push.force"))
         if train is not None:
@@ -741,9 +812,13 @@ def plot_compare(ds_a, ds_b, path, labels=("default gains", "tuned gains"), trai
     return path
 
 
-def run(spec: TuneSpec, out_dir, iterations=None, learning_rate=None, optimizer=None, heldout=True, log=print):
+def run(spec: TuneSpec, out_dir, iterations=None, learning_rate=None, optimizer=None, heldout=True, grad=None,
+        log=print):
     """The whole ``jaxbiped tune``: optimize, write tuned_params.toml, objective.png, history.json, and (heldout)
-    the held-out evaluation.json and stability_map.png. Returns {name: path}."""
+    the held-out evaluation.json and stability_map.png. grad: override every parameter's gradient source
+    ("ad" | "fd", see ``with_grad``). Returns {name: path}."""
+    if grad is not None:
+        spec = with_grad(spec, grad)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
@@ -753,11 +828,9 @@ def run(spec: TuneSpec, out_dir, iterations=None, learning_rate=None, optimizer=
                 learning_rate=learning_rate or spec.learning_rate, iterations=len(res.history) - 1,
                 best_iteration=res.best_iteration, objective_start=res.history[0]["J"],
                 objective_best=res.history[res.best_iteration]["J"],
-                note="gains tuned with comp.kind = paper; apply on top of the spec's [defaults]")
-    values = {**{k: v for k, v in spec.defaults.items() if k.startswith("comp.") and not isinstance(v, str)},
-              **res.gains}
-    files["params"] = out_dir / "tuned_params.toml"
-    sweep.write_params_file(files["params"], values, meta)
+                gradients=", ".join(f"{p.path} {p.grad}" for p in spec.params),
+                note="gains of the paper compensator (comp.kind = paper); apply on top of the spec's [defaults]")
+    files["params"] = write_tuned_params(out_dir / "tuned_params.toml", spec, res.gains, meta)
     files["objective"] = plot_objective(res.history, spec, out_dir / "objective.png")
     files["history"] = out_dir / "history.json"
     files["history"].write_text(json.dumps(dict(history=res.history, default_gains=res.default_gains,

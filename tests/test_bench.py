@@ -44,7 +44,8 @@ def test_quick_bench_writes_valid_json(tmp_path, dtype):
 
 
 @pytest.mark.parametrize("args", [["--batches", "0"], ["--batches", "a,b"], ["--dtypes", "float16"],
-                                  ["--json", "/nonexistent-folder/x.json"], ["--frobnicate"]])
+                                  ["--json", "/nonexistent-folder/x.json"], ["--json", "/proc/x.json"],
+                                  ["--frobnicate"]])
 def test_bad_arguments_exit_2(args, capsys):
     from jaxbiped import cli
 
