@@ -37,16 +37,22 @@ def _finite(name):
     return conv
 
 
+def _out_dir(path):
+    """The output folder, created; UsageError (one line) if it cannot be."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--out: cannot create {str(out)!r}: {e.strerror}")
+    return out
+
+
 def cmd_simulate(args):
     import numpy as np
 
     from jaxbiped import simulate
 
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UsageError(f"--out: cannot create {str(out)!r}: {e.strerror}")
+    out = _out_dir(args.out)
     if args.steps != int(args.steps):
         raise UsageError(f"--steps must be a whole number, got {args.steps}")
     from jaxbiped import sweep
@@ -129,11 +135,7 @@ def cmd_reproduce(args):
 
     from jaxbiped import reproduce
 
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UsageError(f"--out: cannot create {str(out)!r}: {e.strerror}")
+    out = _out_dir(args.out)
     if not 1.2 < args.t_end <= reproduce.T_END:
         raise UsageError(f"--t-end must be in (1.2, {reproduce.T_END}] s (the walk ends at {reproduce.T_END} s and "
                          f"the stop transition after it is not stable), got {args.t_end}")

@@ -143,13 +143,7 @@ def load_params_file(path):
     Returns {path: SI value}; SpecError (one line) if the file is missing, malformed or names unknown paths."""
     from jaxbiped import pipeline
 
-    path = Path(path)
-    if not path.is_file():
-        raise SpecError(f"parameter file {str(path)!r} does not exist")
-    try:
-        d = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise SpecError(f"parameter file {str(path)!r} is not valid TOML: {e}")
+    d, _ = read_toml(path, "parameter file")
     extra = [k for k in d if k not in ("params", "meta")]
     if extra or "params" not in d:
         raise SpecError(f"parameter file {str(path)!r} needs one [params] table (and optionally [meta]), got "
@@ -286,18 +280,23 @@ def _value_to_si(path, v, scale, field):
     return _num(field, v) * scale
 
 
+def read_toml(path, what="sweep file"):
+    """(parsed dict, text) of a TOML file; SpecError (one line) if it is missing or malformed."""
+    path = Path(path)
+    if not path.is_file():
+        raise SpecError(f"{what} {str(path)!r} does not exist")
+    text = path.read_text()
+    try:
+        return tomllib.loads(text), text
+    except tomllib.TOMLDecodeError as e:
+        raise SpecError(f"{what} {str(path)!r} is not valid TOML: {e}")
+
+
 def load_spec(path) -> Spec:
     """Parse and validate a sweep file. Raises SpecError (one line) on any problem."""
     from jaxbiped import pipeline
 
-    path = Path(path)
-    if not path.is_file():
-        raise SpecError(f"sweep file {str(path)!r} does not exist")
-    text = path.read_text()
-    try:
-        d = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise SpecError(f"sweep file {str(path)!r} is not valid TOML: {e}")
+    d, text = read_toml(path, "sweep file")
     return parse_spec(d, text, pipeline.default_params())
 
 

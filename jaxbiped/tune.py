@@ -62,7 +62,6 @@ import json
 import math
 import shutil
 import time
-import tomllib
 from pathlib import Path
 from typing import NamedTuple
 
@@ -297,14 +296,9 @@ def with_grad(spec: TuneSpec, grad):
 
 
 def load_tune_spec(path) -> TuneSpec:
-    path = Path(path)
-    if not path.is_file():
-        raise SpecError(f"tuning spec {str(path)!r} does not exist")
-    text = path.read_text()
-    try:
-        d = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise SpecError(f"tuning spec {str(path)!r} is not valid TOML: {e}")
+    from jaxbiped.sweep import read_toml
+
+    d, text = read_toml(path, "tuning spec")
     return parse_tune_spec(d, text)
 
 
