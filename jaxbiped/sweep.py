@@ -231,6 +231,7 @@ class Spec:
     ensemble_n: int
     perturb: dict
     text: str  # the file's text (metadata)
+    warm_start: float = 0.0  # [s] lead before each push of the warm start (0 = every run from standing)
 
     @property
     def shape(self):
@@ -307,7 +308,7 @@ def parse_spec(d, text, params) -> Spec:
             raise SpecError(f"unknown section [{k}] (allowed: {', '.join(sorted(known))})")
     sw = d.get("sweep", {})
     allowed = {"name", "description", "dtype", "seed", "chunk_size", "dt", "duration", "cycle_step", "mode",
-               "samples"}
+               "samples", "warm_start"}
     for k in sw:
         if k not in allowed:
             raise SpecError(f"unknown field sweep.{k} (allowed: {', '.join(sorted(allowed))})")
@@ -323,6 +324,9 @@ def parse_spec(d, text, params) -> Spec:
     if mode not in ("grid", "random"):
         raise SpecError(f"sweep.mode must be 'grid' or 'random', got {mode!r}")
     samples = int(_num("sweep.samples", sw.get("samples", 1), positive=True, integer=True))
+    warm_start = float(_num("sweep.warm_start", sw.get("warm_start", 0.0)))
+    if warm_start < 0:
+        raise SpecError(f"sweep.warm_start must be >= 0 (0 = off), got {warm_start!r}")
 
     defaults = parse_overrides(d.get("defaults", {}), params, "defaults")
     axes = []
@@ -397,7 +401,13 @@ def parse_spec(d, text, params) -> Spec:
                 raise SpecError(f"ensemble.perturb.{k}.uniform is reversed: {arg!r}")
         perturb[p] = (kind, arg)
     spec = Spec(sw.get("name", "sweep"), sw.get("description", ""), dtype, seed, chunk, dt, duration,
-                float(cycle_step), mode, samples, defaults, axes, n_ens, perturb, text)
+                float(cycle_step), mode, samples, defaults, axes, n_ens, perturb, text, warm_start)
+    if warm_start > 0:
+        varying = [a.path for a in axes] + list(perturb)
+        bad = [p for p in varying if not (p.startswith("push.") or p.startswith("comp."))]
+        if bad:
+            raise SpecError(f"sweep.warm_start needs every axis and perturbation to be a push.* or comp.* parameter "
+                            f"(the walk before the push must be the same for every run); {bad[0]!r} is not")
     spec.chunk_size = min(chunk, spec.n_runs)  # a small sweep is one chunk, not one padded to chunk_size
     n_steps = int(round(duration / dt))
     if n_steps < 1:
@@ -487,17 +497,20 @@ def validate_physics(spec: Spec, cols):
     if latest >= t_walk_end:
         raise SpecError(f"push.start: a push starts at {latest:.3f} s, after the walk ends at {t_walk_end:.3f} s "
                         f"(walk_steps = {float(p.walk_steps):g}); raise walk_steps or move the push")
-    if latest >= spec.duration:
+    if latest >= spec.duration and not spec.warm_start:
         raise SpecError(f"sweep.duration {spec.duration:g} s ends before the latest push starts ({latest:.3f} s)")
 
 
 # --------------------------------------------------------------------------------------------- runner
-def _evaluator(cfg, n_dev):
+def _evaluator(cfg, n_dev, warm=False):
     import jax
 
     from jaxbiped import metrics
 
-    fn = jax.vmap(lambda p: metrics.evaluate_from_params(cfg, p))
+    if warm:  # (params, start states) -> metrics
+        fn = jax.vmap(lambda p, s: metrics.evaluate(cfg, p, s))
+    else:
+        fn = jax.vmap(lambda p: metrics.evaluate_from_params(cfg, p))
     if n_dev <= 1:
         return jax.jit(fn)
     from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
@@ -510,13 +523,53 @@ def _evaluator(cfg, n_dev):
 _EVAL_CACHE = {}
 
 
-def evaluator(cfg, n_dev=1):
+def evaluator(cfg, n_dev=1, warm=False):
     """The jitted, vmapped (and, with n_dev > 1, batch-sharded) per-run metrics function; cached per
-    (Config, device count), so a sweep of any size compiles once per static configuration."""
-    key = (cfg, n_dev)
+    (Config, device count, warm start), so a sweep of any size compiles once per static configuration."""
+    key = (cfg, n_dev, warm)
     if key not in _EVAL_CACHE:
-        _EVAL_CACHE[key] = _evaluator(cfg, n_dev)
+        _EVAL_CACHE[key] = _evaluator(cfg, n_dev, warm)
     return _EVAL_CACHE[key]
+
+
+def nominal_prefix(spec: Spec, n_steps):
+    """The walk without push and compensator, from standing: (states, d_max) with states a State whose leaves
+    have a leading axis of n_steps (the state at t = i dt, before step i) and d_max the largest |d| of the
+    support foot's ZMP in the compensator's single-support gate (the compensator of any run stays idle before
+    its push iff its dead zone is wider than this)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxbiped import pipeline
+
+    dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
+    base = apply_overrides(pipeline.default_params(), spec.defaults)
+    base = set_path(set_path(base, "push.force", 0.0), "comp.kind", 0.0)
+    base = pipeline.canonical(base, dtype)
+    cfg = pipeline.Config(dt=spec.dt, n_steps=max(int(n_steps), 1), record_every=1)
+
+    @jax.jit
+    def run(p):
+        s0 = pipeline.initial_state(cfg, p, pipeline.walk_initial_pose(p))
+
+        def body(s, _):
+            s_new, out = pipeline.step(cfg, p, s)
+            return s_new, (s, jnp.where(out.cmd.ss > 0.5, jnp.abs(out.cmd.d), 0.0))
+
+        _, (states, d) = jax.lax.scan(body, s0, None, length=cfg.n_steps)
+        return states, jnp.max(d)
+
+    states, d_max = run(base)
+    return jax.tree_util.tree_map(np.asarray, states), float(d_max)
+
+
+def _warm_states(spec, params, states):
+    """Start states (batched) of the runs in ``params``: the nominal walk's state warm_start before each push."""
+    import jax
+    import jax.numpy as jnp
+
+    idx = np.rint((np.asarray(params.push.start, float) - spec.warm_start) / spec.dt).astype(int)
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a[idx]), states)
 
 
 def _pad(tree, n):
@@ -641,9 +694,27 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
     from jaxbiped import validate
 
     validate.check(jax.tree_util.tree_map(np.asarray, build_params(spec, cols, slice(None))), spec.dt,
-                   duration=spec.duration)
+                   duration=None if spec.warm_start else spec.duration)
     n_dev = len(jax.local_devices()) if n_devices is None else n_devices
     pad_to = -(-spec.chunk_size // n_dev) * n_dev  # each chunk is padded to a multiple of the device count
+    warm = spec.warm_start > 0
+    if warm:
+        # Warm start: every run walks the same way until its push (only push.* and comp.* vary, and the
+        # compensator is idle in the undisturbed walk), so the walk is simulated once and each run starts from
+        # its state warm_start before its push, for `duration` seconds from there.
+        all_p = jax.tree_util.tree_map(np.asarray, build_params(spec, cols, slice(None)))
+        starts = np.asarray(all_p.push.start, float) - spec.warm_start
+        if starts.min() < 0:
+            raise SpecError(f"sweep.warm_start {spec.warm_start:g} s is longer than the earliest push start "
+                            f"({starts.min() + spec.warm_start:g} s)")
+        prefix, d_max = nominal_prefix(spec, int(np.rint(starts.max() / spec.dt)) + 1)
+        c = all_p.comp
+        dead = np.where(np.asarray(c.kind) > 1.5, np.asarray(c.d_boundary), np.asarray(c.d0))
+        active = np.asarray(c.kind) > 0.5
+        if active.any() and dead[active].min() <= d_max:
+            raise SpecError(f"sweep.warm_start: the undisturbed walk reaches |d| = {d_max:.4f} m, inside which a "
+                            f"compensator dead zone of {dead[active].min():g} m would already act before the "
+                            f"push; use warm_start = 0")
     lock = None
     out = Path(out)
     if process_count > 1:
@@ -671,7 +742,13 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
             lock.write_text(str(os.getpid()))  # stale lock of a killed run
     try:
         cfg = pipeline.Config(dt=spec.dt, n_steps=int(round(spec.duration / spec.dt)), record_every=1)
-        fn = evaluator(cfg, n_dev)
+        fn = evaluator(cfg, n_dev, warm)
+
+        def inputs(sl):
+            params = build_params(spec, cols, sl)
+            if not warm:
+                return (_pad(params, pad_to),)
+            return _pad(params, pad_to), _pad(_warm_states(spec, params, prefix), pad_to)
         done = store.done()
         todo = [i for i in range(store.n_chunks) if not done[i] and i % process_count == process_index]
         if progress:
@@ -685,7 +762,7 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
             # compile ahead of the first chunk, so that compile time and simulation speed are reported apart
             t_c = time.time()
             sl0 = slice(todo[0] * spec.chunk_size, min((todo[0] + 1) * spec.chunk_size, spec.n_runs))
-            fn.lower(_pad(build_params(spec, cols, sl0), pad_to)).compile()
+            fn.lower(*inputs(sl0)).compile()
             compile_s = time.time() - t_c
             if progress:
                 print(f"compiled in {compile_s:.1f} s", file=sys.stderr)
@@ -693,9 +770,9 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
         n_done_runs = 0
         for k, i in enumerate(todo):
             sl = slice(i * spec.chunk_size, min((i + 1) * spec.chunk_size, spec.n_runs))
-            params = _pad(build_params(spec, cols, sl), pad_to)
+            args = inputs(sl)
             t0 = time.time()
-            m = jax.block_until_ready(fn(params))
+            m = jax.block_until_ready(fn(*args))
             n = sl.stop - sl.start
             res = {name: np.asarray(getattr(m, name))[:n] for name in METRICS}
             store.write_chunk(i, res)

@@ -245,3 +245,44 @@ def test_random_mode_is_seeded_and_labeled(tmp_path):
     # the forces decide: the larger pushes are the falls
     f, ok = ds["push.force"].values, ds["success"].values[:, 0]
     assert ok[f < 10].all() and not ok[f > 35].any()
+
+
+WARM = """
+[sweep]
+duration = {duration}
+warm_start = {warm}
+cycle_step = 0
+chunk_size = 8
+dtype = "float64"
+[defaults]
+walk_steps = 2
+"push.start" = 1.9
+"push.duration" = 0.15
+[[axis]]
+name = "comp.variant"
+values = ["none", "cubic", "quintic", "ref9"]
+[[axis]]
+name = "push.force"
+values = [0.0, 25.0]
+"""
+
+
+def test_warm_start_equals_runs_from_standing(tmp_path):
+    """Starting each run from the undisturbed walk's state 0.05 s before its push gives the metrics of
+    simulating it from standing (same end time), for every compensator variant."""
+    (tmp_path / "full.toml").write_text(WARM.format(duration=2.6, warm=0.0))
+    (tmp_path / "warm.toml").write_text(WARM.format(duration=round(2.6 - 1.85, 6), warm=0.05))
+    full = _arrays(sweep.run_sweep(sweep.load_spec(tmp_path / "full.toml"), tmp_path / "f.zarr", progress=False))
+    warm = _arrays(sweep.run_sweep(sweep.load_spec(tmp_path / "warm.toml"), tmp_path / "w.zarr", progress=False))
+    # same outcomes; the float metrics agree to round-off (the prefix is one differently fused program: the
+    # start states differ from the from-standing runs' states in the last bits; 3e-13 relative measured)
+    for m in ("fell", "diverged"):
+        np.testing.assert_array_equal(warm[m], full[m], err_msg=m)
+    for m in sweep.METRICS:
+        np.testing.assert_allclose(warm[m].astype(float), full[m].astype(float), rtol=1e-9, atol=1e-12, err_msg=m)
+    assert full["fell"][:, 1].any() and not full["fell"][:, 0].any()  # not vacuous
+    # a warm start is refused where the walk before the push differs between runs
+    bad = WARM.format(duration=1.0, warm=0.05) + '[[axis]]\nname = "robot.m_base"\nvalues = [9.0, 11.0]\n'
+    (tmp_path / "bad.toml").write_text(bad)
+    with pytest.raises(sweep.SpecError, match="warm_start needs every axis"):
+        sweep.load_spec(tmp_path / "bad.toml")
