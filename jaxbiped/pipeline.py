@@ -1,7 +1,8 @@
 """The simulation step and the rollout.
 
 One pure step reads top to bottom like the physics:
-controller torques -> contact forces from the ground model -> external push -> forward dynamics -> integrator.
+contact forces from the ground model (the measured foot wrenches, the ZMP) -> ZMP compensator -> controller
+torques -> external push -> forward dynamics -> integrator.
 ``rollout`` is a ``lax.scan`` of that step with decimated recording; a sweep is ``vmap`` of ``rollout``.
 
 Static versus traced: ``Config`` is a frozen, hashable dataclass passed as a static argument (changing it
@@ -300,7 +301,8 @@ def step(cfg: Config, params: Params, state: State):
     # reaction force and moment at the support foot); it offsets the base-height reference below.
     support = state.support
     right = support > 0.5
-    x_c = jnp.where(right, jnp.mean(pts.p[1, :, 0]), jnp.mean(pts.p[0, :, 0]))  # points are evenly spaced
+    sole_x = jnp.mean(pts.p[:, :, 0], axis=1)  # (2,) sole centres (the points are evenly spaced)
+    x_c = jnp.where(right, sole_x[1], sole_x[0])
     fz_c = jnp.where(right, fz[1], fz[0])
     d = jnp.where(right, x_feet[1], x_feet[0]) - x_c
     valid = fz_c > params.comp.f_min
@@ -331,7 +333,6 @@ def step(cfg: Config, params: Params, state: State):
     Kc = contact.damping_matrix(pts, cf.C)
     q_new, qd_new, _ = integrator.semi_implicit_euler(robot, q, qd, Q, damping, cfg.dt, kin=kin,
                                                       contact_damping=Kc)
-    sole_x = jnp.mean(pts.p[:, :, 0], axis=1)
     heel_toe = pts.p[:, -1] - pts.p[:, 0]
     sole_angle = jnp.arctan2(heel_toe[:, 1], heel_toe[:, 0])
     out = StepOut(state.t, q, qd, tau, wrench, x_zmp, x_feet, fz, f_push, sole_x, sole_angle, cmd)
