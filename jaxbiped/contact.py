@@ -18,6 +18,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from jaxbiped import kinematics as kin_
+from jaxbiped import soa
 from jaxbiped.model import Ground, Robot
 
 
@@ -62,12 +63,30 @@ class ContactPoints(NamedTuple):
     J: jnp.ndarray
 
 
-def sole_points(robot: Robot, q, qd, kin: kin_.LegKin, n: int) -> ContactPoints:
+def sole_points_s(robot: Robot, q, qd, legs, n: int) -> ContactPoints:
+    """The n sole points of both feet (heel to toe) with velocities and Jacobians, as nested lists of scalars
+    (``jaxbiped.soa``; p[leg][i] = [x, z], J[leg][i] = [Jx, Jz] rows of 6). legs:
+    ``kinematics.leg_scalars(robot, q, qd)`` or None (computed here)."""
+    legs = kin_.leg_scalars(robot, q, qd) if legs is None else legs
     r = kin_.sole_points_local(robot, n)
-    p_rel = kin_.segment_points(kin, 2, r)
-    J = kin_.segment_point_jacobian(kin, 2, p_rel)
-    v = jnp.einsum("lnij,lj->lni", J, kin_.leg_qd_local(qd))
-    return ContactPoints(q[None, None, :2] + p_rel, v, J)
+    P, V, J = [], [], []
+    for leg in legs:
+        Pl, Vl, Jl = [], [], []
+        for i in range(n):
+            p, _ = kin_.segment_point_scalars(leg, 2, r[i, 0], r[i, 1])
+            Jx, Jz = kin_.point_jacobian_scalars(leg, 2, p)
+            Pl.append([q[0] + p[0], q[1] + p[1]])
+            Vl.append([soa.dot(Jx, leg["qd"]), soa.dot(Jz, leg["qd"])])
+            Jl.append([Jx, Jz])
+        P.append(Pl)
+        V.append(Vl)
+        J.append(Jl)
+    return ContactPoints(P, V, J)
+
+
+def sole_points(robot: Robot, q, qd, legs, n: int) -> ContactPoints:
+    """``sole_points_s`` as arrays: p, v (2, n, 2), J (2, n, 2, 6)."""
+    return soa.stack_fields(sole_points_s(robot, q, qd, legs, n), q[0])
 
 
 class ContactForces(NamedTuple):
@@ -86,61 +105,128 @@ class ContactForces(NamedTuple):
     C: jnp.ndarray
 
 
+def forces_s(ground: Ground, pts: ContactPoints, anchor) -> ContactForces:
+    """Contact forces at the points and the anchors' update (see module docstring), point by point, as nested
+    lists of scalars (``jaxbiped.soa``). pts and anchor: arrays or nested lists."""
+    n_pts = len(pts.p[0])
+    out = {k: [[None] * n_pts for _ in range(2)] for k in ("f", "f_n", "anchor", "active", "C")}
+    for leg in range(2):
+        for i in range(n_pts):
+            x, z = pts.p[leg][i][0], pts.p[leg][i][1]
+            vx, vz = pts.v[leg][i][0], pts.v[leg][i][1]
+            ax0, az0 = anchor[leg][i][0], anchor[leg][i][1]
+            h, dh = ground_height(ground, x)
+            inv = 1.0 / jnp.sqrt(1.0 + dh * dh)
+            nx, nz = -dh * inv, inv  # ground normal and tangent
+            tx, tz = inv, dh * inv
+            delta = (h - z) * inv  # distance below the tangent line, along the normal
+            delta_dot = -(vx * nx + vz * nz)
+            dp = safe_pow(delta, ground.p)
+            f_n = jnp.maximum(dp * (ground.k_n + ground.c_n * delta_dot), 0.0)
+            active = delta > 0.0
+            s_t = (x - ax0) * tx + (z - az0) * tz
+            v_t = vx * tx + vz * tz
+            f_trial = -ground.k_t * s_t - ground.c_t * v_t
+            limit = ground.mu * f_n
+            f_t = jnp.where(active, jnp.clip(f_trial, -limit, limit), 0.0)
+            # Slip: move the anchor so that the spring alone carries the friction force (s = -f_t / k_t).
+            stick = active & (jnp.abs(f_trial) <= limit)
+            back = f_t / ground.k_t
+            anc = [jnp.where(stick, ax0, x + back * tx), jnp.where(stick, az0, z + back * tz)]
+            # Velocity derivative of the force (for implicit damping): the normal damper c_n delta^p where the
+            # normal force is not clipped at 0, the tangential damper c_t where the point sticks (a sliding
+            # point's friction mu f_n does not depend on v_t). Both are zero in the air.
+            c_nn = jnp.where(f_n > 0.0, ground.c_n * dp, 0.0)
+            c_tt = jnp.where(stick, ground.c_t, 0.0)
+            cxz = c_nn * nx * nz + c_tt * tx * tz
+            out["f"][leg][i] = [f_n * nx + f_t * tx, f_n * nz + f_t * tz]
+            out["f_n"][leg][i] = f_n
+            out["anchor"][leg][i] = anc
+            out["active"][leg][i] = active.astype(f_n.dtype)
+            out["C"][leg][i] = [[c_nn * nx * nx + c_tt * tx * tx, cxz], [cxz, c_nn * nz * nz + c_tt * tz * tz]]
+    return ContactForces(*(out[k] for k in ("f", "f_n", "anchor", "active", "C")))
+
+
 def forces(ground: Ground, pts: ContactPoints, anchor) -> ContactForces:
-    """Contact forces at the points and the anchors' update (see module docstring)."""
-    x, z = pts.p[..., 0], pts.p[..., 1]
-    h, dh = ground_height(ground, x)
-    inv = 1.0 / jnp.sqrt(1.0 + dh * dh)
-    n = jnp.stack([-dh * inv, inv], axis=-1)
-    t = jnp.stack([inv, dh * inv], axis=-1)
-    delta = (h - z) * inv  # distance below the tangent line, along the normal
-    delta_dot = -jnp.sum(pts.v * n, axis=-1)
-    f_n = jnp.maximum(safe_pow(delta, ground.p) * (ground.k_n + ground.c_n * delta_dot), 0.0)
-    active = delta > 0.0
-    s = jnp.sum((pts.p - anchor) * t, axis=-1)
-    v_t = jnp.sum(pts.v * t, axis=-1)
-    f_trial = -ground.k_t * s - ground.c_t * v_t
-    limit = ground.mu * f_n
-    f_t = jnp.clip(f_trial, -limit, limit)
-    f_t = jnp.where(active, f_t, 0.0)
-    # Slip: move the anchor so that the spring alone carries the friction force (s = -f_t / k_t).
-    slipping = jnp.abs(f_trial) > limit
-    dragged = pts.p + (f_t / ground.k_t)[..., None] * t
-    anchor = jnp.where((active & ~slipping)[..., None], anchor, dragged)
-    f = f_n[..., None] * n + f_t[..., None] * t
-    # Velocity derivative of the force (for implicit damping): the normal damper c_n delta^p where the normal
-    # force is not clipped at 0, the tangential damper c_t where the point sticks (a sliding point's friction
-    # mu f_n does not depend on v_t). Both are zero in the air.
-    c_nn = jnp.where(f_n > 0.0, ground.c_n * safe_pow(delta, ground.p), 0.0)
-    c_tt = jnp.where(active & ~slipping, ground.c_t, 0.0)
-    C = (c_nn[..., None, None] * n[..., :, None] * n[..., None, :]
-         + c_tt[..., None, None] * t[..., :, None] * t[..., None, :])
-    return ContactForces(f, f_n, anchor, active.astype(f.dtype), C)
+    """``forces_s`` as arrays (shapes in ``ContactForces``)."""
+    return soa.stack_fields(forces_s(ground, pts, anchor), pts.p[0][0][0])
+
+
+def _point_jacobian_rows(pts: ContactPoints, leg, i):
+    """(Jx, Jz) of sole point i as lists of 6 scalars; the x and z columns are the identity."""
+    J = pts.J[leg][i]
+    return [1.0, 0.0] + [J[0][k] for k in range(2, 6)], [0.0, 1.0] + [J[1][k] for k in range(2, 6)]
+
+
+def damping_matrix_s(pts: ContactPoints, C):
+    """Per leg: sum_i J_i^T C_i J_i over the leg's sole points, in the leg's local coordinates
+    [x, z, pitch, hip, knee, ankle], as nested lists [leg][6][6] of scalars (pts, C: arrays or nested lists).
+    The contact force's velocity dependence is f(v) ~ f - C (v' - v), so adding dt * this matrix to the mass
+    matrix integrates the contact damping implicitly (linearized backward Euler), which is stable for any
+    damping (the explicit damper is unstable once c dt exceeds twice the foot's small effective mass).
+
+    The C J products of each point are staged (``soa.stage``): every one feeds 6 entries of the sum."""
+    n = len(pts.J[0])
+    out = []
+    for leg in range(2):
+        rows = []
+        for i in range(n):
+            Jx, Jz = _point_jacobian_rows(pts, leg, i)
+            cxx, cxz, czz = C[leg][i][0][0], C[leg][i][0][1], C[leg][i][1][1]
+            ux = [soa.add(soa.mul(cxx, a), soa.mul(cxz, b)) for a, b in zip(Jx, Jz)]  # rows of C J
+            uz = [soa.add(soa.mul(cxz, a), soa.mul(czz, b)) for a, b in zip(Jx, Jz)]
+            rows.append((Jx, Jz, ux, uz))
+        rows = soa.stage(rows)
+        K = [[0.0] * 6 for _ in range(6)]
+        for Jx, Jz, ux, uz in rows:
+            for j in range(6):
+                for k in range(j, 6):
+                    K[j][k] = soa.add(K[j][k], soa.add(soa.mul(Jx[j], ux[k]), soa.mul(Jz[j], uz[k])))
+        out.append([[K[min(j, k)][max(j, k)] for k in range(6)] for j in range(6)])
+    return out
 
 
 def damping_matrix(pts: ContactPoints, C):
-    """(2, 6, 6) per leg: sum_i J_i^T C_i J_i over the leg's sole points, in the leg's local coordinates
-    [x, z, pitch, hip, knee, ankle]. The contact force's velocity dependence is f(v) ~ f - C (v' - v), so
-    adding dt * this matrix to the mass matrix integrates the contact damping implicitly (linearized backward
-    Euler), which is stable for any damping (the explicit damper is unstable once c dt exceeds twice the
-    foot's small effective mass)."""
-    CJ = jnp.einsum("lnij,lnjk->lnik", C, pts.J)  # (2, n, 2, 6)
-    return jnp.einsum("lnij,lnik->ljk", pts.J, CJ)
+    """``damping_matrix_s`` as a (2, 6, 6) array [N s/m, N s, N m s]."""
+    return soa.stack(damping_matrix_s(pts, C), pts.p[0][0][0])
+
+
+def generalized_forces_s(pts: ContactPoints, f):
+    """Local generalized forces sum_i J_i^T f_i of each leg, as lists [leg][6] of scalars."""
+    out = []
+    for leg in range(2):
+        Q = [0.0] * 6
+        for i in range(len(pts.J[0])):
+            Jx, Jz = _point_jacobian_rows(pts, leg, i)
+            fx, fz = f[leg][i][0], f[leg][i][1]
+            Q = [soa.add(Q[k], soa.add(soa.mul(Jx[k], fx), soa.mul(Jz[k], fz))) for k in range(6)]
+        out.append(Q)
+    return out
 
 
 def generalized_forces(pts: ContactPoints, f):
-    """(2, 6) local generalized forces sum_i J_i^T f_i of each leg."""
-    return jnp.einsum("lnij,lni->lj", pts.J, f)
+    """(2, 6) local generalized forces sum_i J_i^T f_i of each leg [N, N m]."""
+    return soa.stack(generalized_forces_s(pts, f), pts.p[0][0][0])
+
+
+def foot_wrench_s(pts: ContactPoints, f, p_ref):
+    """Per-foot contact wrench [leg] = [F_x, F_z, M_y] about the foot reference points p_ref [leg] = (x, z),
+    as lists of scalars [N, N m]. M_y = sum (r x f)_y = sum (r_z f_x - r_x f_z), r from p_ref to each point."""
+    out = []
+    for leg in range(2):
+        Fx, Fz, My = 0.0, 0.0, 0.0
+        for i in range(len(pts.p[0])):
+            fx, fz = f[leg][i][0], f[leg][i][1]
+            rx, rz = pts.p[leg][i][0] - p_ref[leg][0], pts.p[leg][i][1] - p_ref[leg][1]
+            Fx, Fz, My = soa.add(Fx, fx), soa.add(Fz, fz), soa.add(My, rz * fx - rx * fz)
+        out.append([Fx, Fz, My])
+    return out
 
 
 def foot_wrench(pts: ContactPoints, f, p_ref):
-    """Per-foot contact wrench (2, 3) = (F_x, F_z, M_y) about the foot reference points p_ref (2, 2) [N, N m].
-
-    M_y = sum (r x f)_y = sum (r_z f_x - r_x f_z), r from p_ref to each point."""
-    F = jnp.sum(f, axis=1)
-    r = pts.p - p_ref[:, None, :]
-    My = jnp.sum(r[..., 1] * f[..., 0] - r[..., 0] * f[..., 1], axis=1)
-    return jnp.concatenate([F, My[:, None]], axis=-1)
+    """Per-foot contact wrench (2, 3) = (F_x, F_z, M_y) about the foot reference points p_ref (2, 2) [N, N m]
+    (see ``foot_wrench_s``)."""
+    return soa.stack(foot_wrench_s(pts, f, p_ref), pts.p[0][0][0])
 
 
 def zmp(pts: ContactPoints, f, eps=1e-6):
@@ -148,14 +234,24 @@ def zmp(pts: ContactPoints, f, eps=1e-6):
     x_zmp = sum(x_i F_z,i - z_i F_x,i) / sum F_z,i (the point on the ground where the moment about y
     vanishes, for ground near z = 0). Returns (x_total (), x_feet (2,), F_z total (), F_z per foot (2,)).
     Where a vertical force is below ``eps`` [N] the ZMP is undefined and returned as nan-free 0 / the foot's
-    mean point position."""
-    num = pts.p[..., 0] * f[..., 1] - pts.p[..., 1] * f[..., 0]  # (2, n)
-    fz_feet = jnp.sum(f[..., 1], axis=1)
-    num_feet = jnp.sum(num, axis=1)
-    mean_x = jnp.mean(pts.p[..., 0], axis=1)
-    ok = fz_feet > eps
-    x_feet = jnp.where(ok, num_feet / jnp.where(ok, fz_feet, 1.0), mean_x)
-    fz = jnp.sum(fz_feet)
+    mean point position. pts, f: arrays or nested lists."""
+    n = len(pts.p[0])
+    num, fzs, mean_x = [], [], []
+    for leg in range(2):
+        nu, fz, mx = 0.0, 0.0, 0.0
+        for i in range(n):
+            x, z = pts.p[leg][i][0], pts.p[leg][i][1]
+            nu = soa.add(nu, x * f[leg][i][1] - z * f[leg][i][0])
+            fz = soa.add(fz, f[leg][i][1])
+            mx = soa.add(mx, x)
+        num.append(nu)
+        fzs.append(fz)
+        mean_x.append(mx / n)
+    x_feet = []
+    for leg in range(2):
+        ok = fzs[leg] > eps
+        x_feet.append(jnp.where(ok, num[leg] / jnp.where(ok, fzs[leg], 1.0), mean_x[leg]))
+    fz = fzs[0] + fzs[1]
     ok_t = fz > eps
-    x_tot = jnp.where(ok_t, jnp.sum(num_feet) / jnp.where(ok_t, fz, 1.0), jnp.mean(mean_x))
-    return x_tot, x_feet, fz, fz_feet
+    x_tot = jnp.where(ok_t, (num[0] + num[1]) / jnp.where(ok_t, fz, 1.0), 0.5 * (mean_x[0] + mean_x[1]))
+    return x_tot, jnp.stack(x_feet), fz, jnp.stack(fzs)

@@ -38,6 +38,7 @@ import jax.numpy as jnp
 
 from jaxbiped import dynamics
 from jaxbiped import kinematics as kin_
+from jaxbiped import soa
 from jaxbiped.model import _f, _pytree_dataclass
 
 
@@ -95,11 +96,9 @@ def default_impedance() -> Impedance:
 
 
 def solve3(A, b):
-    """Solve a general 3x3 system A x = b by Cramer's rule (A well conditioned away from singular poses)."""
-    c0, c1, c2 = A[:, 0], A[:, 1], A[:, 2]
-    det = jnp.dot(c0, jnp.cross(c1, c2))
-    return jnp.stack([jnp.dot(b, jnp.cross(c1, c2)), jnp.dot(c0, jnp.cross(b, c2)),
-                      jnp.dot(c0, jnp.cross(c1, b))]) / det
+    """Solve a general 3x3 system A x = b (arrays or nested lists) by Cramer's rule (A well conditioned away
+    from singular poses). Returns (3,)."""
+    return jnp.stack(soa.solve3(A, b))
 
 
 def base_acceleration_command(imp: Impedance, q, qd, x0_ref, xd0_ref, xdd0_ref):
@@ -110,42 +109,55 @@ def base_acceleration_command(imp: Impedance, q, qd, x0_ref, xd0_ref, xdd0_ref):
 
 def swing_torque(imp, part: dynamics.Partition, foot_u, J_u, Jdqd_u, h_u, x_ref, xd_ref, xdd_ref, a0, w_press,
                  force_press=0.0):
-    """Eqs. (4)-(5) for the unconstrained leg. Returns (tau_u (3,), qdd_u (3,) it commands).
+    """Eqs. (4)-(5) for the unconstrained leg. Returns (tau_u, qdd_u it commands), 3 scalars each.
 
-    foot_u: (3,) (x, z, angle) of the foot reference point, J_u: (3, 6) local Jacobian, Jdqd_u: (3,),
-    h_u: (3,) measured ground wrench on the foot; refs (3,); a0 (3,) the base acceleration command;
-    w_press: () the force to press with when on the ground [N]; force_press: () 1.0 to press even before the
-    sole touches (the gait's double support: the foot must reach the ground, not hover at its surface)."""
+    foot_u: (x, xd) of the foot reference point, each 3 (x, z, angle); J_u: 3 rows of 6 (local Jacobian);
+    Jdqd_u: 3; h_u: 3, the measured ground wrench on the foot; refs: 3 each; a0: 3, the base acceleration
+    command; w_press: () the force to press with when on the ground [N]; force_press: () 1.0 to press even
+    before the sole touches (the gait's double support: the foot must reach the ground, not hover at its
+    surface). Arrays or lists of scalars (``jaxbiped.soa``)."""
     x_u, xd_u = foot_u
-    e, ed = x_u - x_ref, xd_u - xd_ref
+    e = [x_u[i] - x_ref[i] for i in range(3)]
+    ed = [xd_u[i] - xd_ref[i] for i in range(3)]
     # "pressed": smooth in the measured vertical force (no switching chatter, differentiable)
     pressed = jnp.maximum(jnp.clip(h_u[1] / imp.f_pressed, 0.0, 1.0), force_press)
     t_pad = jnp.maximum(-e[1], 0.0)
-    f0 = pressed * jnp.stack([jnp.zeros_like(w_press), w_press + imp.Ku[1] * t_pad, jnp.zeros_like(w_press)])
-    xdd_des = xdd_ref + (h_u - f0 - imp.Bu * ed - imp.Ku * e) / imp.Mu
-    qdd_u = solve3(J_u[:, 3:], xdd_des - J_u[:, :3] @ a0 - Jdqd_u)
-    tau_u = part.H_u @ qdd_u + part.G_u @ a0 + part.D_u @ h_u + part.n_u
+    f0 = [0.0, pressed * (w_press + imp.Ku[1] * t_pad), 0.0]
+    xdd_des = [xdd_ref[i] + (h_u[i] - f0[i] - imp.Bu[i] * ed[i] - imp.Ku[i] * e[i]) / imp.Mu[i] for i in range(3)]
+    Jb = [[J_u[i][j] for j in range(3)] for i in range(3)]
+    Jl = [[J_u[i][3 + j] for j in range(3)] for i in range(3)]
+    qdd_u = soa.stage(soa.solve3(Jl, [xdd_des[i] - soa.dot(Jb[i], a0) - Jdqd_u[i] for i in range(3)]))
+    tau_u = soa.vadd(soa.matvec(part.H_u, qdd_u), soa.matvec(part.G_u, a0), soa.matvec(part.D_u, h_u), part.n_u)
     return tau_u, qdd_u
 
 
 def support_torque_measured(part: dynamics.Partition, a0, qdd_u, h_c, h_u):
-    """Eq. (7) literally: the constrained-leg torque given the MEASURED wrench h_c, via Eq. (3) solved for
-    qdd_c and then Eq. (1). Exact for the model, but not used in the loop: Q_c's ankle column carries only the
-    foot's inertia, so the commanded ankle acceleration is huge and the foot-ground loop diverges at
+    """Eq. (7) literally: the constrained-leg torque (3,) given the MEASURED wrench h_c, via Eq. (3) solved
+    for qdd_c and then Eq. (1). Exact for the model, but not used in the loop: Q_c's ankle column carries only
+    the foot's inertia, so the commanded ankle acceleration is huge and the foot-ground loop diverges at
     dt = 1 ms on the compliant ground (measured: the support force grows 67 N -> 2 kN in 4 ms)."""
-    qdd_c = solve3(part.Q_c, -(part.Q_u @ qdd_u + part.R @ a0 + part.P_c @ h_c + part.P_u @ h_u + part.g))
-    return part.H_c @ qdd_c + part.G_c @ a0 + part.D_c @ h_c + part.n_c
+    rhs = soa.vadd(soa.matvec(part.Q_u, qdd_u), soa.matvec(part.R, a0), soa.matvec(part.P_c, h_c),
+                   soa.matvec(part.P_u, h_u), part.g)
+    qdd_c = soa.solve3(part.Q_c, [-r for r in rhs])
+    return jnp.stack(soa.vadd(soa.matvec(part.H_c, qdd_c), soa.matvec(part.G_c, a0), soa.matvec(part.D_c, h_c),
+                              part.n_c))
 
 
 def support_torque(part: dynamics.Partition, a0, qdd_u, J_c, Jdqd_c, h_u, xdd_c=None):
     """Eq. (7) with the support constraint: the constrained foot is held still (its task acceleration is 0),
     which fixes qdd_c = J_leg^-1 (-J_base a0 - Jdot qd); Eq. (3) is then solved for the wrench h_c that the
     ground must supply (P_c = -J_base^T is always invertible), and Eq. (1) gives tau_c. The unconstrained
-    foot's measured wrench h_u enters as in the paper. Returns (tau_c (3,), h_c (3,) the required wrench)."""
-    xdd_c = jnp.zeros_like(a0) if xdd_c is None else xdd_c
-    qdd_c = solve3(J_c[:, 3:], xdd_c - (J_c[:, :3] @ a0) - Jdqd_c)
-    h_c = solve3(part.P_c, -(part.Q_c @ qdd_c + part.Q_u @ qdd_u + part.R @ a0 + part.P_u @ h_u + part.g))
-    return part.H_c @ qdd_c + part.G_c @ a0 + part.D_c @ h_c + part.n_c, h_c
+    foot's measured wrench h_u enters as in the paper. Returns (tau_c, h_c the required wrench), 3 scalars
+    each (arguments: arrays or lists of scalars, see ``swing_torque``)."""
+    xdd_c = [0.0, 0.0, 0.0] if xdd_c is None else xdd_c
+    Jb = [[J_c[i][j] for j in range(3)] for i in range(3)]
+    Jl = [[J_c[i][3 + j] for j in range(3)] for i in range(3)]
+    qdd_c = soa.stage(soa.solve3(Jl, [xdd_c[i] - soa.dot(Jb[i], a0) - Jdqd_c[i] for i in range(3)]))
+    rhs = soa.vadd(soa.matvec(part.Q_c, qdd_c), soa.matvec(part.Q_u, qdd_u), soa.matvec(part.R, a0),
+                   soa.matvec(part.P_u, h_u), part.g)
+    h_c = soa.stage(soa.solve3(part.P_c, [-r for r in soa.stage(rhs)]))
+    tau_c = soa.vadd(soa.matvec(part.H_c, qdd_c), soa.matvec(part.G_c, a0), soa.matvec(part.D_c, h_c), part.n_c)
+    return tau_c, h_c
 
 
 def lever_share(total_weight, x_c, x_u, p):
@@ -184,27 +196,33 @@ def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_r
     support: () 0.0 left constrained / 1.0 right constrained; h: (2, 3) measured wrenches on the feet
     (F_x, F_z, M_y about the foot reference points); base_ref: (x0, xd0, xdd0) each (3,);
     foot_ref: (x, xd, xdd) each (2, 3) for both feet; w_press: () force the unconstrained foot presses with
-    while on the ground [N] (see ``pressing_force``). Also returns the base acceleration command a0 (3,)."""
+    while on the ground [N] (see ``pressing_force``). blk, feet: ``dynamics.blocks_s`` and
+    ``kinematics.feet_s`` at (q, qd) (arrays or nested lists) if already computed. Also returns the base
+    acceleration command a0 (3,). Computed entry by entry (``jaxbiped.soa``)."""
     if blk is None:
-        blk = dynamics.blocks(robot, q, qd)
+        blk = dynamics.blocks_s(robot, q, qd)
     if feet is None:
-        feet = kin_.feet(robot, q, qd)
-    part = dynamics.partition(robot, q, qd, support, blk, feet)
+        feet = kin_.feet_s(robot, q, qd)
+    part = soa.stage(dynamics.partition_s(blk, feet, support))
     right = support > 0.5
 
     def pick_u(x):
-        return jnp.where(right, x[0], x[1])
+        return soa.where(right, soa.unstack_like(x[0]), soa.unstack_like(x[1]))
 
     def pick_c(x):
-        return jnp.where(right, x[1], x[0])
+        return soa.where(right, soa.unstack_like(x[1]), soa.unstack_like(x[0]))
 
     a0 = base_acceleration_command(imp, q, qd, *base_ref)
+    a0 = [a0[i] for i in range(3)]
     h_u, h_c = pick_u(h), pick_c(h)
+    a0, h_u = soa.stage((a0, h_u))
     tau_u, qdd_u = swing_torque(imp, part, (pick_u(feet.x), pick_u(feet.xd)), pick_u(feet.J), pick_u(feet.Jdqd),
                                 h_u, pick_u(foot_ref[0]), pick_u(foot_ref[1]), pick_u(foot_ref[2]), a0, w_press,
                                 force_press)
     # the support foot is commanded to stand still: its velocity on the compliant ground is damped out
-    xdd_c = -imp.foot_damping * pick_c(feet.xd)
+    xd_c = pick_c(feet.xd)
+    xdd_c = [-imp.foot_damping[i] * xd_c[i] for i in range(3)]
     tau_c, _ = support_torque(part, a0, qdd_u, pick_c(feet.J), pick_c(feet.Jdqd), h_u, xdd_c)
-    tau = jnp.where(right, jnp.concatenate([tau_u, tau_c]), jnp.concatenate([tau_c, tau_u]))
-    return tau, a0
+    tau_u, tau_c = soa.stage((tau_u, tau_c))
+    tau = soa.where(right, tau_u + tau_c, tau_c + tau_u)
+    return jnp.stack(tau), jnp.stack(a0)

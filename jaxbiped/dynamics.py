@@ -27,6 +27,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from jaxbiped import kinematics as kin_
+from jaxbiped import soa
+from jaxbiped.soa import add as _add, dot as _dot, mul as _mul, stage
 from jaxbiped.model import LEG_SLICES, N_Q, Robot
 
 
@@ -44,35 +46,61 @@ class Blocks(NamedTuple):
     b_leg: jnp.ndarray
 
 
-def _seg_angular_jacobian(seg, dtype):
-    """(6,) angular Jacobian of segment ``seg`` over [x, z, pitch, hip, knee, ankle]."""
-    return jnp.array([0, 0, 1, 1, seg >= 1, seg >= 2], dtype=dtype)
+def blocks_s(robot: Robot, q, qd, legs=None) -> Blocks:
+    """Mass-matrix blocks and bias forces at (q, qd), each (9,) [m, m, rad] / per second.
+
+    M = sum_i m_i J_i^T J_i + I_i w_i w_i^T, b = sum_i J_i^T m_i (Jdot_i qd + g e_z) over the base and the
+    6 segments (a planar body has no gyroscopic term), entry by entry (``jaxbiped.soa``). ``legs``: the
+    output of ``kinematics.leg_scalars`` at (q, qd) if already computed."""
+    g = robot.gravity
+    legs = kin_.leg_scalars(robot, q, qd) if legs is None else legs
+    A = [[0.0] * 3 for _ in range(3)]
+    bb = [0.0] * 3
+    Bs, Cs, bls = [], [], []
+    for leg in legs:
+        M6 = [[0.0] * 6 for _ in range(6)]
+        b6 = [0.0] * 6
+        for s in range(3):
+            off = soa.rot(*leg["cs"][s + 1], robot.c_seg[s, 0], robot.c_seg[s, 1])
+            js = leg["joints"][s + 1]
+            p = (js[0] + off[0], js[1] + off[1])
+            Jx, Jz = kin_.point_jacobian_scalars(leg, s, p)
+            ax, az = kin_.point_vp_accel_scalars(leg, s, off)
+            az = az + g
+            m, inertia = robot.m_seg[s], robot.I_seg[s]
+            w = [0, 0, 1, 1, int(s >= 1), int(s >= 2)]  # angular Jacobian of the segment
+            mJx, mJz = [_mul(m, x) for x in Jx], [_mul(m, z) for z in Jz]
+            for i in range(6):
+                for j in range(i, 6):
+                    v = _add(_mul(mJx[i], Jx[j]), _mul(mJz[i], Jz[j]))
+                    M6[i][j] = _add(M6[i][j], _add(v, inertia if (w[i] and w[j]) else 0.0))
+                b6[i] = _add(b6[i], _add(_mul(mJx[i], ax), _mul(mJz[i], az)))
+        for i in range(3):
+            for j in range(i, 3):
+                A[i][j] = _add(A[i][j], M6[i][j])
+            bb[i] = _add(bb[i], b6[i])
+        Bs.append([[M6[i][3 + j] for j in range(3)] for i in range(3)])
+        Cs.append([[M6[3 + min(i, j)][3 + max(i, j)] for j in range(3)] for i in range(3)])
+        bls.append(b6[3:])
+    # base body: CoM at c_base rotated by pitch; its Jacobian over [x, z, pitch]
+    cb, sb = legs[0]["cs"][0]
+    pb = soa.rot(cb, sb, robot.c_base[0], robot.c_base[1])
+    Jb = [[1.0, 0.0, pb[1]], [0.0, 1.0, -pb[0]]]
+    w2 = qd[2] * qd[2]
+    ab = (-w2 * pb[0], -w2 * pb[1] + g)
+    mb = robot.m_base
+    for i in range(3):
+        for j in range(i, 3):
+            A[i][j] = _add(A[i][j], _mul(mb, _add(_mul(Jb[0][i], Jb[0][j]), _mul(Jb[1][i], Jb[1][j]))))
+        bb[i] = _add(bb[i], _mul(mb, _add(_mul(Jb[0][i], ab[0]), _mul(Jb[1][i], ab[1]))))
+    A[2][2] = A[2][2] + robot.I_base
+    A = [[A[min(i, j)][max(i, j)] for j in range(3)] for i in range(3)]
+    return Blocks(A, Bs, Cs, bb, bls)
 
 
-def blocks(robot: Robot, q, qd, kin: kin_.LegKin | None = None) -> Blocks:
-    """Mass-matrix blocks and bias forces at (q, qd), each (9,) [m, m, rad] / per second."""
-    if kin is None:
-        kin = kin_.legs(robot, q, qd)
-    dt = q.dtype
-    g_vec = jnp.stack([jnp.zeros_like(robot.gravity), robot.gravity])
-    M6 = jnp.zeros((2, 6, 6), dt)
-    b6 = jnp.zeros((2, 6), dt)
-    for s in range(3):
-        p = kin_.segment_points(kin, s, robot.c_seg[s][None])  # (2, 1, 2)
-        J = kin_.segment_point_jacobian(kin, s, p)[:, 0]  # (2, 2, 6)
-        a = kin_.segment_point_vp_accel(kin, s, p)[:, 0]  # (2, 2)
-        w = _seg_angular_jacobian(s, dt)
-        m, I = robot.m_seg[s], robot.I_seg[s]
-        M6 = M6 + m * jnp.einsum("lki,lkj->lij", J, J) + I * (w[:, None] * w[None, :])[None]
-        b6 = b6 + m * jnp.einsum("lki,lk->li", J, a + g_vec[None])
-    # Base body: CoM at c_base rotated by pitch; its Jacobian over [x, z, pitch].
-    pb = kin_.rot(q[2], robot.c_base)
-    Jb = jnp.concatenate([jnp.eye(2, dtype=dt), kin_.perp(pb)[:, None]], axis=1)  # (2, 3)
-    ab = -(qd[2] ** 2) * pb
-    wb = jnp.array([0.0, 0.0, 1.0], dt)
-    A = robot.m_base * Jb.T @ Jb + robot.I_base * jnp.outer(wb, wb) + M6[0, :3, :3] + M6[1, :3, :3]
-    b_base = robot.m_base * Jb.T @ (ab + g_vec) + b6[0, :3] + b6[1, :3]
-    return Blocks(A, M6[:, :3, 3:], M6[:, 3:, 3:], b_base, b6[:, 3:])
+def blocks(robot: Robot, q, qd, legs=None) -> Blocks:
+    """``blocks_s`` as arrays (shapes in ``Blocks``)."""
+    return soa.stack_fields(blocks_s(robot, q, qd, legs), q[0])
 
 
 def assemble(blk: Blocks):
@@ -95,70 +123,78 @@ def bias_forces(robot: Robot, q, qd):
     return assemble(blocks(robot, q, qd))[1]
 
 
-# ---------------------------------------------------------------- 3x3 SPD solves, unrolled elementwise
+# ---------------------------------------------------------------- 3x3 SPD solves, entry by entry
 def chol3(A):
-    """Lower Cholesky factor of SPD (..., 3, 3), as a tuple of its 6 entries (l00, l10, l11, l20, l21, l22)."""
-    l00 = jnp.sqrt(A[..., 0, 0])
-    l10 = A[..., 1, 0] / l00
-    l20 = A[..., 2, 0] / l00
-    l11 = jnp.sqrt(A[..., 1, 1] - l10 * l10)
-    l21 = (A[..., 2, 1] - l20 * l10) / l11
-    l22 = jnp.sqrt(A[..., 2, 2] - l20 * l20 - l21 * l21)
-    return l00, l10, l11, l20, l21, l22
+    """Cholesky factor of a 3x3 SPD matrix given as nested lists of scalars: (l10, l20, l21) and the
+    reciprocals of the diagonal (1/l00, 1/l11, 1/l22) (three divisions, then only multiplications)."""
+    l00 = jnp.sqrt(A[0][0])
+    i00 = 1.0 / l00
+    l10, l20 = A[1][0] * i00, A[2][0] * i00
+    i11 = 1.0 / jnp.sqrt(A[1][1] - l10 * l10)
+    l21 = (A[2][1] - l20 * l10) * i11
+    i22 = 1.0 / jnp.sqrt(A[2][2] - l20 * l20 - l21 * l21)
+    return (i00, l10, i11, l20, l21, i22)
 
 
 def chol3_solve(L, y):
-    """Solve (L L^T) x = y for y (..., 3) or (..., 3, k) (the 3 is axis -1 for vectors, -2 for matrices)."""
-    l00, l10, l11, l20, l21, l22 = L
-    vec = y.ndim == l00.ndim + 1
-    if not vec:  # broadcast the factor over the right-hand sides' columns
-        l00, l10, l11, l20, l21, l22 = (v[..., None] for v in L)
-    y0, y1, y2 = (y[..., i] if vec else y[..., i, :] for i in range(3))
-    z0 = y0 / l00
-    z1 = (y1 - l10 * z0) / l11
-    z2 = (y2 - l20 * z0 - l21 * z1) / l22
-    x2 = z2 / l22
-    x1 = (z1 - l21 * x2) / l11
-    x0 = (z0 - l10 * x1 - l20 * x2) / l00
-    return jnp.stack([x0, x1, x2], axis=-1 if vec else -2)
+    i00, l10, i11, l20, l21, i22 = L
+    z0 = y[0] * i00
+    z1 = (y[1] - l10 * z0) * i11
+    z2 = (y[2] - l20 * z0 - l21 * z1) * i22
+    x2 = z2 * i22
+    x1 = (z1 - l21 * x2) * i11
+    return [(z0 - l10 * x1 - l20 * x2) * i00, x1, x2]
 
 
 def solve_blocks(blk: Blocks, rhs, damping=None, leg_matrix=None):
-    """Solve (M + diag(damping) + K) qdd = rhs with M given as blocks. rhs (9,), damping (9,) or None;
+    """Solve (M + diag(damping) + K) qdd = rhs with M given as blocks (arrays or nested lists of scalars, see
+    ``blocks_s``). rhs (9,), damping (9,) or None (arrays or lists);
     leg_matrix: (2, 6, 6) or None, a symmetric PSD matrix per leg over [x, z, pitch, leg joints] (e.g. the
     implicit contact damping), which has M's block structure: it couples each leg only with the base.
 
-    Schur complement on the base: S = A - sum_l B_l C_l^-1 B_l^T (3x3, SPD).
-    """
-    C = blk.C
-    A = blk.A
-    B = blk.B
+    Schur complement on the base: S = A - sum_l B_l C_l^-1 B_l^T (3x3, SPD), entry by entry on scalars with
+    the per-leg factors staged (see ``stage``)."""
+    A = [[blk.A[i][j] for j in range(3)] for i in range(3)]
+    B = [[[blk.B[leg][i][j] for j in range(3)] for i in range(3)] for leg in range(2)]
+    C = [[[blk.C[leg][i][j] for j in range(3)] for i in range(3)] for leg in range(2)]
     if damping is not None:
-        A = A + jnp.diag(damping[:3])
-        C = C + jnp.stack([jnp.diag(damping[s]) for s in LEG_SLICES])
+        for i in range(3):
+            A[i][i] = A[i][i] + damping[i]
+            for leg, sl in enumerate(LEG_SLICES):
+                C[leg][i][i] = C[leg][i][i] + damping[sl.start + i]
     if leg_matrix is not None:
-        A = A + leg_matrix[0, :3, :3] + leg_matrix[1, :3, :3]
-        B = B + leg_matrix[:, :3, 3:]
-        C = C + leg_matrix[:, 3:, 3:]
-    blk = blk._replace(B=B)
-    r_leg = jnp.stack([rhs[s] for s in LEG_SLICES])  # (2, 3)
-    Lc = chol3(C)
-    Bt = jnp.swapaxes(blk.B, -1, -2)  # (2, 3 leg, 3 base)
-    CiBt = chol3_solve(Lc, Bt)  # (2, 3, 3)
-    Cir = chol3_solve(Lc, r_leg)  # (2, 3)
-    S = A - jnp.einsum("lij,ljk->ik", blk.B, CiBt)
-    rb = rhs[:3] - jnp.einsum("lij,lj->i", blk.B, Cir)
-    a_base = chol3_solve(chol3(S), rb)
-    a_leg = Cir - jnp.einsum("lij,j->li", CiBt, a_base)
-    return jnp.concatenate([a_base, a_leg[0], a_leg[1]])
+        for i in range(3):
+            for j in range(3):
+                A[i][j] = A[i][j] + leg_matrix[0][i][j] + leg_matrix[1][i][j]
+                for leg in range(2):
+                    B[leg][i][j] = B[leg][i][j] + leg_matrix[leg][i][3 + j]
+                    C[leg][i][j] = C[leg][i][j] + leg_matrix[leg][3 + i][3 + j]
+    r_base = [rhs[i] for i in range(3)]
+    # Staged at each level: every staged entry feeds several of the next level's (see jaxbiped.soa).
+    A, B, C, rhs = stage((A, B, C, [rhs[i] for i in range(N_Q)]))
+    Lc = stage([chol3(C[leg]) for leg in range(2)])
+    CiBt, Cir = [], []  # C_l^-1 B_l^T (columns per base coordinate) and C_l^-1 r_l
+    for leg, sl in enumerate(LEG_SLICES):
+        CiBt.append([chol3_solve(Lc[leg], [B[leg][j][i] for i in range(3)]) for j in range(3)])
+        Cir.append(chol3_solve(Lc[leg], [rhs[sl.start + i] for i in range(3)]))
+    CiBt, Cir = stage((CiBt, Cir))
+    S = [[A[i][j] - sum(_dot(B[leg][i], CiBt[leg][j]) for leg in range(2)) for j in range(3)] for i in range(3)]
+    rb = [r_base[i] - sum(_dot(B[leg][i], Cir[leg]) for leg in range(2)) for i in range(3)]
+    S, rb = stage((S, rb))
+    a_base = stage(chol3_solve(stage(chol3(S)), rb))
+    out = list(a_base)
+    for leg in range(2):
+        out += [Cir[leg][i] - _dot([CiBt[leg][j][i] for j in range(3)], a_base) for i in range(3)]
+    return jnp.stack(out)
 
 
-def forward_dynamics(robot: Robot, q, qd, Q, damping=None, kin=None, leg_matrix=None):
+def forward_dynamics(robot: Robot, q, qd, Q, damping=None, legs=None, leg_matrix=None, blk=None):
     """qdd (9,) from the generalized force Q (9,) (S^T tau + J^T f), with optional extra diagonal
     ``damping`` (9,) and per-leg ``leg_matrix`` (2, 6, 6) on the left (used for implicit damping: pass
-    dt * d and subtract d * qd from Q)."""
-    blk = blocks(robot, q, qd, kin)
-    rhs = Q - jnp.concatenate([blk.b_base, blk.b_leg[0], blk.b_leg[1]])
+    dt * d and subtract d * qd from Q); ``blk``: the blocks at (q, qd) if already computed."""
+    blk = stage(blocks_s(robot, q, qd, legs)) if blk is None else blk
+    b = [blk.b_base[i] for i in range(3)] + [blk.b_leg[leg][i] for leg in range(2) for i in range(3)]
+    rhs = [Q[i] - b[i] for i in range(N_Q)]
     return solve_blocks(blk, rhs, damping, leg_matrix)
 
 
@@ -186,22 +222,32 @@ class Partition(NamedTuple):
     g: jnp.ndarray
 
 
-def partition(robot: Robot, q, qd, support, blk: Blocks | None = None, feet=None) -> Partition:
-    """Eqs. (1)-(3) for ``support`` (traced int or float: 0 left constrained, 1 right constrained)."""
-    if blk is None:
-        blk = blocks(robot, q, qd)
-    if feet is None:
-        feet = kin_.feet(robot, q, qd)
+def partition_s(blk: Blocks, feet, support) -> Partition:
+    """Eqs. (1)-(3) for ``support`` (traced: 0 left constrained, 1 right constrained) from the blocks and the
+    feet (``kinematics.FootState``), arrays or nested lists; entries as nested lists of scalars."""
     c = jnp.asarray(support) > 0.5  # right leg constrained
 
     def pick(x):  # x has a leading leg axis: returns (x_c, x_u)
-        return jnp.where(c, x[1], x[0]), jnp.where(c, x[0], x[1])
+        x0, x1 = soa.unstack_like(x[0]), soa.unstack_like(x[1])
+        return soa.where(c, x1, x0), soa.where(c, x0, x1)
 
     H_c, H_u = pick(blk.C)
     Q_c, Q_u = pick(blk.B)
     n_c, n_u = pick(blk.b_leg)
-    D = -jnp.swapaxes(feet.J[:, :, 3:], -1, -2)  # (2, 3 joints, 3 wrench)
-    P = -jnp.swapaxes(feet.J[:, :, :3], -1, -2)  # (2, 3 base, 3 wrench)
+    D = [[[-feet.J[leg][j][3 + i] for j in range(3)] for i in range(3)] for leg in range(2)]  # -J_leg^T
+    P = [[[-feet.J[leg][j][i] for j in range(3)] for i in range(3)] for leg in range(2)]  # -J_base^T
     D_c, D_u = pick(D)
     P_c, P_u = pick(P)
-    return Partition(H_c, Q_c.T, D_c, n_c, H_u, Q_u.T, D_u, n_u, Q_c, Q_u, blk.A, P_c, P_u, blk.b_base)
+    R = soa.unstack_like(blk.A)
+    return Partition(H_c, soa.transpose(Q_c), D_c, n_c, H_u, soa.transpose(Q_u), D_u, n_u, Q_c, Q_u, R, P_c, P_u,
+                     soa.unstack_like(blk.b_base))
+
+
+def partition(robot: Robot, q, qd, support, blk: Blocks | None = None, feet=None) -> Partition:
+    """Eqs. (1)-(3) for ``support`` (traced int or float: 0 left constrained, 1 right constrained), as arrays
+    (3x3 or 3)."""
+    if blk is None:
+        blk = blocks_s(robot, q, qd)
+    if feet is None:
+        feet = kin_.feet_s(robot, q, qd)
+    return soa.stack_fields(partition_s(blk, feet, support), q[0])

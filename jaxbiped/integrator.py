@@ -12,18 +12,21 @@ MuJoCo's Euler integrator treats joint damping the same way. The contact springs
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from jaxbiped import dynamics
 
 
-def semi_implicit_euler(robot, q, qd, Q, damping, dt, kin=None, contact_damping=None):
+def semi_implicit_euler(robot, q, qd, Q, damping, dt, contact_damping=None, blk=None):
     """One step. Q: (9,) generalized force without the joint damping; damping: (9,) diagonal D [N m s/rad or
-    N s/m]; contact_damping: (2, 6, 6) or None, K_c per leg (``contact.damping_matrix``) [N s/m].
+    N s/m]; contact_damping: (2, 6, 6) (or nested lists) or None, K_c per leg (``contact.damping_matrix``) [N s/m]; blk: the mass-matrix blocks at (q, qd) if already computed.
 
     Returns (q', qd', qdd)."""
-    Kc = None if contact_damping is None else dt * contact_damping
-    qdd = dynamics.forward_dynamics(robot, q, qd, Q - damping * qd, dt * damping, kin=kin, leg_matrix=Kc)
+    # contact_damping may be nested lists of scalars (jaxbiped.soa): scale leaf by leaf
+    Kc = None if contact_damping is None else jax.tree_util.tree_map(lambda x: dt * x, contact_damping)
+    qdd = dynamics.forward_dynamics(robot, q, qd, Q - damping * qd, dt * damping, leg_matrix=Kc,
+                                    blk=blk)
     qd_new = qd + dt * qdd
     return q + dt * qd_new, qd_new, qdd
 

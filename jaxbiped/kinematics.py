@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from jaxbiped import soa
 from jaxbiped.model import LEG_SLICES, N_Q, Robot
 
 
@@ -63,6 +64,68 @@ def legs(robot: Robot, q, qd=None) -> LegKin:
     zero = jnp.zeros_like(knee)
     joints_rel = jnp.stack([zero, jnp.broadcast_to(hip, knee.shape), knee, ankle], axis=1)
     return LegKin(joints_rel, phi, omega)
+
+
+# ------------------------------------------------ the same, entry by entry (see jaxbiped.soa)
+def leg_scalars(robot: Robot, q, qd):
+    """Per-leg kinematic scalars of the planar chain: for each leg a dict with the absolute angles' cosines and
+    sines ``cs`` [(c, s)] * 4 (base, thigh, shank, foot), the angles ``phi`` (4) [rad], angular rates ``om``
+    (4) [rad/s], joint positions ``joints`` [(x, z)] * 4 (base origin, hip, knee, ankle) relative to the base
+    origin [m], and ``qd`` (6) the leg's local velocities over [x, z, pitch, hip, knee, ankle]."""
+    pitch = q[2]
+    cb, sb = jnp.cos(pitch), jnp.sin(pitch)
+    hip = soa.rot(cb, sb, robot.p_hip[0], robot.p_hip[1])
+    out = []
+    for sl in LEG_SLICES:
+        qa, qda = [q[i] for i in range(sl.start, sl.stop)], [qd[i] for i in range(sl.start, sl.stop)]
+        phi, om = [pitch], [qd[2]]
+        for k in range(3):
+            phi.append(phi[-1] + qa[k])
+            om.append(om[-1] + qda[k])
+        cs = [(cb, sb)] + [(jnp.cos(f), jnp.sin(f)) for f in phi[1:]]
+        dk = soa.rot(*cs[1], 0.0, -robot.l_thigh)
+        knee = (hip[0] + dk[0], hip[1] + dk[1])
+        da = soa.rot(*cs[2], 0.0, -robot.l_shank)
+        ankle = (knee[0] + da[0], knee[1] + da[1])
+        out.append(dict(cs=cs, phi=phi, om=om, joints=[(0.0, 0.0), hip, knee, ankle], qd=[qd[0], qd[1], qd[2]] + qda))
+    return out
+
+
+def point_jacobian_scalars(leg, seg, p):
+    """Local Jacobian of the point p = (x, z) (relative to the base origin) on segment ``seg`` (static):
+    rows (Jx, Jz), each 6 scalars over [x, z, pitch, hip, knee, ankle]."""
+    Jx, Jz = [1.0, 0.0], [0.0, 1.0]
+    for k in range(4):
+        if k <= seg + 1:  # the joints proximal to the segment move the point: perp(p - joint_k)
+            jx, jz = leg["joints"][k]
+            Jx.append(p[1] - jz)
+            Jz.append(-(p[0] - jx))
+        else:
+            Jx.append(0.0)
+            Jz.append(0.0)
+    return Jx, Jz
+
+
+def point_vp_accel_scalars(leg, seg, off):
+    """Jdot qd of a point on segment ``seg`` at offset ``off`` from the segment's proximal joint: each link of
+    the chain contributes -omega^2 times its span (planar chain)."""
+    ax, az = 0.0, 0.0
+    j = leg["joints"]
+    om = leg["om"]
+    for k in range(seg + 1):
+        w2 = om[k] * om[k]
+        ax = ax - w2 * (j[k + 1][0] - j[k][0])
+        az = az - w2 * (j[k + 1][1] - j[k][1])
+    w2 = om[seg + 1] * om[seg + 1]
+    return ax - w2 * off[0], az - w2 * off[1]
+
+
+def segment_point_scalars(leg, seg, r0, r1):
+    """A point fixed on segment ``seg`` at (r0, r1) in the segment frame: (p_rel (x, z) relative to the base
+    origin, its offset from the segment's proximal joint)."""
+    off = soa.rot(*leg["cs"][seg + 1], r0, r1)
+    j = leg["joints"][seg + 1]
+    return (j[0] + off[0], j[1] + off[1]), off
 
 
 def _chain_mask(seg, dtype):
@@ -141,19 +204,27 @@ def leg_qd_local(qd):
     return jnp.stack([jnp.concatenate([qd[:3], qd[s]]) for s in LEG_SLICES])
 
 
-def feet(robot: Robot, q, qd, kin: LegKin | None = None) -> FootState:
-    """Foot reference points (sole point below the ankle) of both legs in W, with their Jacobians."""
-    if kin is None:
-        kin = legs(robot, q, qd)
-    p_rel = segment_points(kin, 2, foot_ref_local(robot))  # (2, 1, 2)
-    Jp = segment_point_jacobian(kin, 2, p_rel)[:, 0]  # (2, 2, 6)
-    ap = segment_point_vp_accel(kin, 2, p_rel)[:, 0]
-    j_ang = jnp.broadcast_to(jnp.ones(6, q.dtype).at[:2].set(0.0), (2, 1, 6))
-    J = jnp.concatenate([Jp, j_ang], axis=1)
-    x = jnp.concatenate([p_rel[:, 0] + q[None, :2], kin.phi[:, 3:4]], axis=-1)
-    xd = jnp.einsum("lij,lj->li", J, leg_qd_local(qd))
-    Jdqd = jnp.concatenate([ap, jnp.zeros((2, 1), q.dtype)], axis=-1)
+def feet_s(robot: Robot, q, qd, legs=None) -> FootState:
+    """Foot reference points (sole point below the ankle) of both legs in W, with their Jacobians, as nested
+    lists of scalars (``jaxbiped.soa``; x[leg] = [x, z, angle], J[leg] = 3 rows of 6); ``legs``:
+    ``leg_scalars(robot, q, qd)`` if already computed."""
+    legs = leg_scalars(robot, q, qd) if legs is None else legs
+    x, xd, J, Jdqd = [], [], [], []
+    for leg in legs:
+        p, off = segment_point_scalars(leg, 2, 0.0, -robot.ankle_height)
+        Jx, Jz = point_jacobian_scalars(leg, 2, p)
+        Ja = [0.0, 0.0, 1.0, 1.0, 1.0, 1.0]
+        ax, az = point_vp_accel_scalars(leg, 2, off)
+        x.append([q[0] + p[0], q[1] + p[1], leg["phi"][3]])
+        xd.append([soa.dot(Jx, leg["qd"]), soa.dot(Jz, leg["qd"]), soa.dot(Ja, leg["qd"])])
+        J.append([Jx, Jz, Ja])
+        Jdqd.append([ax, az, 0.0])
     return FootState(x, xd, J, Jdqd)
+
+
+def feet(robot: Robot, q, qd, legs=None) -> FootState:
+    """``feet_s`` as arrays (shapes in ``FootState``)."""
+    return soa.stack_fields(feet_s(robot, q, qd, legs), q[0])
 
 
 def com(robot: Robot, q):

@@ -17,9 +17,10 @@ import jax
 import jax.numpy as jnp
 
 from jaxbiped import compensator as comp_
-from jaxbiped import contact, controller, gait, integrator
+from jaxbiped import contact, controller, dynamics, gait, integrator, soa
 from jaxbiped import kinematics as kin_
 from jaxbiped.model import Ground, Robot, _f, _pytree_dataclass, default_ground, default_robot
+from jaxbiped.soa import stage
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,9 +138,8 @@ def initial_state(cfg: Config, params: Params, q0, qd0=None) -> State:
     the parameters (so a float32 run stays float32 when x64 is enabled)."""
     q0 = jnp.asarray(q0, dtype=jnp.result_type(params.robot.m_base))
     qd0 = jnp.zeros_like(q0) if qd0 is None else jnp.asarray(qd0, q0.dtype)
-    kin = kin_.legs(params.robot, q0, qd0)
-    pts = contact.sole_points(params.robot, q0, qd0, kin, cfg.n_contacts)
-    p_ref = q0[None, :2] + kin_.segment_points(kin, 2, kin_.foot_ref_local(params.robot))[:, 0]
+    pts = contact.sole_points(params.robot, q0, qd0, None, cfg.n_contacts)
+    p_ref = kin_.feet(params.robot, q0, qd0).x[:, :2]
     wrench = contact.foot_wrench(pts, contact.forces(params.ground, pts, pts.p).f, p_ref)
     return State(jnp.zeros((), q0.dtype), q0, qd0, pts.p, jnp.zeros((), q0.dtype), wrench,
                  comp_.initial_comp_state(q0.dtype))
@@ -226,7 +226,7 @@ class WalkCommand(NamedTuple):
     ss: jax.Array  # () 1.0 in single support after the load transfer (where the compensator may act), else 0
 
 
-def walk_controller(params: Params, state: State, kin, wrench, cs: comp_.CompState, d, ss, ref=None):
+def walk_controller(params: Params, state: State, feet, wrench, cs: comp_.CompState, d, ss, ref=None, blk=None):
     """The paper's impedance controller following the GCIPM walk, its base height offset by the compensator.
 
     The stop transition (after the last step) moves the load from the rear to the front foot like the start
@@ -240,6 +240,7 @@ def walk_controller(params: Params, state: State, kin, wrench, cs: comp_.CompSta
     0.1 of it at the end of the ramp): the constrained front foot was unloaded (F_z = 0 within 20 ms), its
     support constraint of Eq. (7) no longer held, and the robot fell (4 steps: falling by t = 5.6 s).
 
+    feet: ``kinematics.feet_s`` (or ``feet``) at the state; blk: ``dynamics.blocks_s`` (or ``blocks``) or None;
     wrench: (2, 3) the (filtered) measured foot wrenches; cs: the compensator's state for this step; d: ()
     the measured ZMP deviation and ss: () bool, the single-support gate (recorded only). Returns (tau (6,), support, WalkCommand)."""
     gp = params.gait
@@ -257,10 +258,9 @@ def walk_controller(params: Params, state: State, kin, wrench, cs: comp_.CompSta
     foot = lambda f, a, b: jnp.stack([getattr(f, a), getattr(f, b), zero])
     foot_ref = tuple(jnp.stack([foot(ref.left, a, b), foot(ref.right, a, b)])
                      for a, b in (("x", "z"), ("xd", "zd"), ("xdd", "zdd")))
-    feet = kin_.feet(robot, state.q, state.qd, kin)
     right = support > 0.5
-    x_c = jnp.where(right, feet.x[1, 0], feet.x[0, 0])
-    x_u = jnp.where(right, feet.x[0, 0], feet.x[1, 0])
+    x_c = jnp.where(right, feet.x[1][0], feet.x[0][0])
+    x_u = jnp.where(right, feet.x[0][0], feet.x[1][0])
     u_ds = (ref.phase.tau - gp.Ts) / jnp.maximum(gp.T - gp.Ts, 1e-6)
     in_ds = ref.phase.walking & (ref.phase.support == 0)
     # The last step's double support leads into the stop, not into another step: its landing foot presses
@@ -281,7 +281,8 @@ def walk_controller(params: Params, state: State, kin, wrench, cs: comp_.CompSta
                                         ref.phase.support == 0, u_ds, x_c, x_u, p_ref, ref.phase.tau,
                                         w_min=jnp.where(stop_front, 0.0, params.imp.w_t))
     tau, a0 = controller.impedance_control(robot, params.imp, state.q, state.qd, support, wrench, base_ref,
-                                           foot_ref, w_press, force_press=in_ds.astype(w_press.dtype), feet=feet)
+                                           foot_ref, w_press, force_press=in_ds.astype(w_press.dtype), blk=blk,
+                                           feet=feet)
     return tau, support, WalkCommand(base_ref[0], a0, support, cs.u, cs.udd, cs.mode, d, ss.astype(a0.dtype))
 
 
@@ -289,54 +290,67 @@ def step(cfg: Config, params: Params, state: State):
     """One time step. Returns (new state, StepOut)."""
     robot = params.robot
     q, qd = state.q, state.qd
-    kin = kin_.legs(robot, q, qd)
-    # 1. ground contact (the controller reads the measured foot wrenches)
-    pts = contact.sole_points(robot, q, qd, kin, cfg.n_contacts)
-    cf = contact.forces(params.ground, pts, state.anchor)
-    Q_c = contact.generalized_forces(pts, cf.f)  # (2, 6)
-    p_ref = q[None, :2] + kin_.segment_points(kin, 2, kin_.foot_ref_local(robot))[:, 0]
-    wrench = contact.foot_wrench(pts, cf.f, p_ref)
-    x_zmp, x_feet, fz_tot, fz = contact.zmp(pts, cf.f)
-    # 2. ZMP compensator: the support foot's own ZMP relative to its sole centre (the paper measures the
-    # reaction force and moment at the support foot); it offsets the base-height reference below.
-    support = state.support
-    right = support > 0.5
-    sole_x = jnp.mean(pts.p[:, :, 0], axis=1)  # (2,) sole centres (the points are evenly spaced)
-    x_c = jnp.where(right, sole_x[1], sole_x[0])
-    fz_c = jnp.where(right, fz[1], fz[0])
-    d = jnp.where(right, x_feet[1], x_feet[0]) - x_c
-    valid = fz_c > params.comp.f_min
-    d = jnp.where(valid, d, 0.0)
-    x0 = q[0] + kin_.rot(q[2], robot.c_base)[0]
-    ref = gait.walk_reference(params.gait, state.t, params.walk_steps)  # evaluated once per step
-    phase = ref.phase
-    ss = (phase.support > 0) & (phase.tau >= params.comp.t_enable)  # single support, load transferred
-    cs = comp_.comp_update(params.comp, state.comp, state.t, cfg.dt, d, valid, x_c, x0, fz_tot, x_zmp * fz_tot,
-                           robot.m_base, enable=ss)
-    # 3. controller
-    alpha = cfg.dt / (params.imp.tau_filter + cfg.dt)
-    h_filt = state.h_filt + alpha * (wrench - state.h_filt)
-    if cfg.controller == "pd":
-        tau, kd = pd_controller(params, state)
-        z = jnp.zeros((), q.dtype)
-        cmd = WalkCommand(jnp.zeros(3, q.dtype), jnp.zeros(3, q.dtype), support, z, z, z, d, ss.astype(q.dtype))
-    else:
-        tau, support, cmd = walk_controller(params, state, kin, h_filt, cs, d, ss, ref)
-        kd = jnp.zeros(6, q.dtype)
-    tau = jnp.clip(tau, -robot.torque_limit, robot.torque_limit)
-    # 4. push
-    Q_push, f_push = push_generalized_force(robot, params.push, q, state.t)
-    # 5. dynamics and integration
-    Q = Q_push.at[:3].add(Q_c[0, :3] + Q_c[1, :3])
-    Q = Q.at[3:6].add(Q_c[0, 3:] + tau[:3]).at[6:9].add(Q_c[1, 3:] + tau[3:])
-    damping = jnp.concatenate([jnp.zeros(3, q.dtype), robot.joint_damping + kd])
-    Kc = contact.damping_matrix(pts, cf.C)
-    q_new, qd_new, _ = integrator.semi_implicit_euler(robot, q, qd, Q, damping, cfg.dt, kin=kin,
-                                                      contact_damping=Kc)
-    heel_toe = pts.p[:, -1] - pts.p[:, 0]
-    sole_angle = jnp.arctan2(heel_toe[:, 1], heel_toe[:, 0])
+    # The hot path works on nested lists of scalars, staged where many consumers share them (jaxbiped.soa);
+    # arrays are formed only for the state and the step's outputs.
+    with jax.named_scope("kinematics"):
+        legs = stage(kin_.leg_scalars(robot, q, qd))  # sines, cosines, joint positions: computed once
+        blk = stage(dynamics.blocks_s(robot, q, qd, legs))  # M and b: for the controller and the dynamics
+        feet_l = stage(kin_.feet_s(robot, q, qd, legs))
+    with jax.named_scope("contact"):
+        # 1. ground contact (the controller reads the measured foot wrenches)
+        pts = stage(contact.sole_points_s(robot, q, qd, legs, cfg.n_contacts))
+        cf = stage(contact.forces_s(params.ground, pts, state.anchor))
+        Q_c = contact.generalized_forces_s(pts, cf.f)  # [leg][6]
+        p_ref = [feet_l.x[leg][:2] for leg in range(2)]
+        wrench = soa.stack(contact.foot_wrench_s(pts, cf.f, p_ref), q[0])  # (2, 3)
+        x_zmp, x_feet, fz_tot, fz = contact.zmp(pts, cf.f)
+    with jax.named_scope("compensator"):
+        # 2. ZMP compensator: the support foot's own ZMP relative to its sole centre (the paper measures the
+        # reaction force and moment at the support foot); it offsets the base-height reference below.
+        support = state.support
+        right = support > 0.5
+        n_c = cfg.n_contacts
+        sole_x = jnp.stack([sum(pts.p[leg][i][0] for i in range(n_c)) / n_c for leg in range(2)])  # (2,) sole
+        # centres (the points are evenly spaced)
+        x_c = jnp.where(right, sole_x[1], sole_x[0])
+        fz_c = jnp.where(right, fz[1], fz[0])
+        d = jnp.where(right, x_feet[1], x_feet[0]) - x_c
+        valid = fz_c > params.comp.f_min
+        d = jnp.where(valid, d, 0.0)
+        x0 = q[0] + kin_.rot(q[2], robot.c_base)[0]
+        ref = gait.walk_reference(params.gait, state.t, params.walk_steps)  # evaluated once per step
+        phase = ref.phase
+        ss = (phase.support > 0) & (phase.tau >= params.comp.t_enable)  # single support, load transferred
+        cs = comp_.comp_update(params.comp, state.comp, state.t, cfg.dt, d, valid, x_c, x0, fz_tot, x_zmp * fz_tot,
+                               robot.m_base, enable=ss)
+    with jax.named_scope("controller"):
+        # 3. controller
+        alpha = cfg.dt / (params.imp.tau_filter + cfg.dt)
+        h_filt = state.h_filt + alpha * (wrench - state.h_filt)
+        if cfg.controller == "pd":
+            tau, kd = pd_controller(params, state)
+            z = jnp.zeros((), q.dtype)
+            cmd = WalkCommand(jnp.zeros(3, q.dtype), jnp.zeros(3, q.dtype), support, z, z, z, d, ss.astype(q.dtype))
+        else:
+            tau, support, cmd = walk_controller(params, state, feet_l, h_filt, cs, d, ss, ref, blk)
+            kd = jnp.zeros(6, q.dtype)
+        tau = jnp.clip(tau, -robot.torque_limit, robot.torque_limit)
+    with jax.named_scope("push"):
+        # 4. push
+        Q_push, f_push = push_generalized_force(robot, params.push, q, state.t)
+    with jax.named_scope("dynamics"):
+        # 5. dynamics and integration
+        Q = [Q_push[i] + Q_c[0][i] + Q_c[1][i] for i in range(3)]
+        Q += [Q_push[3 + 3 * leg + i] + Q_c[leg][3 + i] + tau[3 * leg + i] for leg in range(2) for i in range(3)]
+        damping = jnp.concatenate([jnp.zeros(3, q.dtype), robot.joint_damping + kd])
+        Q = jnp.stack(Q)
+        Kc = stage(contact.damping_matrix_s(pts, cf.C))
+        q_new, qd_new, _ = integrator.semi_implicit_euler(robot, q, qd, Q, damping, cfg.dt, contact_damping=Kc,
+                                                          blk=blk)
+    heel, toe = [pts.p[leg][0] for leg in range(2)], [pts.p[leg][-1] for leg in range(2)]
+    sole_angle = jnp.stack([jnp.arctan2(toe[leg][1] - heel[leg][1], toe[leg][0] - heel[leg][0]) for leg in range(2)])
     out = StepOut(state.t, q, qd, tau, wrench, x_zmp, x_feet, fz, f_push, sole_x, sole_angle, cmd)
-    return State(state.t + cfg.dt, q_new, qd_new, cf.anchor, support, h_filt, cs), out
+    return State(state.t + cfg.dt, q_new, qd_new, soa.stack(cf.anchor, q[0]), support, h_filt, cs), out
 
 
 def _rollout(cfg: Config, params: Params, state: State):

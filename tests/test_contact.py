@@ -24,7 +24,7 @@ def test_standing_robot_settles_at_analytic_sinkage():
     r, g = params.robot, params.ground
     load = float(r.total_mass * r.gravity) / (2 * cfg.n_contacts)
     delta = (load / float(g.k_n)) ** (1.0 / float(g.p))
-    pts = contact.sole_points(r, sf.q, sf.qd, kinematics.legs(r, sf.q, sf.qd), cfg.n_contacts)
+    pts = contact.sole_points(r, sf.q, sf.qd, None, cfg.n_contacts)
     np.testing.assert_allclose(-pts.p[..., 1], delta, rtol=1e-3)
     np.testing.assert_allclose(float(jnp.sum(out.fz[-1])), float(r.total_mass * r.gravity), rtol=1e-6)
     assert abs(float(sf.q[1]) - (float(r.l_thigh + r.l_shank + r.ankle_height) - delta)) < 1e-6

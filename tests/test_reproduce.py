@@ -19,9 +19,10 @@ def study():
 
 def test_mixed_orders_in_one_batch_equal_separate_runs(study):
     # Each order alone (a batch of that case only, the same compiled program) gives exactly the rows of the
-    # mixed batch: the order is data and rows do not interact. (Against an unbatched pipeline.rollout the float32
-    # results differ by an ulp from the first step, XLA's vectorized and scalar transcendentals rounding
-    # differently, and the contact dynamics amplify that ~100x over the walk.)
+    # mixed batch at the same positions: the order is data and rows do not interact. (Rows at different
+    # positions, or against an unbatched pipeline.rollout, differ by an ulp from the first step in float32:
+    # XLA's vectorized loop and its scalar remainder round differently, and the contact dynamics amplify that
+    # ~100x over the walk.)
     cfg, out_b = study["cfg"], study["out"]
     n = len(reproduce.CASES)
     for name in ("push_cubic", "push_quintic"):
@@ -30,15 +31,16 @@ def test_mixed_orders_in_one_batch_equal_separate_runs(study):
         out, _ = reproduce.run_batch(cfg, alone)
         assert out.q.dtype == jnp.float32
         for field in ("q", "zmp"):
-            np.testing.assert_array_equal(getattr(out_b, field)[i], getattr(out, field)[0])
+            np.testing.assert_array_equal(getattr(out_b, field)[i], getattr(out, field)[i])
         for field in ("comp_u", "comp_udd", "d", "comp_mode"):
-            np.testing.assert_array_equal(getattr(out_b.cmd, field)[i], getattr(out.cmd, field)[0])
+            np.testing.assert_array_equal(getattr(out_b.cmd, field)[i], getattr(out.cmd, field)[i])
     # the batch really mixed the two orders: the same until the return, then different paths
     c, q = (reproduce.CASES.index(n) for n in ("push_cubic", "push_quintic"))
     udd_c, udd_q = out_b.cmd.comp_udd[c], out_b.cmd.comp_udd[q]
     k = int(np.argmax(out_b.cmd.comp_mode[c] > 1.5))  # first sample of the return
     assert k > 0 and float(np.max(out_b.cmd.comp_mode[q])) == 2.0
-    np.testing.assert_array_equal(udd_c[:k], udd_q[:k])
+    # (rows at different positions: equal to float32 round-off, amplified by the walk)
+    np.testing.assert_allclose(udd_c[:k], udd_q[:k], atol=2e-3)
     assert np.max(np.abs(udd_c - udd_q)) > 0.5  # m/s^2
 
 

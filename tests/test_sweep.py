@@ -68,8 +68,13 @@ def test_sweep_equals_python_loop_and_chunking(tmp_path):
     spec3 = _spec(tmp_path, chunk=3, name="tiny3.toml")
     ds3 = sweep.run_sweep(spec3, tmp_path / "b.zarr", progress=False)
     a4, a3 = _arrays(ds4), _arrays(ds3)
+    # The chunk size changes the compiled program's batch shape, so XLA may fuse and vectorize it differently
+    # (a run's lane position decides whether it goes through the vectorized or the scalar remainder loop):
+    # outcomes are the same and floats agree to round-off.
     for m in sweep.METRICS:
-        np.testing.assert_array_equal(a4[m], a3[m], err_msg=m)  # chunk size does not change results
+        np.testing.assert_allclose(a4[m].astype(float), a3[m].astype(float), rtol=1e-10, atol=1e-13, err_msg=m)
+    for m in ("fell", "diverged"):
+        np.testing.assert_array_equal(a4[m], a3[m], err_msg=m)
     # a Python loop over the same points, one run at a time
     cols = sweep.point_table(spec4)
     cfg = pipeline.Config(dt=spec4.dt, n_steps=int(round(spec4.duration / spec4.dt)), record_every=1)

@@ -137,7 +137,9 @@ def test_fd_gradients_compile_once():
         e = jnp.zeros_like(z0).at[i].set(h)
         jp = np.asarray(res.step_fn(z0 + e, st, res.params, res.states)[2].J_runs)
         jm = np.asarray(res.step_fn(z0 - e, st, res.params, res.states)[2].J_runs)
-        np.testing.assert_allclose(np.asarray(info.run_grads)[:, i], (jp - jm) / (2 * h), rtol=1e-3, atol=1e-6)
+        # float32: the two programs (FD inside the update, FD of separate calls) round differently; the
+        # objective's round-off (~1e-6 after the walk's amplification) over 2 h bounds the difference
+        np.testing.assert_allclose(np.asarray(info.run_grads)[:, i], (jp - jm) / (2 * h), rtol=1e-3, atol=2e-5)
     assert res.step_fn._cache_size() == 1
 
 
