@@ -8,6 +8,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jaxbiped.soa import stage
+
 
 def f_of_d(a, d0, ds, amax):
     """Saturating C1 acceleration profile f(a) of notes section 4 (paper Fig. 3).
@@ -211,10 +213,12 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     trig = act & trig_kind & ~start
     # the quintic starts from the acceleration last applied: a_cmd while the gate is open, but when the gate
     # just closed (double support begins) a_cmd is 0 and the base was still accelerating at cs.udd
+    # staged (jaxbiped.soa): the branch flags and the polynomial feed every output of the state machine
+    u_a, ud_a, a_cmd, on, trig, act = stage((u_a, ud_a, a_cmd, on, trig, act))
     coeffs_new = return_poly_coeffs(u_a, ud_a, jnp.where(on, a_cmd, cs.udd), c.t_return, c.order)
-    coeffs = jnp.where(trig, coeffs_new, cs.coeffs)
+    coeffs = stage(jnp.where(trig, coeffs_new, cs.coeffs))
     t_trig = jnp.where(trig, t, cs.t_trig)
-    u_r, ud_r, udd_r = return_poly_eval(coeffs, t - t_trig, c.t_return)
+    u_r, ud_r, udd_r = stage(return_poly_eval(coeffs, t - t_trig, c.t_return))
     done = returning & (t - t_trig >= c.t_return)
     stay_act = act & ~trig
     u = jnp.where(stay_act, u_a, jnp.where(trig | returning, u_r, 0.0))

@@ -46,10 +46,11 @@ def safe_pow(delta, p):
 
     The derivative of delta^p (p < 2) is infinite or undefined at 0, and jnp.where alone would still propagate
     NaN from the unused branch into the gradient; so the base is replaced by 1 where delta <= 0 before the
-    power (the "double where" trick)."""
+    power (the "double where" trick). Evaluated as exp(p log delta): XLA's CPU ``pow`` took 28 us per 4096
+    float32 values here, exp and log together 6 us (same value to a few ulp)."""
     pos = delta > 0.0
     safe = jnp.where(pos, delta, 1.0)
-    return jnp.where(pos, safe**p, 0.0)
+    return jnp.where(pos, jnp.exp(p * jnp.log(safe)), 0.0)
 
 
 class ContactPoints(NamedTuple):
@@ -109,40 +110,58 @@ def forces_s(ground: Ground, pts: ContactPoints, anchor) -> ContactForces:
     """Contact forces at the points and the anchors' update (see module docstring), point by point, as nested
     lists of scalars (``jaxbiped.soa``). pts and anchor: arrays or nested lists."""
     n_pts = len(pts.p[0])
+    # Staged in layers (jaxbiped.soa), each quantity for all points together (a stacked group then holds
+    # the same quantity of 8 points, whose rows share nothing): the ground under each point, then the
+    # penetration and its power, then the forces.
+    P = [(leg, i) for leg in range(2) for i in range(n_pts)]
+    ground_at = [ground_height(ground, pts.p[leg][i][0]) for leg, i in P]
+    h = soa.stage([g[0] for g in ground_at])
+    dh = soa.stage([g[1] for g in ground_at])
+    inv = soa.stage([1.0 / jnp.sqrt(1.0 + d * d) for d in dh])
+    delta = soa.stage([(h[k] - pts.p[leg][i][1]) * inv[k] for k, (leg, i) in enumerate(P)])  # below the
+    # tangent line, along the normal
+    dp = soa.stage([safe_pow(d, ground.p) for d in delta])
+    per = []
+    for k, (leg, i) in enumerate(P):
+        x, z = pts.p[leg][i][0], pts.p[leg][i][1]
+        vx, vz = pts.v[leg][i][0], pts.v[leg][i][1]
+        ax0, az0 = anchor[leg][i][0], anchor[leg][i][1]
+        nx, nz = -dh[k] * inv[k], inv[k]  # ground normal and tangent
+        tx, tz = inv[k], dh[k] * inv[k]
+        delta_dot = -(vx * nx + vz * nz)
+        f_n = jnp.maximum(dp[k] * (ground.k_n + ground.c_n * delta_dot), 0.0)
+        active = delta[k] > 0.0
+        s_t = (x - ax0) * tx + (z - az0) * tz
+        v_t = vx * tx + vz * tz
+        f_trial = -ground.k_t * s_t - ground.c_t * v_t
+        limit = ground.mu * f_n
+        f_t = jnp.where(active, jnp.clip(f_trial, -limit, limit), 0.0)
+        stick = active & (jnp.abs(f_trial) <= limit)
+        # Velocity derivative of the force (for implicit damping): the normal damper c_n delta^p where the
+        # normal force is not clipped at 0, the tangential damper c_t where the point sticks (a sliding
+        # point's friction mu f_n does not depend on v_t). Both are zero in the air.
+        c_nn = jnp.where(f_n > 0.0, ground.c_n * dp[k], 0.0)
+        c_tt = jnp.where(stick, ground.c_t, 0.0)
+        one = jnp.ones_like(f_n)
+        per.append([f_n, f_t, c_nn, c_tt, jnp.where(stick, one, 0.0), jnp.where(active, one, 0.0)])
+    per = soa.transpose(soa.stage(soa.transpose(per)))  # quantity-major groups
+    # Stage 2: the outputs.
     out = {k: [[None] * n_pts for _ in range(2)] for k in ("f", "f_n", "anchor", "active", "C")}
     for leg in range(2):
         for i in range(n_pts):
+            k = leg * n_pts + i
+            f_n, f_t, c_nn, c_tt, stick, active = per[k]
+            nx, nz, tx, tz = -dh[k] * inv[k], inv[k], inv[k], dh[k] * inv[k]
             x, z = pts.p[leg][i][0], pts.p[leg][i][1]
-            vx, vz = pts.v[leg][i][0], pts.v[leg][i][1]
-            ax0, az0 = anchor[leg][i][0], anchor[leg][i][1]
-            h, dh = ground_height(ground, x)
-            inv = 1.0 / jnp.sqrt(1.0 + dh * dh)
-            nx, nz = -dh * inv, inv  # ground normal and tangent
-            tx, tz = inv, dh * inv
-            delta = (h - z) * inv  # distance below the tangent line, along the normal
-            delta_dot = -(vx * nx + vz * nz)
-            dp = safe_pow(delta, ground.p)
-            f_n = jnp.maximum(dp * (ground.k_n + ground.c_n * delta_dot), 0.0)
-            active = delta > 0.0
-            s_t = (x - ax0) * tx + (z - az0) * tz
-            v_t = vx * tx + vz * tz
-            f_trial = -ground.k_t * s_t - ground.c_t * v_t
-            limit = ground.mu * f_n
-            f_t = jnp.where(active, jnp.clip(f_trial, -limit, limit), 0.0)
             # Slip: move the anchor so that the spring alone carries the friction force (s = -f_t / k_t).
-            stick = active & (jnp.abs(f_trial) <= limit)
             back = f_t / ground.k_t
-            anc = [jnp.where(stick, ax0, x + back * tx), jnp.where(stick, az0, z + back * tz)]
-            # Velocity derivative of the force (for implicit damping): the normal damper c_n delta^p where the
-            # normal force is not clipped at 0, the tangential damper c_t where the point sticks (a sliding
-            # point's friction mu f_n does not depend on v_t). Both are zero in the air.
-            c_nn = jnp.where(f_n > 0.0, ground.c_n * dp, 0.0)
-            c_tt = jnp.where(stick, ground.c_t, 0.0)
+            sticks = stick > 0.5
+            anc = [jnp.where(sticks, anchor[leg][i][0], x + back * tx), jnp.where(sticks, anchor[leg][i][1], z + back * tz)]
             cxz = c_nn * nx * nz + c_tt * tx * tz
             out["f"][leg][i] = [f_n * nx + f_t * tx, f_n * nz + f_t * tz]
             out["f_n"][leg][i] = f_n
             out["anchor"][leg][i] = anc
-            out["active"][leg][i] = active.astype(f_n.dtype)
+            out["active"][leg][i] = active
             out["C"][leg][i] = [[c_nn * nx * nx + c_tt * tx * tx, cxz], [cxz, c_nn * nz * nz + c_tt * tz * tz]]
     return ContactForces(*(out[k] for k in ("f", "f_n", "anchor", "active", "C")))
 

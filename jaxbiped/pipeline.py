@@ -11,6 +11,8 @@ recompiles). ``Params`` and ``State`` are pytrees whose every leaf is an array (
 from __future__ import annotations
 
 import dataclasses
+import functools
+import os
 from typing import NamedTuple
 
 import jax
@@ -287,7 +289,22 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: comp_.CompSt
 
 
 def step(cfg: Config, params: Params, state: State):
-    """One time step. Returns (new state, StepOut)."""
+    """One time step. Returns (new state, StepOut).
+
+    A jitted function of the fields of ``cfg`` it depends on (dt, n_contacts, controller): JAX traces the
+    step's Python once per such key and dtype and reuses the traced program in every rollout, sweep, tuning
+    window and warm-start prefix (inlined into each by XLA), which saves seconds of tracing per program."""
+    return _step_jit((cfg.dt, cfg.n_contacts, cfg.controller), params, state)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _step_jit(key, params: Params, state: State):
+    dt, n_contacts, controller = key
+    return _step(Config(dt=dt, n_steps=1, record_every=1, n_contacts=n_contacts, controller=controller), params,
+                 state)
+
+
+def _step(cfg: Config, params: Params, state: State):
     robot = params.robot
     q, qd = state.q, state.qd
     # The hot path works on nested lists of scalars, staged where many consumers share them (jaxbiped.soa);
@@ -318,11 +335,12 @@ def step(cfg: Config, params: Params, state: State):
         valid = fz_c > params.comp.f_min
         d = jnp.where(valid, d, 0.0)
         x0 = q[0] + kin_.rot(q[2], robot.c_base)[0]
-        ref = gait.walk_reference(params.gait, state.t, params.walk_steps)  # evaluated once per step
+        # evaluated once per step, and staged: its ~250 selects fed ~9 kernels that each recomputed it
+        ref = stage(gait.walk_reference(params.gait, state.t, params.walk_steps))
         phase = ref.phase
         ss = (phase.support > 0) & (phase.tau >= params.comp.t_enable)  # single support, load transferred
-        cs = comp_.comp_update(params.comp, state.comp, state.t, cfg.dt, d, valid, x_c, x0, fz_tot, x_zmp * fz_tot,
-                               robot.m_base, enable=ss)
+        cs = stage(comp_.comp_update(params.comp, state.comp, state.t, cfg.dt, d, valid, x_c, x0, fz_tot, x_zmp * fz_tot,
+                               robot.m_base, enable=ss))
     with jax.named_scope("controller"):
         # 3. controller
         alpha = cfg.dt / (params.imp.tau_filter + cfg.dt)
@@ -364,7 +382,28 @@ def _rollout(cfg: Config, params: Params, state: State):
     return jax.lax.scan(outer, state, None, length=cfg.n_steps // cfg.record_every)
 
 
-_rollout_jit = jax.jit(_rollout, static_argnums=0)
+# XLA compile options of every jitted simulation program (per compilation, never the global XLA_FLAGS).
+# The CPU backend's MLIR fusion emitters (XLA's default) compile the step ~30 % slower than the classic
+# emitters and, for the sweep program (parameters as runtime data), run it no faster: measured on the default
+# map (2 cores, float32) compile 8.0 -> 5.7 s, warm-start prefix 5.1 -> 3.4 s, simulation 5.8 -> 5.6 s; the
+# benchmark's table has both settings. All accuracy tests pass either way; outcomes at the fall boundary can
+# differ at round-off level as between chunk sizes (see the README). The option is a CPU code-generation
+# choice, ignored by other backends. Set JAXBIPED_XLA_DEFAULTS=1 to compile with XLA's defaults instead.
+XLA_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def compiler_options():
+    """The XLA options the package compiles with (``XLA_OPTIONS``; {} if JAXBIPED_XLA_DEFAULTS is set)."""
+    return {} if os.environ.get("JAXBIPED_XLA_DEFAULTS") else dict(XLA_OPTIONS)
+
+
+def jit(fun, **kwargs):
+    """``jax.jit`` with the package's compiler options (see ``XLA_OPTIONS``), for top-level programs only
+    (JAX refuses compiler options on a jit nested in another)."""
+    return jax.jit(fun, compiler_options=compiler_options() or None, **kwargs)
+
+
+_rollout_jit = jax.jit(_rollout, static_argnums=0)  # also called inside users' jit/vmap: no options
 
 
 def canonical(tree, dtype):

@@ -105,8 +105,10 @@ def run_batch(cfg, params_b):
     global _batch_jit
     import jax
 
+    from jaxbiped import pipeline
+
     if _batch_jit is None:
-        _batch_jit = jax.jit(lambda c, p: jax.vmap(lambda q: _one(c, q))(p), static_argnums=0)
+        _batch_jit = pipeline.jit(lambda c, p: jax.vmap(lambda q: _one(c, q))(p), static_argnums=0)
     return _batch_jit(cfg, params_b)
 
 

@@ -34,9 +34,13 @@ def stage(tree):
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     groups = {}
     for i, x in enumerate(leaves):
-        if not isinstance(x, (int, float)):
-            x = jnp.asarray(x)
-            leaves[i] = x
+        if isinstance(x, (int, float)):
+            continue
+        x = jnp.asarray(x)
+        leaves[i] = x
+        # Weakly typed leaves (derived from Python numbers only) pass through: stacking would make them
+        # strongly typed, and a strong float64 (x64 enabled) would then promote a float32 run to float64.
+        if not jax.typeof(x).weak_type:
             groups.setdefault((x.shape, x.dtype), []).append(i)
     for idx_all in groups.values():
         for c0 in range(0, len(idx_all), STAGE_GROUP):

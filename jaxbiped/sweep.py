@@ -505,19 +505,19 @@ def validate_physics(spec: Spec, cols):
 def _evaluator(cfg, n_dev, warm=False):
     import jax
 
-    from jaxbiped import metrics
+    from jaxbiped import metrics, pipeline
 
     if warm:  # (params, start states) -> metrics
         fn = jax.vmap(lambda p, s: metrics.evaluate(cfg, p, s))
     else:
         fn = jax.vmap(lambda p: metrics.evaluate_from_params(cfg, p))
     if n_dev <= 1:
-        return jax.jit(fn)
+        return pipeline.jit(fn)
     from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
     mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",))  # this process's devices only
     sh = NamedSharding(mesh, P("batch"))
-    return jax.jit(fn, in_shardings=sh, out_shardings=sh)
+    return pipeline.jit(fn, in_shardings=sh, out_shardings=sh)
 
 
 _EVAL_CACHE = {}
@@ -548,7 +548,7 @@ def nominal_prefix(spec: Spec, n_steps):
     base = pipeline.canonical(base, dtype)
     cfg = pipeline.Config(dt=spec.dt, n_steps=max(int(n_steps), 1), record_every=1)
 
-    @jax.jit
+    @pipeline.jit
     def run(p):
         s0 = pipeline.initial_state(cfg, p, pipeline.walk_initial_pose(p))
 
@@ -707,7 +707,11 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
         if starts.min() < 0:
             raise SpecError(f"sweep.warm_start {spec.warm_start:g} s is longer than the earliest push start "
                             f"({starts.min() + spec.warm_start:g} s)")
+        t_p = time.time()
         prefix, d_max = nominal_prefix(spec, int(np.rint(starts.max() / spec.dt)) + 1)
+        if progress:
+            print(f"warm start: the undisturbed walk to {starts.max():.2f} s simulated in {time.time() - t_p:.1f} s "
+                  f"(compile included)", file=sys.stderr)
         c = all_p.comp
         dead = np.where(np.asarray(c.kind) > 1.5, np.asarray(c.d_boundary), np.asarray(c.d0))
         active = np.asarray(c.kind) > 0.5

@@ -73,16 +73,12 @@ from jaxbiped.sweep import SpecError
 TUNABLE = ("comp.d0", "comp.ds", "comp.amax", "comp.t_return", "comp.h_max")
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief", "lion")  # optax names
 TERMS = ("zmp", "tilt", "rise")
-# XLA CPU option for the jitted tuning functions (per compilation, not global): with the fusion emitters off the
-# reverse-mode update compiles in ~30 s instead of ~50 s and runs ~1.6x faster on CPU (measured, 2 cores).
-CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
-
-
 def _jit(f):
-    import jax
+    # the package's compile options (pipeline.XLA_OPTIONS): with the fusion emitters off the reverse-mode
+    # update compiled in ~30 s instead of ~50 s and ran ~1.6x faster on CPU (measured, 2 cores)
+    from jaxbiped import pipeline
 
-    opts = CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
-    return jax.jit(f, compiler_options=opts)
+    return pipeline.jit(f)
 
 
 # --------------------------------------------------------------------------------------------- spec

@@ -68,3 +68,21 @@ def test_float32_rollout_runs_and_agrees_with_float64():
     q32 = pipeline.rollout(cfg, cast(params), cast(s0))[0].q
     assert q32.dtype == jnp.float32
     np.testing.assert_allclose(q32, ref, atol=2e-4)
+
+
+def test_float32_step_stays_float32_with_x64_enabled():
+    """The tests run with x64 on: no value of a float32 step may be a (strongly typed) float64, which would
+    promote the run to float64 (the stacked stages of jaxbiped.soa once did that to weakly typed leaves)."""
+    p = pipeline.canonical(pipeline.default_params(), jnp.float32)
+    cfg = pipeline.Config(n_steps=1, record_every=1)
+    s0 = pipeline.canonical(pipeline.initial_state(cfg, p, pipeline.walk_initial_pose(p)), jnp.float32)
+
+    def strong_f64(jaxpr):  # the step's own equations (a jnp call's outputs are among them)
+        return sum(getattr(v.aval, "dtype", None) == jnp.float64 and not v.aval.weak_type
+                   for e in jaxpr.eqns for v in e.outvars)
+
+    jx = jax.make_jaxpr(lambda p, s: pipeline._step(cfg, p, s))(p, s0)
+    assert strong_f64(jx.jaxpr) == 0
+    with jax.numpy_dtype_promotion("strict"):
+        s1, out = jax.jit(lambda p, s: pipeline.step(cfg, p, s))(p, s0)
+    assert all(x.dtype in (jnp.float32, jnp.int32, jnp.bool_) for x in jax.tree_util.tree_leaves((s1, out)))

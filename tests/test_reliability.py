@@ -200,7 +200,11 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     f = tmp_path / "k.toml"
     f.write_text(KILL_SPEC)
     spec = sweep.load_spec(f)
-    ref = sweep.run_sweep(spec, tmp_path / "ref.zarr", progress=False)
+    # Every run in a fresh CLI process, as a user runs them: this test process has x64 enabled, under which
+    # XLA compiles the same float32 program with 64-bit indices and may fuse (and round) differently.
+    cli = [sys.executable, "-m", "jaxbiped", "sweep", str(f), "--quiet", "--no-plot", "--out"]
+    subprocess.run(cli + [str(tmp_path / "ref.zarr")], check=True, capture_output=True)
+    ref = sweep.open_results(tmp_path / "ref.zarr")
     out = tmp_path / "killed.zarr"
     proc = subprocess.Popen([sys.executable, "-m", "jaxbiped", "sweep", str(f), "--out", str(out), "--quiet",
                              "--no-plot"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -222,7 +226,8 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     proc.wait()
     done = sweep.Store(out, spec, resume=True).done()
     assert 1 <= done.sum() < len(done)
-    resumed = sweep.run_sweep(spec, out, resume=True, progress=False)
+    subprocess.run(cli + [str(out), "--resume"], check=True, capture_output=True)
+    resumed = sweep.open_results(out)
     for m in sweep.METRICS:
         np.testing.assert_array_equal(np.asarray(resumed[m].values), np.asarray(ref[m].values), err_msg=m)
 
