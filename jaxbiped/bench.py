@@ -35,9 +35,14 @@ the cores it got), ``env_steps_per_cpu_s`` (the steadier per-core throughput), `
 executable divided by the batch: the analysis counts a while loop's body once, i.e. one step.
 ``hlo_*_one_step``: the same for one unbatched step (full run only).
 
-The XLA flag experiment (full run; ``FLAG_VARIANTS`` at batch ``FLAG_BATCH`` float32, plus the PD controller as
-a reference for what the walking controller costs) runs each variant in its own process, XLA_FLAGS being read
-when JAX starts, and times them in ``FLAG_ROUNDS`` interleaved rounds. The package's flags are not changed.
+Parameters are runtime data, one value per env, as in a sweep (XLA cannot fold them: with the default
+parameters as compile-time constants the step runs ~1.3x faster, see the ``constant_params`` variant), and the
+programs are compiled with the package's options (``pipeline.XLA_OPTIONS``).
+
+The variants (full run; ``VARIANTS`` at batch ``FLAG_BATCH`` float32: XLA's default compile options, a wider
+vector width, the batch sharded over 2 CPU devices, constant parameters, the PD controller as a reference for
+what the walking controller costs) run each in its own process, XLA_FLAGS being read when JAX starts, and are
+timed in ``FLAG_ROUNDS`` interleaved rounds. The package's flags are not changed.
 
 Run: ``jaxbiped bench [--json PATH] [--quick]``; from Python :func:`run`.
 """
@@ -60,18 +65,27 @@ TARGET_S = 1.0
 REPEATS = 3
 FLAG_BATCH = 4096
 FLAG_ROUNDS = 3
-FUSION = "--xla_cpu_use_fusion_emitters=false"
 VWIDTH = "--xla_cpu_prefer_vector_width=512"
-FLAG_VARIANTS = (("default", ""), ("no_fusion_emitters", FUSION), ("vector_width_512", VWIDTH),
-                 ("both", f"{FUSION} {VWIDTH}"))
+# Variants of the jaxbiped float32 measurement at FLAG_BATCH, each in its own process: (name, extra environment,
+# spec changes). "package" is what the package runs (its compile options, pipeline.XLA_OPTIONS, parameters as
+# runtime data); the others change one thing.
+VARIANTS = (
+    ("package", {}, {}),
+    ("xla_defaults", {"JAXBIPED_XLA_DEFAULTS": "1"}, {}),
+    ("vector_width_512", {"XLA_FLAGS": VWIDTH}, {}),
+    ("one_cpu_device", {}, {"n_devices": 1}),
+    ("one_cpu_device_xla_defaults", {"JAXBIPED_XLA_DEFAULTS": "1"}, {"n_devices": 1}),
+    ("constant_params", {}, {"params": "constant"}),
+    ("pd_controller", {}, {"controller": "pd"}),
+)
 WARM_T = 1.6  # [s] warm-up walk: the first step's single support (t_hold + t_start = 1.2 s, T = 1 s)
 DT = 1e-3
 PUSH_MAX_N = 30.0  # pushes of 0-30 N for 0.1 s, from behind or in front: ~40 % of the runs fall within 3 s
 WALK_STEPS = 1000.0
 N_CONTACTS = 4
 # Guesses of env-steps/s used to size the first call (resized after it if far off).
-_RATE_GUESS = {"jaxbiped": {1: 3e4, 64: 2.5e5, 256: 3e5, 1024: 3.3e5, 4096: 3.3e5, 16384: 3.3e5},
-               "mujoco": {1: 1.4e5, 64: 2.4e5, 256: 2.4e5, 1024: 2.4e5, 4096: 2.4e5, 16384: 2.4e5}}
+_RATE_GUESS = {"jaxbiped": {1: 4e4, 64: 7e5, 256: 9e5, 1024: 1.1e6, 4096: 1.2e6, 16384: 1.2e6},
+               "mujoco": {1: 6.5e4, 64: 1.8e5, 256: 1.8e5, 1024: 1.8e5, 4096: 1.8e5, 16384: 1.8e5}}
 _RESULT = "BENCH_RESULT "
 RECORD_FIELDS = ("engine", "dtype", "batch", "env_steps_per_s", "compile_s", "peak_rss_mb", "n_steps")
 
@@ -162,24 +176,36 @@ def _jaxbiped_session(spec):
 
     def one_step_cost():
         # One unbatched step of evaluate's loop body, new state kept (evaluate with n_steps = 1 would let XLA
-        # drop the dynamics: the metrics of a step read only its input state).
-        def one(s, acc):
-            s_new, out = pipeline.step(cfg0, params, s)
-            acc = metrics.update(acc, params, out, jnp.zeros((), bool))
+        # drop the dynamics: the metrics of a step read only its input state). Parameters are runtime data.
+        def one(p, s, acc):
+            s_new, out = pipeline.step(cfg0, p, s)
+            acc = metrics.update(acc, p, out, jnp.zeros((), bool))
             stop = acc.m.fell | acc.m.diverged
             return jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), s, s_new), acc
 
-        return _cost(jax.jit(one).lower(s0, metrics.init(dtype)).compile(), 1)
+        return _cost(pipeline.jit(one).lower(params, s0, metrics.init(dtype)).compile(), 1)
 
-    def build(n_steps):
+    def build(n_steps, n_dev):
         cfg = dataclasses.replace(cfg0, n_steps=n_steps)
+        if spec.get("params", "batched") == "constant":
+            # the default parameters as compile-time constants (XLA folds the zero offsets, the flat ground...)
+            def run_c(force, angle, start, s):
+                push = dataclasses.replace(params.push, force=force, angle=angle, start=start,
+                                           duration=jnp.asarray(0.1, dtype))
+                return metrics.evaluate(cfg, dataclasses.replace(params, push=push), s)
 
-        def run(force, angle, start, s):
-            push = dataclasses.replace(params.push, force=force, angle=angle, start=start,
-                                       duration=jnp.asarray(0.1, dtype))
-            return metrics.evaluate(cfg, dataclasses.replace(params, push=push), s)
+            return pipeline.jit(jax.vmap(run_c, (0, 0, 0, None)))
 
-        return jax.jit(jax.vmap(run, (0, 0, 0, None)))
+        # as a sweep runs it: every parameter is runtime data, one value per env
+        def run(p, s):
+            return metrics.evaluate(cfg, p, s)
+
+        if n_dev <= 1:
+            return pipeline.jit(jax.vmap(run))
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        sh = NamedSharding(Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",)), PartitionSpec("batch"))
+        return pipeline.jit(jax.vmap(run), in_shardings=sh, out_shardings=sh)
 
     def inputs(batch, n_steps):
         rng = np.random.default_rng(batch)
@@ -187,7 +213,22 @@ def _jaxbiped_session(spec):
         force = rng.uniform(0.0, PUSH_MAX_N, batch)
         angle = np.where(rng.random(batch) < 0.5, 0.0, np.pi) + rng.uniform(-0.3, 0.3, batch)
         start = t0 + rng.uniform(0.0, 0.5 * span, batch)
-        return tuple(jnp.asarray(a, dtype) for a in (force, angle, start)) + (s0,)
+        push = tuple(jnp.asarray(a, dtype) for a in (force, angle, start))
+        if spec.get("params", "batched") == "constant":
+            return push + (s0,)
+        pb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), params)
+        pb = dataclasses.replace(pb, push=dataclasses.replace(pb.push, force=push[0], angle=push[1], start=push[2],
+                                                               duration=jnp.full(batch, 0.1, dtype)))
+        sb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), s0)
+        return pb, sb
+
+    def n_devices(batch):
+        # the batch sharded over the local devices (the CLI makes one CPU device per core), as sweeps do; a
+        # batch that does not divide runs on one device
+        if spec.get("params", "batched") == "constant":
+            return 1
+        n = int(spec.get("n_devices") or len(jax.local_devices()))
+        return n if batch % n == 0 else 1
 
     cache = {}  # batch -> the compiled call, reused when a batch is measured again (interleaved rounds)
 
@@ -198,7 +239,7 @@ def _jaxbiped_session(spec):
         for attempt in range(2):
             args = inputs(batch, n_steps)
             tc = time.perf_counter()
-            compiled = build(n_steps).lower(*args).compile()
+            compiled = build(n_steps, n_devices(batch)).lower(*args).compile()
             compile_s = time.perf_counter() - tc
             tf = time.perf_counter()
             m = jax.block_until_ready(compiled(*args))
@@ -225,7 +266,7 @@ def _jaxbiped_session(spec):
                    compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps, first_call_s=first_s,
                    times_s=times, env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu / sum(times),
                    env_steps_per_cpu_s=batch * n_steps * len(times) / cpu, cpu_s=cpu,
-                   controller=controller, xla_flags=os.environ.get("XLA_FLAGS", ""),
+                   controller=controller, xla_flags=os.environ.get("XLA_FLAGS", ""), n_devices=n_devices(batch),
                    backend=jax.default_backend(), jax_version=jax.__version__,
                    fell_fraction=float(np.mean(np.asarray(m.fell))),
                    diverged_fraction=float(np.mean(np.asarray(m.diverged))),
@@ -328,10 +369,10 @@ class _Worker:
     """A worker process (fresh interpreter) that measures one batch size per request, so that the engines can
     be measured batch by batch, close in time (under the same load from other processes)."""
 
-    def __init__(self, kind, spec, xla_flags=None):
+    def __init__(self, kind, spec, env_extra=None):
         env = dict(os.environ)
-        if xla_flags is not None:
-            env["XLA_FLAGS"] = xla_flags
+        for k, v in (env_extra or {}).items():
+            env[k] = (env.get(k, "") + " " + v).strip() if k == "XLA_FLAGS" else v
         self.name = f"{kind} {spec.get('dtype', '')} {spec.get('experiment', '')}".strip()
         self.error = None
         cmd = [sys.executable, "-m", "jaxbiped.bench", "--worker", kind, json.dumps(spec)]
@@ -372,21 +413,19 @@ class _Worker:
 
 
 def _flag_experiment(base, state_file, log, rounds=FLAG_ROUNDS):
-    """jaxbiped float32 at batch FLAG_BATCH under each XLA_FLAGS variant (one process each, XLA reads the flags
-    at start) and with the PD controller: all compiled first, then timed in ``rounds`` interleaved rounds so
-    that the variants share the same background load; one record per variant with the times of all rounds."""
-    prior = os.environ.get("XLA_FLAGS", "")
-    variants = [(f"xla_flags:{name}", "walk", (prior + " " + fl).strip()) for name, fl in FLAG_VARIANTS]
-    variants.append(("controller:pd", "pd", prior))
+    """jaxbiped float32 at batch FLAG_BATCH under each of ``VARIANTS`` (one process each: XLA reads its flags
+    at start): all compiled first, then timed in ``rounds`` interleaved rounds so that the variants share the
+    same background load; one record per variant with the times of all rounds."""
     workers, recs, errors = [], {}, []
     try:
-        for experiment, controller, fl in variants:
-            log(f"{experiment}: XLA_FLAGS={fl!r}, controller {controller}, float32 batch {FLAG_BATCH}")
+        for name, env, change in VARIANTS:
+            experiment = f"variant:{name}"
+            log(f"{experiment}: environment {env or '(unchanged)'}, spec {change or '(unchanged)'}, float32 batch "
+                f"{FLAG_BATCH}")
             workers.append((experiment, _Worker("jaxbiped", dict(base, dtype="float32", state_file=state_file,
-                                                                 experiment=experiment, controller=controller),
-                                                xla_flags=fl)))
+                                                                 experiment=experiment, **change), env)))
         for k in range(rounds):
-            log(f"flag experiment: round {k + 1} of {rounds}")
+            log(f"variants: round {k + 1} of {rounds}")
             for experiment, w in workers:
                 rec = w.ask({"batch": FLAG_BATCH})
                 if rec is None:
@@ -401,6 +440,7 @@ def _flag_experiment(base, state_file, log, rounds=FLAG_ROUNDS):
                 rec["cpu_util"] = rec["cpu_s"] / sum(rec["times_s"])
                 rec["env_steps_per_cpu_s"] = n * len(rec["times_s"]) / rec["cpu_s"]
                 rec["rounds"] = k + 1
+                rec["variant_env"] = dict(next(v[1] for v in VARIANTS if f"variant:{v[0]}" == experiment))
                 recs[experiment] = rec
     finally:
         for _, w in workers:
@@ -462,12 +502,12 @@ def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, t
             errors += errs
     mj = {r["batch"]: r["env_steps_per_s"] for r in records if r["engine"] == "mujoco"}
     mj_cpu = {r["batch"]: r["env_steps_per_cpu_s"] for r in records if r["engine"] == "mujoco"}
-    default = next((r for r in records if r["experiment"] == "xla_flags:default"), None)
+    default = next((r for r in records if r["experiment"] == "variant:package"), None)
     for r in records:
         if r["engine"] == "jaxbiped":
             r["ratio"] = r["env_steps_per_s"] / mj[r["batch"]] if r["batch"] in mj else None
             r["ratio_per_cpu_s"] = r["env_steps_per_cpu_s"] / mj_cpu[r["batch"]] if r["batch"] in mj_cpu else None
-            if r["experiment"].startswith(("xla_flags:", "controller:")) and default:
+            if r["experiment"].startswith("variant:") and default:
                 r["speedup_vs_default_flags"] = r["env_steps_per_s"] / default["env_steps_per_s"]
                 r["speedup_per_cpu_s_vs_default_flags"] = r["env_steps_per_cpu_s"] / default["env_steps_per_cpu_s"]
     for e in errors:
@@ -500,16 +540,16 @@ def format_table(records):
             lines.append(f"| {r['engine']} | {r['dtype']} | {r['batch']} | {r['n_steps']} | "
                          f"{r['env_steps_per_s']:.3g} | {best} | {util} | {per_cpu} | {r['compile_s']:.2f} | "
                          f"{r['peak_rss_mb']:.0f} | {flops} | {ratio} | {ratio_cpu} |")
-    fl = [r for r in records if r["experiment"].startswith(("xla_flags:", "controller:"))]
+    fl = [r for r in records if r["experiment"].startswith("variant:")]
     if fl:
         lines.append("")
         rounds = max(r.get("rounds", 1) for r in fl)
         calls = max(len(r.get("times_s", ())) for r in fl)
-        lines.append(f"XLA CPU flags, jaxbiped float32 batch {FLAG_BATCH} (each variant in its own process; "
-                     f"{rounds} interleaved round(s), {calls} timed calls in all):")
+        lines.append(f"Variants, jaxbiped float32 batch {FLAG_BATCH} (each in its own process; {rounds} interleaved "
+                     f"round(s), {calls} timed calls in all; 'package' is what sweeps run):")
         lines.append("")
-        lines.append("| variant | XLA_FLAGS | env-steps/s (median) | vs default | best of repeats | cores busy "
-                     "| env-steps per CPU-s | vs default per CPU-s | compile s | HLO flops/env-step |")
+        lines.append("| variant | changed | env-steps/s (median) | vs package | best of repeats | cores busy "
+                     "| env-steps per CPU-s | vs package per CPU-s | compile s | HLO flops/env-step |")
         lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
         for r in fl:
             sp = r.get("speedup_vs_default_flags")
@@ -517,8 +557,9 @@ def format_table(records):
             flops = r.get("hlo_flops_per_env_step")
             best = f"{r['env_steps_per_s_best']:.3g}" if r.get("env_steps_per_s_best") else ""
             name = r["experiment"].split(":", 1)[1]
-            name = name if r["experiment"].startswith("xla_flags:") else f"{name} controller (not walking)"
-            lines.append(f"| {name} | `{r['xla_flags'] or '(none)'}` | "
+            what = next((", ".join([f"{k}={v}" for k, v in env.items()] + [f"{k}={v}" for k, v in ch.items()])
+                         for n, env, ch in VARIANTS if n == name), "")
+            lines.append(f"| {name} | `{what or '-'}` | "
                          f"{r['env_steps_per_s']:.3g} | {f'{sp:.2f}x' if sp else ''} | {best} | "
                          f"{r.get('cpu_util', float('nan')):.2f} | {r.get('env_steps_per_cpu_s', float('nan')):.3g} | "
                          f"{f'{sp_cpu:.2f}x' if sp_cpu else ''} | {r['compile_s']:.2f} | {f'{flops:.0f}' if flops else ''} |")

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -323,10 +324,43 @@ def build_parser():
     return p
 
 
+MAX_CPU_DEVICES = 8
+
+
+def cpu_devices_flag(environ=None):
+    """Split the host CPU into one XLA device per core (at most ``MAX_CPU_DEVICES``) unless the user chose:
+    returns the XLA_FLAGS value to use (the environment's, or it plus
+    ``--xla_force_host_platform_device_count=N``).
+
+    Why: XLA's CPU runtime spreads one program's small kernels over the cores poorly (a step is ~250 kernels of
+    a few microseconds); sweeps and the benchmark shard their batch over the local devices instead, one shard
+    per core. Measured on 2 cores, batch 4096 float32: 1.09 -> 1.53 M env-steps/s (see the README). Outcomes are
+    the same and floats agree to round-off (tests/test_sweep.py). Set JAXBIPED_CPU_DEVICES=1 to keep one device,
+    or put the flag in XLA_FLAGS yourself. Only the CPU platform is affected; it must be set before JAX creates
+    its backend, which is why the CLI does it first thing."""
+    env = os.environ if environ is None else environ
+    flags = env.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags:
+        return flags
+    raw = env.get("JAXBIPED_CPU_DEVICES")
+    if raw is None:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        n = min(n, MAX_CPU_DEVICES)
+    else:
+        try:
+            n = int(raw)
+        except ValueError:
+            raise UsageError(f"JAXBIPED_CPU_DEVICES must be a whole number >= 1, got {raw!r}")
+        if n < 1:
+            raise UsageError(f"JAXBIPED_CPU_DEVICES must be a whole number >= 1, got {raw!r}")
+    return (flags + f" --xla_force_host_platform_device_count={n}").strip() if n > 1 else flags
+
+
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        os.environ["XLA_FLAGS"] = cpu_devices_flag()
         args.func(args)
     except UsageError as e:
         print(f"jaxbiped {args.command}: error: {e}", file=sys.stderr)

@@ -12,8 +12,13 @@ gyroscopic term). The two legs couple only through the base, so M has the block 
     M = [ B_L' C_L  0   ]      C = leg block (3x3)
         [ B_R' 0    C_R ]
 
-and forward dynamics is a Schur complement on the base with three 3x3 Cholesky solves, unrolled into
-elementwise arithmetic (vectorizes over a batch; no LAPACK call per environment).
+and forward dynamics is a Schur complement on the base with three 3x3 Cholesky solves. Everything is written
+entry by entry on scalars (``jaxbiped.soa``): under ``vmap`` each operation is one (batch,) vector operation,
+structural zeros cost nothing, and the levels of the solve are staged so that XLA computes each entry once
+(measured, forward dynamics alone at batch 4096 float32: 11.5k -> 2.6k HLO flops per env and 1.0 -> 2.1 M
+env-steps/s against the earlier (batch, 2, 3, 3)-array version). ``blocks``/``solve_blocks`` accept arrays or
+the nested lists of ``blocks_s``; the mass matrix and bias are computed once per step and shared with the
+controller.
 
 In the paper's notation (Eqs. (1)-(3)), for the constrained leg c and the unconstrained leg u:
 H = C, G = B' (leg rows, base columns), Q = B, R = A, n = leg part of b, g = base part of b, and with the foot

@@ -24,6 +24,7 @@ flight and ``--resume`` continues. At the end the labeled N-D dataset (dims = ax
 """
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import math
@@ -532,6 +533,23 @@ def evaluator(cfg, n_dev=1, warm=False):
     return _EVAL_CACHE[key]
 
 
+def _compile_evaluator(fn, spec, cols, pad_to, cfg, warm):
+    """(compiled evaluator for one padded chunk, seconds it took). Only shapes are needed: the start states'
+    shapes come from ``initial_state``, so this can run before the warm-start walk exists."""
+    import jax
+
+    from jaxbiped import pipeline
+
+    t0 = time.time()
+    params = _pad(build_params(spec, cols, slice(0, min(spec.chunk_size, spec.n_runs))), pad_to)
+    args = (params,)
+    if warm:
+        states = jax.eval_shape(jax.vmap(lambda p: pipeline.initial_state(cfg, p, pipeline.walk_initial_pose(p))),
+                                params)
+        args = (params, states)
+    return fn.lower(*args).compile(), time.time() - t0
+
+
 def nominal_prefix(spec: Spec, n_steps):
     """The walk without push and compensator, from standing: (states, d_max) with states a State whose leaves
     have a leading axis of n_steps (the state at t = i dt, before step i) and d_max the largest |d| of the
@@ -698,6 +716,15 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
     n_dev = len(jax.local_devices()) if n_devices is None else n_devices
     pad_to = -(-spec.chunk_size // n_dev) * n_dev  # each chunk is padded to a multiple of the device count
     warm = spec.warm_start > 0
+    cfg = pipeline.Config(dt=spec.dt, n_steps=int(round(spec.duration / spec.dt)), record_every=1)
+    fn = evaluator(cfg, n_dev, warm)
+    if process_index == 0 and not resume and Path(out).exists():  # before the compile starts: fail at once
+        raise SpecError(f"output {str(out)!r} exists; pass --resume to continue it or choose another path")
+    # Compile the evaluator (from the chunks' shapes alone) in a thread while the warm-start walk below
+    # compiles and runs: XLA compiles outside the GIL, and the two compilations are most of a small sweep's time.
+    pool = concurrent.futures.ThreadPoolExecutor(1)
+    compiling = pool.submit(_compile_evaluator, fn, spec, cols, pad_to, cfg, warm)
+    pool.shutdown(wait=False)
     if warm:
         # Warm start: every run walks the same way until its push (only push.* and comp.* vary, and the
         # compensator is idle in the undisturbed walk), so the walk is simulated once and each run starts from
@@ -745,9 +772,6 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
                 raise SpecError(f"output {str(out)!r} is being written by another sweep (pid {pid}); wait for it")
             lock.write_text(str(os.getpid()))  # stale lock of a killed run
     try:
-        cfg = pipeline.Config(dt=spec.dt, n_steps=int(round(spec.duration / spec.dt)), record_every=1)
-        fn = evaluator(cfg, n_dev, warm)
-
         def inputs(sl):
             params = build_params(spec, cols, sl)
             if not warm:
@@ -761,22 +785,18 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
                   f"before, {len(todo)} to run here", file=sys.stderr)
         if max_chunks is not None:
             todo = todo[:max_chunks]
-        compile_s = 0.0
-        if todo:
-            # compile ahead of the first chunk, so that compile time and simulation speed are reported apart
-            t_c = time.time()
-            sl0 = slice(todo[0] * spec.chunk_size, min((todo[0] + 1) * spec.chunk_size, spec.n_runs))
-            fn.lower(*inputs(sl0)).compile()
-            compile_s = time.time() - t_c
-            if progress:
-                print(f"compiled in {compile_s:.1f} s", file=sys.stderr)
+        # compiled ahead of the first chunk, so that compile time and simulation speed are reported apart
+        compiled, compile_s = compiling.result()
+        if todo and progress:
+            print(f"compiled in {compile_s:.1f} s (alongside the warm start)" if warm else
+                  f"compiled in {compile_s:.1f} s", file=sys.stderr)
         t_start = time.time()
         n_done_runs = 0
         for k, i in enumerate(todo):
             sl = slice(i * spec.chunk_size, min((i + 1) * spec.chunk_size, spec.n_runs))
             args = inputs(sl)
             t0 = time.time()
-            m = jax.block_until_ready(fn(*args))
+            m = jax.block_until_ready(compiled(*args))
             n = sl.stop - sl.start
             res = {name: np.asarray(getattr(m, name))[:n] for name in METRICS}
             store.write_chunk(i, res)

@@ -63,8 +63,8 @@ def test_format_table_and_ratio_columns():
             dict(engine="mujoco", dtype="float64", batch=64, env_steps_per_s=1e5, compile_s=0.1,
                  peak_rss_mb=300.0, n_steps=100, experiment="main"),
             dict(engine="jaxbiped", dtype="float32", batch=4096, env_steps_per_s=3e5, compile_s=5.0,
-                 peak_rss_mb=700.0, n_steps=100, experiment="xla_flags:default", xla_flags="",
+                 peak_rss_mb=700.0, n_steps=100, experiment="variant:package", xla_flags="",
                  speedup_vs_default_flags=1.0, hlo_flops_per_env_step=3000.0)]
     text = bench.format_table(recs)
     assert "| jaxbiped | float32 | 64 | 100 | 2e+05 |" in text and "2.00x" in text
-    assert "| default | `(none)` | 3e+05 | 1.00x |" in text
+    assert "| package | `-` | 3e+05 | 1.00x |" in text

@@ -204,12 +204,16 @@ def test_two_processes_jax_distributed_equal_one(tmp_path):
 
     spec_file = tmp_path / "tiny.toml"
     spec_file.write_text(TINY.format(chunk=2))
-    ref = _arrays(sweep.run_sweep(sweep.load_spec(spec_file), tmp_path / "one.zarr", progress=False))
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    # the single-process reference through the CLI too (the same local devices per process; this test process
+    # has x64 enabled, under which XLA may fuse, and round, the same program differently)
+    subprocess.run([sys.executable, "-m", "jaxbiped", "sweep", str(spec_file), "--out", str(tmp_path / "one.zarr"),
+                    "--quiet", "--no-plot"], check=True, capture_output=True, env=env, timeout=400)
+    ref = _arrays(sweep.open_results(tmp_path / "one.zarr"))
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     out = tmp_path / "two.zarr"
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
     procs = [subprocess.Popen([sys.executable, "-m", "jaxbiped", "sweep", str(spec_file), "--out", str(out),
                                "--quiet", "--no-plot", "--coordinator", f"127.0.0.1:{port}", "--num-processes",
                                "2", "--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
