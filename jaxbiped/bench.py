@@ -2,7 +2,8 @@
 
 What is timed
 -------------
-* ``jaxbiped``: ``jax.jit(jax.vmap(metrics.evaluate))``, exactly what a sweep runs: per env and step the walking
+* ``jaxbiped``: the sweep's evaluator (``metrics.evaluate`` vmapped in blocks, sharded over the local devices),
+  exactly what a sweep runs: per env and step the walking
   controller (impedance control of the GCIPM walk), the ZMP compensator, the compliant ground with its
   tangential anchors, a push, the forward dynamics, semi-implicit Euler and the in-scan robustness metrics.
   The batch starts from one mid-walk state (single support of the first step, reached by a warm-up rollout) and
@@ -196,16 +197,11 @@ def _jaxbiped_session(spec):
 
             return pipeline.jit(jax.vmap(run_c, (0, 0, 0, None)))
 
-        # as a sweep runs it: every parameter is runtime data, one value per env
-        def run(p, s):
-            return metrics.evaluate(cfg, p, s)
+        # as a sweep runs it (the sweep's own evaluator): every parameter is runtime data, one value per env,
+        # the batch sharded over the devices and run in blocks of sweep.BLOCK per device
+        from jaxbiped import sweep
 
-        if n_dev <= 1:
-            return pipeline.jit(jax.vmap(run))
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-        sh = NamedSharding(Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",)), PartitionSpec("batch"))
-        return pipeline.jit(jax.vmap(run), in_shardings=sh, out_shardings=sh)
+        return sweep._evaluator(cfg, n_dev, warm=True)
 
     def inputs(batch, n_steps):
         rng = np.random.default_rng(batch)
@@ -272,8 +268,15 @@ def _jaxbiped_session(spec):
                    diverged_fraction=float(np.mean(np.asarray(m.diverged))),
                    experiment=spec.get("experiment", "main"), loadavg_1m=_loadavg())
         # XLA's cost analysis counts a while loop's body once (not times its trip count): per env-step = / batch.
+        # The program is sharded (the analysis is per device) and runs a device's share in blocks of at most
+        # sweep.BLOCK runs (a loop whose body, one block, is also counted once): per env-step = / block rows.
+        from jaxbiped import sweep
+
+        local = batch // n_devices(batch)
+        nb = -(-local // sweep.BLOCK) if spec.get("params", "batched") != "constant" else 1
+        rows = -(-local // nb)
         loop = " while(" in compiled.as_text()
-        rec.update({f"hlo_{k}_per_env_step": v for k, v in _cost(compiled, batch * (1 if loop else n_steps)).items()})
+        rec.update({f"hlo_{k}_per_env_step": v for k, v in _cost(compiled, rows * (1 if loop else n_steps)).items()})
         _log(f"  jaxbiped {dtype_name:7s} batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "
              f"(n_steps {n_steps}, compile {compile_s:.1f} s, times {', '.join(f'{t:.3f}' for t in times)} s)")
         return rec

@@ -503,22 +503,55 @@ def validate_physics(spec: Spec, cols):
 
 
 # --------------------------------------------------------------------------------------------- runner
+# Runs per block of the evaluator's batch (per device): a device's share of a chunk is run as a sequence of
+# blocks of at most this many runs, each block's whole rollout at once, so that the step's ~250 intermediate
+# arrays stay in cache. Measured, batch 4096 float32 on 2 devices: unblocked (2048 per device) 1.59 M
+# env-steps/s, blocks of 1024 1.68 M, of 512 1.74 M; batch 1024 unblocked (512 per device) 1.74 M.
+BLOCK = 512
+
+
+def block_map(fn, block=BLOCK):
+    """A function of batched arguments (leading axis n, any n) that runs ``fn`` (per run) vmapped over blocks
+    of at most ``block`` runs, one block after the other (``lax.map``); n is padded to a whole number of
+    equal blocks by repeating the last run, and the padding is dropped from the result."""
+    import jax
+    import jax.numpy as jnp
+
+    vfn = jax.vmap(fn)
+
+    def run(*args):
+        n = jax.tree_util.tree_leaves(args)[0].shape[0]
+        nb = -(-n // block)
+        bs = -(-n // nb)
+        if nb == 1:
+            return vfn(*args)
+
+        def blocks(x):
+            x = jnp.concatenate([x, jnp.repeat(x[-1:], nb * bs - n, axis=0)], 0) if nb * bs > n else x
+            return x.reshape((nb, bs) + x.shape[1:])
+
+        out = jax.lax.map(lambda a: vfn(*a), jax.tree_util.tree_map(blocks, args))
+        return jax.tree_util.tree_map(lambda y: y.reshape((nb * bs,) + y.shape[2:])[:n], out)
+
+    return run
+
+
 def _evaluator(cfg, n_dev, warm=False):
     import jax
 
     from jaxbiped import metrics, pipeline
 
     if warm:  # (params, start states) -> metrics
-        fn = jax.vmap(lambda p, s: metrics.evaluate(cfg, p, s))
+        fn = block_map(lambda p, s: metrics.evaluate(cfg, p, s))
     else:
-        fn = jax.vmap(lambda p: metrics.evaluate_from_params(cfg, p))
+        fn = block_map(lambda p: metrics.evaluate_from_params(cfg, p))
     if n_dev <= 1:
         return pipeline.jit(fn)
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+    from jax.sharding import Mesh, PartitionSpec as P
 
-    mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",))  # this process's devices only
-    sh = NamedSharding(mesh, P("batch"))
-    return pipeline.jit(fn, in_shardings=sh, out_shardings=sh)
+    # one shard of the batch per device (this process's devices only); each device runs its shard in blocks
+    mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",))
+    return pipeline.jit(jax.shard_map(fn, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"), check_vma=False))
 
 
 _EVAL_CACHE = {}
