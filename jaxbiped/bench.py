@@ -273,7 +273,8 @@ def _jaxbiped_session(spec):
         from jaxbiped import sweep
 
         local = batch // n_devices(batch)
-        nb = -(-local // sweep.BLOCK) if spec.get("params", "batched") != "constant" else 1
+        blocked = spec.get("params", "batched") != "constant" and n_devices(batch) > 1  # as sweep._evaluator
+        nb = -(-local // sweep.BLOCK) if blocked else 1
         rows = -(-local // nb)
         loop = " while(" in compiled.as_text()
         rec.update({f"hlo_{k}_per_env_step": v for k, v in _cost(compiled, rows * (1 if loop else n_steps)).items()})

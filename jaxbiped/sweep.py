@@ -541,10 +541,14 @@ def _evaluator(cfg, n_dev, warm=False):
 
     from jaxbiped import metrics, pipeline
 
+    # Blocks only with one device per core: a single device spreads every kernel over all cores, and blocks of
+    # 512 make those kernels too small (measured, batch 4096 float32 on one device: 1.10 M unblocked, 0.94 M
+    # in blocks).
+    block = BLOCK if n_dev > 1 else 1 << 62
     if warm:  # (params, start states) -> metrics
-        fn = block_map(lambda p, s: metrics.evaluate(cfg, p, s))
+        fn = block_map(lambda p, s: metrics.evaluate(cfg, p, s), block)
     else:
-        fn = block_map(lambda p: metrics.evaluate_from_params(cfg, p))
+        fn = block_map(lambda p: metrics.evaluate_from_params(cfg, p), block)
     if n_dev <= 1:
         return pipeline.jit(fn)
     from jax.sharding import Mesh, PartitionSpec as P
