@@ -467,8 +467,8 @@ def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, t
     """Run the benchmark; returns (records, errors): the list of records (see the module docstring and
     ``RECORD_FIELDS``) and a list of one-line messages of workers that failed (their records are missing).
 
-    quick: batches 1 and 64, ``QUICK_STEPS`` steps per call, from the initial pose, no flag experiment.
-    flags: run the XLA flag experiment at batch ``FLAG_BATCH`` float32 (default: not quick)."""
+    quick: batches 1 and 64, ``QUICK_STEPS`` steps per call, from the initial pose, no variants.
+    flags: run the variants (``VARIANTS``) at batch ``FLAG_BATCH`` float32 (default: not quick)."""
     if batches is None:
         batches = QUICK_BATCHES if quick else BATCHES
     batches = sorted(set(int(b) for b in batches))
@@ -520,7 +520,7 @@ def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, t
 
 
 def format_table(records):
-    """The main table (engines x dtypes x batches) and the flag experiment, as text."""
+    """The main table (engines x dtypes x batches) and the variants, as text."""
     lines = []
     loads = [r["loadavg_1m"] for r in records if r.get("loadavg_1m") is not None]
     if loads:

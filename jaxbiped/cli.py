@@ -295,13 +295,13 @@ def build_parser():
     s = sub.add_parser("bench", help="throughput of the closed-loop step (vmapped metrics.evaluate) vs MuJoCo",
                        description="Env-steps/s of the full closed-loop sweep step at batch 1..16384 in float32 and "
                                    "float64 (each dtype in a fresh process), MuJoCo's multithreaded rollout of the "
-                                   "exported robot alongside, and an XLA CPU flag experiment at batch 4096.")
+                                   "exported robot alongside, and variants (XLA options, device count, constant parameters, PD controller) at batch 4096.")
     s.add_argument("--json", default=None, metavar="PATH", help="also write the records as a JSON list to PATH")
     s.add_argument("--quick", action="store_true", help="batch 1 and 64, 20 steps per call (a smoke test, seconds)")
     s.add_argument("--batches", type=_int_list("--batches"), default=None,
                    help="comma-separated batch sizes (default 1,64,256,1024,4096,16384)")
     s.add_argument("--dtypes", type=_dtype_list, default=None, help="float32,float64 (default both)")
-    s.add_argument("--no-flags", action="store_true", help="skip the XLA flag experiment")
+    s.add_argument("--no-flags", action="store_true", help="skip the variants at batch 4096")
     s.set_defaults(func=cmd_bench)
 
     s = sub.add_parser("tune", help="tune the compensator's gains by gradient descent through the closed-loop walk",

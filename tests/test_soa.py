@@ -1,0 +1,52 @@
+"""The plumbing of the fast path: stages are the identity, blocked evaluation equals plain vmap, and the CLI's
+CPU-device default obeys the user."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxbiped import cli, soa, sweep
+
+
+def test_stage_is_identity_keeps_structure_dtype_and_python_numbers():
+    x = jnp.arange(3.0, dtype=jnp.float32)
+    tree = {"a": [x[0], x[1], 0.0, 1.0], "b": (x, jnp.array(True)), "w": jnp.where(True, 2.0, 3.0)}
+    out = soa.stage(tree)
+    assert out["a"][2] == 0.0 and isinstance(out["a"][2], float) and isinstance(out["a"][3], float)
+    np.testing.assert_array_equal(out["b"][0], x)
+    assert out["b"][0].dtype == jnp.float32 and bool(out["b"][1])
+    assert jax.typeof(out["w"]).weak_type  # weakly typed leaves pass through (no float64 under x64)
+    # differentiable and vmappable: d/dx sum(stage(x)^2) = 2x
+    g = jax.grad(lambda v: jnp.sum(jnp.stack(soa.stage([v[0] ** 2, v[1] ** 2]))))(jnp.array([1.0, 3.0]))
+    np.testing.assert_allclose(g, [2.0, 6.0])
+    np.testing.assert_allclose(jax.vmap(lambda v: soa.stage([v * 2.0])[0])(jnp.arange(4.0)), [0, 2, 4, 6])
+
+
+def test_solve3_matches_numpy():
+    rng = np.random.default_rng(0)
+    A, b = rng.normal(size=(3, 3)) + 3 * np.eye(3), rng.normal(size=3)
+    np.testing.assert_allclose(jnp.stack(soa.solve3(jnp.asarray(A), jnp.asarray(b))), np.linalg.solve(A, b),
+                               rtol=1e-12)
+
+
+@pytest.mark.parametrize("n", [1, 7, 12])
+def test_block_map_equals_vmap_for_any_batch(n):
+    f = lambda a, b: {"s": jnp.sin(a) * b[0], "v": b * a}  # noqa: E731
+    a = jnp.linspace(0.0, 1.0, n)
+    b = jnp.arange(2.0 * n).reshape(n, 2)
+    ref = jax.vmap(f)(a, b)
+    out = jax.jit(sweep.block_map(f, block=5))(a, b)  # 12 -> 3 blocks of 4; 7 -> 2 of 4 (one padded row)
+    for k in ref:
+        np.testing.assert_allclose(out[k], ref[k], rtol=1e-12)
+        assert out[k].shape == ref[k].shape
+
+
+def test_cpu_devices_flag():
+    assert "count=3" in cli.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": "3"})
+    assert cli.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": "1"}) == ""
+    user = "--xla_force_host_platform_device_count=5"
+    assert cli.cpu_devices_flag({"XLA_FLAGS": user, "JAXBIPED_CPU_DEVICES": "2"}) == user  # the user's flag wins
+    assert cli.cpu_devices_flag({"XLA_FLAGS": "--xla_foo=1", "JAXBIPED_CPU_DEVICES": "2"}).startswith("--xla_foo=1 ")
+    for bad in ("0", "two", "-1"):
+        with pytest.raises(cli.UsageError, match="JAXBIPED_CPU_DEVICES"):
+            cli.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": bad})
