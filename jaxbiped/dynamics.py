@@ -174,7 +174,6 @@ def solve_blocks(blk: Blocks, rhs, damping=None, leg_matrix=None):
                 for leg in range(2):
                     B[leg][i][j] = B[leg][i][j] + leg_matrix[leg][i][3 + j]
                     C[leg][i][j] = C[leg][i][j] + leg_matrix[leg][3 + i][3 + j]
-    r_base = [rhs[i] for i in range(3)]
     # Staged at each level: every staged entry feeds several of the next level's (see jaxbiped.soa).
     A, B, C, rhs = stage((A, B, C, [rhs[i] for i in range(N_Q)]))
     Lc = stage([chol3(C[leg]) for leg in range(2)])
@@ -184,7 +183,7 @@ def solve_blocks(blk: Blocks, rhs, damping=None, leg_matrix=None):
         Cir.append(chol3_solve(Lc[leg], [rhs[sl.start + i] for i in range(3)]))
     CiBt, Cir = stage((CiBt, Cir))
     S = [[A[i][j] - sum(_dot(B[leg][i], CiBt[leg][j]) for leg in range(2)) for j in range(3)] for i in range(3)]
-    rb = [r_base[i] - sum(_dot(B[leg][i], Cir[leg]) for leg in range(2)) for i in range(3)]
+    rb = [rhs[i] - sum(_dot(B[leg][i], Cir[leg]) for leg in range(2)) for i in range(3)]
     S, rb = stage((S, rb))
     a_base = stage(chol3_solve(stage(chol3(S)), rb))
     out = list(a_base)

@@ -128,41 +128,12 @@ def segment_point_scalars(leg, seg, r0, r1):
     return (j[0] + off[0], j[1] + off[1]), off
 
 
-def _chain_mask(seg, dtype):
-    """(4,) which of the 4 rotational joints [pitch, hip, knee, ankle] move a point on segment ``seg``
-    (0 thigh, 1 shank, 2 foot)."""
-    return (jnp.arange(4) <= seg + 1).astype(dtype)
-
-
 def segment_points(kin: LegKin, seg: int, r_local):
     """Points fixed on segment ``seg`` (0 thigh, 1 shank, 2 foot; static) of both legs.
 
     r_local: (n, 2) points in the segment frame. Returns p_rel (2, n, 2) relative to the base origin.
     """
     return kin.joints_rel[:, seg + 1, None, :] + rot(kin.phi[:, seg + 1, None], r_local[None])
-
-
-def segment_point_jacobian(kin: LegKin, seg: int, p_rel):
-    """Local Jacobians (2, n, 2, 6) of points p_rel (2, n, 2) on segment ``seg`` of each leg, over
-    [x, z, pitch, hip, knee, ankle] of that leg."""
-    mask = _chain_mask(seg, p_rel.dtype)
-    r = p_rel[:, :, None, :] - kin.joints_rel[:, None, :, :]  # (2, n, 4, 2)
-    j_rot = perp(r) * mask[None, None, :, None]  # (2, n, 4, 2)
-    eye = jnp.broadcast_to(jnp.eye(2, dtype=p_rel.dtype), p_rel.shape[:2] + (2, 2))
-    return jnp.concatenate([eye, jnp.swapaxes(j_rot, -1, -2)], axis=-1)
-
-
-def segment_point_vp_accel(kin: LegKin, seg: int, p_rel):
-    """Velocity-product accelerations Jdot qd (2, n, 2) of points p_rel on segment ``seg``: the point's
-    acceleration when qdd = 0. For a planar chain each link contributes -omega_k^2 times its span."""
-    chain = kin.joints_rel[:, : seg + 2]  # base origin ... proximal joint of seg
-    spans = jnp.concatenate(
-        [chain[:, 1:] - chain[:, :-1], jnp.zeros_like(chain[:, :1])], axis=1
-    )  # (2, seg+2, 2): base->hip, hip->knee, ...; last filled per point below
-    w2 = kin.omega[:, : seg + 2] ** 2
-    a_joint = -jnp.sum(w2[:, :-1, None] * spans[:, :-1], axis=1)  # (2, 2) at the proximal joint
-    r = p_rel - chain[:, -1, None, :]
-    return a_joint[:, None, :] - w2[:, -1, None, None] * r
 
 
 def leg_jacobian_to_full(J_local, leg: int):
@@ -197,11 +168,6 @@ class FootState(NamedTuple):
     xd: jnp.ndarray
     J: jnp.ndarray
     Jdqd: jnp.ndarray
-
-
-def leg_qd_local(qd):
-    """(2, 6) velocities over [x, z, pitch, hip, knee, ankle] for each leg."""
-    return jnp.stack([jnp.concatenate([qd[:3], qd[s]]) for s in LEG_SLICES])
 
 
 def feet_s(robot: Robot, q, qd, legs=None) -> FootState:

@@ -90,13 +90,6 @@ def stack(nested, like):
     return array(nested, like)
 
 
-def unstack(x, ndim):
-    """The inverse of ``stack`` for the leading ``ndim`` axes of x: nested lists of entries."""
-    if ndim == 0:
-        return x
-    return [unstack(x[i], ndim - 1) for i in range(x.shape[0])]
-
-
 def unstack_like(x):
     """An array (all its axes) or nested lists -> nested lists of scalars."""
     if isinstance(x, (list, tuple)):

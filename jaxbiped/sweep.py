@@ -759,9 +759,17 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
         raise SpecError(f"output {str(out)!r} exists; pass --resume to continue it or choose another path")
     # Compile the evaluator (from the chunks' shapes alone) in a thread while the warm-start walk below
     # compiles and runs: XLA compiles outside the GIL, and the two compilations are most of a small sweep's time.
-    pool = concurrent.futures.ThreadPoolExecutor(1)
-    compiling = pool.submit(_compile_evaluator, fn, spec, cols, pad_to, cfg, warm)
-    pool.shutdown(wait=False)
+    finished = False  # a resumed store with every chunk done needs no compile
+    if resume and Path(out).exists():
+        try:
+            finished = bool(Store(out, spec, True).done().all())
+        except SpecError:
+            pass  # reported when the store is opened below
+    compiling = None
+    if not finished:
+        pool = concurrent.futures.ThreadPoolExecutor(1)
+        compiling = pool.submit(_compile_evaluator, fn, spec, cols, pad_to, cfg, warm)
+        pool.shutdown(wait=False)
     if warm:
         # Warm start: every run walks the same way until its push (only push.* and comp.* vary, and the
         # compensator is idle in the undisturbed walk), so the walk is simulated once and each run starts from
@@ -823,7 +831,7 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
         if max_chunks is not None:
             todo = todo[:max_chunks]
         # compiled ahead of the first chunk, so that compile time and simulation speed are reported apart
-        compiled, compile_s = compiling.result()
+        compiled, compile_s = compiling.result() if compiling is not None else (None, 0.0)
         if todo and progress:
             print(f"compiled in {compile_s:.1f} s (alongside the warm start)" if warm else
                   f"compiled in {compile_s:.1f} s", file=sys.stderr)
