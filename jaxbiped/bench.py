@@ -274,8 +274,7 @@ def _jaxbiped_session(spec):
 
         local = batch // n_devices(batch)
         blocked = spec.get("params", "batched") != "constant" and n_devices(batch) > 1  # as sweep._evaluator
-        nb = -(-local // sweep.BLOCK) if blocked else 1
-        rows = -(-local // nb)
+        rows = sweep.block_shape(local, sweep.BLOCK if blocked else 1 << 62)[1]
         loop = " while(" in compiled.as_text()
         rec.update({f"hlo_{k}_per_env_step": v for k, v in _cost(compiled, rows * (1 if loop else n_steps)).items()})
         _log(f"  jaxbiped {dtype_name:7s} batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "

@@ -90,6 +90,35 @@ def sole_points(robot: Robot, q, qd, legs, n: int) -> ContactPoints:
     return soa.stack_fields(sole_points_s(robot, q, qd, legs, n), q[0])
 
 
+def sole_frame_s(robot: Robot, q, legs, feet, n: int):
+    """The hot path's sole points: (ContactPoints with p, v as nested lists of scalars and J None, R) where
+    R[leg][i] = (r_x, r_z) is point i's offset in W from its foot's reference point (the sole point below the
+    ankle) [m]. The points are rigid on the foot, so with the foot's velocity v_f and angular rate omega,
+    v_i = v_f + omega (r_z, -r_x), and every point Jacobian is J_i = T(r_i) G with G the foot's 3 x 6 Jacobian
+    (``kinematics.feet_s``) and T(r) = [[1, 0, r_z], [0, 1, -r_x]]: the generalized forces and the damping
+    matrix then follow from G and per-foot sums (``wrench_generalized_forces_s``, ``damping_matrix_feet_s``),
+    with no per-point Jacobian (same values as ``sole_points_s`` and the per-point sums, to round-off).
+    legs: ``kinematics.leg_scalars``; feet: ``kinematics.feet_s`` (scalars or arrays)."""
+    r = kin_.sole_points_local(robot, n)
+    P, V, R = [], [], []
+    for li, leg in enumerate(legs):
+        c, s = leg["cs"][3]
+        pf, _ = kin_.segment_point_scalars(leg, 2, 0.0, -robot.ankle_height)  # relative to the base origin
+        vx, vz, om = feet.xd[li][0], feet.xd[li][1], feet.xd[li][2]
+        Pl, Vl, Rl = [], [], []
+        for i in range(n):
+            # all sole points lie on the line z = -ankle_height of the foot frame, as the reference point does:
+            # the offset in the foot frame is (x_i, 0), in W R(phi) (x_i, 0) = x_i (c, -s)
+            rx, rz = c * r[i, 0], -s * r[i, 0]
+            Pl.append([q[0] + (pf[0] + rx), q[1] + (pf[1] + rz)])  # relative first (see kinematics)
+            Vl.append([vx + om * rz, vz - om * rx])
+            Rl.append([rx, rz])
+        P.append(Pl)
+        V.append(Vl)
+        R.append(Rl)
+    return ContactPoints(P, V, None), R
+
+
 class ContactForces(NamedTuple):
     """Result of the ground model.
 
@@ -246,6 +275,53 @@ def foot_wrench(pts: ContactPoints, f, p_ref):
     """Per-foot contact wrench (2, 3) = (F_x, F_z, M_y) about the foot reference points p_ref (2, 2) [N, N m]
     (see ``foot_wrench_s``)."""
     return soa.stack(foot_wrench_s(pts, f, p_ref), pts.p[0][0][0])
+
+
+def foot_wrench_offsets_s(R, f):
+    """Per-foot contact wrench [leg] = [F_x, F_z, M_y] about the feet's reference points, from the points'
+    offsets R[leg][i] = (r_x, r_z) from them (``sole_frame_s``) and the forces f[leg][i], as scalars [N, N m].
+    Equals ``foot_wrench_s`` with p_ref the reference points, without the rounding of p_i - p_ref."""
+    out = []
+    for leg in range(2):
+        Fx, Fz, My = 0.0, 0.0, 0.0
+        for (rx, rz), (fx, fz) in zip(R[leg], f[leg]):
+            Fx, Fz, My = soa.add(Fx, fx), soa.add(Fz, fz), soa.add(My, rz * fx - rx * fz)
+        out.append([Fx, Fz, My])
+    return out
+
+
+def wrench_generalized_forces_s(G, W):
+    """Local generalized forces of each leg from its foot wrench: G[leg]^T W[leg], with G[leg] the foot's
+    Jacobian rows (x, z, angle; each 6 scalars over [x, z, pitch, hip, knee, ankle]) and W[leg] = (F_x, F_z,
+    M_y) about the foot's reference point. Equals ``generalized_forces_s`` (sum_i J_i^T f_i, J_i = T(r_i) G).
+    Returns lists [leg][6] of scalars [N, N m]."""
+    return [[soa.dot([G[leg][r][k] for r in range(3)], W[leg]) for k in range(6)] for leg in range(2)]
+
+
+def damping_matrix_feet_s(G, R, C):
+    """``damping_matrix_s`` from the feet's Jacobians G[leg] (3 rows of 6) and the points' offsets R
+    (``sole_frame_s``): sum_i J_i^T C_i J_i = G^T (sum_i T_i^T C_i T_i) G with T_i = [[1, 0, r_z],
+    [0, 1, -r_x]], so each point adds to one symmetric 3 x 3 matrix per foot and G enters once (about 40 %
+    fewer operations than the sum over 6-column point Jacobians). Returns nested lists [leg][6][6]."""
+    out = []
+    for leg in range(2):
+        k00 = k01 = k11 = k02 = k12 = k22 = 0.0
+        for (rx, rz), Ci in zip(R[leg], C[leg]):
+            cxx, cxz, czz = Ci[0][0], Ci[0][1], Ci[1][1]
+            u = cxx * rz - cxz * rx  # (C T)[0][2]
+            w = cxz * rz - czz * rx  # (C T)[1][2]
+            k00, k01, k11 = soa.add(k00, cxx), soa.add(k01, cxz), soa.add(k11, czz)
+            k02, k12, k22 = soa.add(k02, u), soa.add(k12, w), soa.add(k22, rz * u - rx * w)
+        K3 = soa.stage([[k00, k01, k02], [k01, k11, k12], [k02, k12, k22]])
+        g = G[leg]
+        U = soa.stage([[soa.dot([K3[r][s] for s in range(3)], [g[s][k] for s in range(3)]) for k in range(6)]
+                       for r in range(3)])  # K3 G
+        K = [[None] * 6 for _ in range(6)]
+        for j in range(6):
+            for k in range(j, 6):
+                K[j][k] = K[k][j] = soa.dot([g[r][j] for r in range(3)], [U[r][k] for r in range(3)])
+        out.append(K)
+    return out
 
 
 def zmp(pts: ContactPoints, f, eps=1e-6):

@@ -315,11 +315,12 @@ def _step(cfg: Config, params: Params, state: State):
         feet_l = stage(kin_.feet_s(robot, q, qd, legs))
     with jax.named_scope("contact"):
         # 1. ground contact (the controller reads the measured foot wrenches)
-        pts = stage(contact.sole_points_s(robot, q, qd, legs, cfg.n_contacts))
+        # the sole points from the feet's frames: per-point Jacobians are never formed (contact.sole_frame_s)
+        pts, R = stage(contact.sole_frame_s(robot, q, legs, feet_l, cfg.n_contacts))
         cf = stage(contact.forces_s(params.ground, pts, state.anchor))
-        Q_c = contact.generalized_forces_s(pts, cf.f)  # [leg][6]
-        p_ref = [feet_l.x[leg][:2] for leg in range(2)]
-        wrench = soa.stack(contact.foot_wrench_s(pts, cf.f, p_ref), q[0])  # (2, 3)
+        W = stage(contact.foot_wrench_offsets_s(R, cf.f))  # [leg] (F_x, F_z, M_y) about the reference points
+        Q_c = contact.wrench_generalized_forces_s(feet_l.J, W)  # [leg][6]
+        wrench = soa.stack(W, q[0])  # (2, 3)
         x_zmp, x_feet, fz_tot, fz = contact.zmp(pts, cf.f)
     with jax.named_scope("compensator"):
         # 2. ZMP compensator: the support foot's own ZMP relative to its sole centre (the paper measures the
@@ -362,7 +363,7 @@ def _step(cfg: Config, params: Params, state: State):
         Q += [Q_push[3 + 3 * leg + i] + Q_c[leg][3 + i] + tau[3 * leg + i] for leg in range(2) for i in range(3)]
         damping = jnp.concatenate([jnp.zeros(3, q.dtype), robot.joint_damping + kd])
         Q = jnp.stack(Q)
-        Kc = stage(contact.damping_matrix_s(pts, cf.C))
+        Kc = stage(contact.damping_matrix_feet_s(feet_l.J, R, cf.C))
         q_new, qd_new, _ = integrator.semi_implicit_euler(robot, q, qd, Q, damping, cfg.dt, contact_damping=Kc,
                                                           blk=blk)
     heel, toe = [pts.p[leg][0] for leg in range(2)], [pts.p[leg][-1] for leg in range(2)]

@@ -508,12 +508,30 @@ def validate_physics(spec: Spec, cols):
 # arrays stay in cache. Measured, batch 4096 float32 on 2 devices: unblocked (2048 per device) 1.59 M
 # env-steps/s, blocks of 1024 1.68 M, of 512 1.74 M; batch 1024 unblocked (512 per device) 1.74 M.
 BLOCK = 512
+# Rows per block are rounded up to a multiple of this where that pads by at most 1/8: XLA's CPU loops then
+# have no remainder, and each of the step's ~270 kernels compiles to a vector loop alone, without the
+# vectorized epilogue and scalar remainder loops LLVM emits for an odd trip count. Measured on the default
+# map's program (2 devices, 510 -> 512 rows each): XLA compile 5.84 -> 4.97 s, run the same.
+ALIGN = 32
 
 
-def block_map(fn, block=BLOCK):
+def block_shape(n, block=BLOCK, align=ALIGN):
+    """(number of blocks, rows per block) in which ``block_map`` runs a batch of n runs: the fewest blocks
+    of at most ``block`` rows, of equal size, rounded up to a multiple of ``align`` rows where that pads by
+    at most n / 8 and stays within ``block``."""
+    nb = -(-n // block)
+    bs = -(-n // nb)
+    aligned = -(-bs // align) * align
+    if aligned <= block and 8 * (nb * aligned - n) <= n:
+        bs = aligned
+    return nb, bs
+
+
+def block_map(fn, block=BLOCK, align=ALIGN):
     """A function of batched arguments (leading axis n, any n) that runs ``fn`` (per run) vmapped over blocks
     of at most ``block`` runs, one block after the other (``lax.map``); n is padded to a whole number of
-    equal blocks by repeating the last run, and the padding is dropped from the result."""
+    equal blocks (of rows a multiple of ``align`` where cheap: ``block_shape``) by repeating the last run,
+    and the padding is dropped from the result."""
     import jax
     import jax.numpy as jnp
 
@@ -521,19 +539,35 @@ def block_map(fn, block=BLOCK):
 
     def run(*args):
         n = jax.tree_util.tree_leaves(args)[0].shape[0]
-        nb = -(-n // block)
-        bs = -(-n // nb)
-        if nb == 1:
+        nb, bs = block_shape(n, block, align)
+        if nb * bs == n and nb == 1:
             return vfn(*args)
 
-        def blocks(x):
-            x = jnp.concatenate([x, jnp.repeat(x[-1:], nb * bs - n, axis=0)], 0) if nb * bs > n else x
-            return x.reshape((nb, bs) + x.shape[1:])
+        def pad(x):
+            return jnp.concatenate([x, jnp.repeat(x[-1:], nb * bs - n, axis=0)], 0) if nb * bs > n else x
 
-        out = jax.lax.map(lambda a: vfn(*a), jax.tree_util.tree_map(blocks, args))
+        if nb == 1:
+            return jax.tree_util.tree_map(lambda y: y[:n], vfn(*jax.tree_util.tree_map(pad, args)))
+        out = jax.lax.map(lambda a: vfn(*a),
+                          jax.tree_util.tree_map(lambda x: pad(x).reshape((nb, bs) + x.shape[1:]), args))
         return jax.tree_util.tree_map(lambda y: y.reshape((nb * bs,) + y.shape[2:])[:n], out)
 
     return run
+
+
+def _block_rows(n_dev):
+    # Blocks only with one device per core: a single device spreads every kernel over all cores, and blocks of
+    # 512 make those kernels too small (measured, batch 4096 float32 on one device: 1.10 M unblocked, 0.94 M
+    # in blocks).
+    return BLOCK if n_dev > 1 else 1 << 62
+
+
+def padded_batch(n, n_dev):
+    """The batch a chunk of n runs is padded to before the evaluator of ``n_dev`` devices runs it: a whole
+    number of equal per-device shares, each a whole number of aligned blocks (``block_shape``), so that the
+    program itself pads nothing (padding inside it cost ~0.2 s of compile)."""
+    nb, bs = block_shape(-(-n // n_dev), _block_rows(n_dev))
+    return n_dev * nb * bs
 
 
 def _evaluator(cfg, n_dev, warm=False):
@@ -541,10 +575,7 @@ def _evaluator(cfg, n_dev, warm=False):
 
     from jaxbiped import metrics, pipeline
 
-    # Blocks only with one device per core: a single device spreads every kernel over all cores, and blocks of
-    # 512 make those kernels too small (measured, batch 4096 float32 on one device: 1.10 M unblocked, 0.94 M
-    # in blocks).
-    block = BLOCK if n_dev > 1 else 1 << 62
+    block = _block_rows(n_dev)
     if warm:  # (params, start states) -> metrics
         fn = block_map(lambda p, s: metrics.evaluate(cfg, p, s), block)
     else:
@@ -751,7 +782,7 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
     validate.check(jax.tree_util.tree_map(np.asarray, build_params(spec, cols, slice(None))), spec.dt,
                    duration=None if spec.warm_start else spec.duration)
     n_dev = len(jax.local_devices()) if n_devices is None else n_devices
-    pad_to = -(-spec.chunk_size // n_dev) * n_dev  # each chunk is padded to a multiple of the device count
+    pad_to = padded_batch(spec.chunk_size, n_dev)  # a multiple of the device count, in aligned blocks
     warm = spec.warm_start > 0
     cfg = pipeline.Config(dt=spec.dt, n_steps=int(round(spec.duration / spec.dt)), record_every=1)
     fn = evaluator(cfg, n_dev, warm)

@@ -41,6 +41,26 @@ def test_block_map_equals_vmap_for_any_batch(n):
         assert out[k].shape == ref[k].shape
 
 
+def test_block_shape_aligns_rows_where_cheap():
+    assert sweep.block_shape(510) == (1, 512)  # the default map's share per device: 2 rows of padding
+    assert sweep.block_shape(2048) == (4, 512)
+    assert sweep.block_shape(1000) == (2, 512)
+    assert sweep.block_shape(1) == (1, 1)  # padding 1 -> 32 would cost 31x: left as is
+    assert sweep.block_shape(100, 1 << 62) == (1, 100)  # 128 would pad by more than 1/8
+    assert sweep.block_shape(250, 1 << 62) == (1, 256)
+    assert sweep.block_shape(12, 5) == (3, 4)  # aligned rows would not fit a block of 5
+    assert sweep.padded_batch(1020, 2) == 1024 and sweep.padded_batch(1020, 1) == 1024
+    assert sweep.padded_batch(7, 2) == 8 and sweep.padded_batch(3, 1) == 3
+
+
+def test_block_map_pads_to_aligned_rows():
+    f = lambda a: {"s": jnp.sin(a) * 2.0}  # noqa: E731
+    a = jnp.linspace(0.0, 1.0, 30)
+    out = jax.jit(sweep.block_map(f, block=1 << 62, align=8))(a)  # 30 -> 32 rows inside, 30 out
+    np.testing.assert_allclose(out["s"], np.sin(np.asarray(a)) * 2.0, rtol=1e-6)
+    assert out["s"].shape == (30,)
+
+
 def test_cpu_devices_flag():
     assert "count=3" in cli.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": "3"})
     assert cli.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": "1"}) == ""
