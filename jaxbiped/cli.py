@@ -356,11 +356,54 @@ def cpu_devices_flag(environ=None):
     return (flags + f" --xla_force_host_platform_device_count={n}").strip() if n > 1 else flags
 
 
+_CACHE_OFF = ("", "0", "off", "none", "false", "no")
+CACHE_MAX_BYTES = 1 << 30
+
+
+def compilation_cache_dir(environ=None):
+    """Where the CLI keeps XLA's compiled programs between runs (JAX's persistent compilation cache), or None:
+    ``JAXBIPED_CACHE_DIR`` if set (``off``/``0``/empty: no cache), else ``$XDG_CACHE_HOME/jaxbiped/xla``
+    (default ``~/.cache/jaxbiped/xla``).
+
+    Why: compiling the sweep's program is most of a small sweep's time (the default map's evaluator: ~5.5 s
+    cold on 2 cores, trace and lowering ~1.2 s of it); from the cache the same program loads in ~0.3 s, so a
+    rerun of any sweep configuration, or a sweep of other values on the same axes, compiles in ~1.5 s. A
+    program is found again only when it is the same computation with the same shapes, XLA options and
+    jax/jaxlib version (JAX's cache key), so a cached program is the program XLA would build."""
+    env = os.environ if environ is None else environ
+    raw = env.get("JAXBIPED_CACHE_DIR")
+    if raw is not None:
+        return None if raw.strip().lower() in _CACHE_OFF else Path(raw).expanduser()
+    base = env.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "jaxbiped" / "xla"
+
+
+def enable_compilation_cache(path):
+    """Point JAX's persistent compilation cache at ``path`` (created; an unusable path disables the cache
+    quietly: it only saves time). Programs that compile in under a second are not stored."""
+    if path is None:
+        return False
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+        if not os.access(path, os.W_OK):
+            return False
+    except OSError:
+        return False
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)  # least recently used evicted
+    return True
+
+
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         os.environ["XLA_FLAGS"] = cpu_devices_flag()
+        if args.command != "bench":  # the benchmark reports cold compile times
+            enable_compilation_cache(compilation_cache_dir())
         args.func(args)
     except UsageError as e:
         print(f"jaxbiped {args.command}: error: {e}", file=sys.stderr)

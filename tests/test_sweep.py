@@ -295,3 +295,38 @@ def test_warm_start_equals_runs_from_standing(tmp_path):
     (tmp_path / "bad.toml").write_text(bad)
     with pytest.raises(sweep.SpecError, match="warm_start needs every axis"):
         sweep.load_spec(tmp_path / "bad.toml")
+
+
+def test_compilation_cache_dir_from_environment(tmp_path):
+    from jaxbiped import cli
+
+    assert cli.compilation_cache_dir({"JAXBIPED_CACHE_DIR": str(tmp_path)}) == tmp_path
+    for off in ("off", "0", "", "None"):
+        assert cli.compilation_cache_dir({"JAXBIPED_CACHE_DIR": off}) is None
+    assert cli.compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path)}) == tmp_path / "jaxbiped" / "xla"
+    assert not cli.enable_compilation_cache(None)
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert not cli.enable_compilation_cache(blocker / "sub")  # cannot be created: no cache, no error
+
+
+def test_rerun_loads_compiled_programs_from_cache_with_identical_results(tmp_path):
+    """The CLI stores its compiled programs (JAX's persistent cache); a rerun loads them and gives the same
+    results bit for bit."""
+    spec_file = tmp_path / "tiny.toml"
+    spec_file.write_text(TINY.format(chunk=4))
+    cache = tmp_path / "cache"
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAXBIPED_CACHE_DIR=str(cache))
+    runs = []
+    for name in ("a.zarr", "b.zarr"):
+        r = subprocess.run([sys.executable, "-m", "jaxbiped", "sweep", str(spec_file), "--out", str(tmp_path / name),
+                            "--no-plot"], capture_output=True, text=True, env=env, timeout=400)
+        assert r.returncode == 0, r.stderr[-2000:]
+        runs.append(r.stderr)
+        if name == "a.zarr":
+            entries = sorted(p.name for p in cache.glob("*-cache"))
+            assert any(e.startswith("jit_run") for e in entries), entries  # the evaluator (compiles > 1 s)
+    assert sorted(p.name for p in cache.glob("*-cache")) == entries  # nothing new compiled and stored
+    a, b = _arrays(sweep.open_results(tmp_path / "a.zarr")), _arrays(sweep.open_results(tmp_path / "b.zarr"))
+    for m in sweep.METRICS:
+        np.testing.assert_array_equal(a[m], b[m], err_msg=m)
