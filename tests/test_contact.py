@@ -87,3 +87,38 @@ def test_ground_profile_slope_step_and_bump():
     x = jnp.linspace(0.9, 2.2, 101)
     np.testing.assert_allclose(jax.vmap(jax.grad(lambda x: contact.ground_height(g, x)[0]))(x),
                                contact.ground_height(g, x)[1], atol=1e-9)
+
+
+def test_foot_frame_contact_equals_per_point_jacobians():
+    """The hot path's sole points, generalized forces, foot wrench and damping matrix through the feet's
+    Jacobians (contact.sole_frame_s & co.) equal the per-point Jacobian sums (sum_i J_i^T f_i,
+    sum_i J_i^T C_i J_i) at a random pose and velocity, with random forces and damping matrices."""
+    from jaxbiped import soa
+
+    r = pipeline.default_params().robot
+    rng = np.random.default_rng(0)
+    q = jnp.asarray(model.standing_pose(r, 0.58, x=1.7, dx_feet=(-0.04, 0.05)) + 0.1 * rng.normal(size=9))
+    qd = jnp.asarray(rng.normal(size=9))
+    legs = kinematics.leg_scalars(r, q, qd)
+    feet = kinematics.feet_s(r, q, qd, legs)
+    n = 4
+    ref = contact.sole_points_s(r, q, qd, legs, n)
+    pts, R = contact.sole_frame_s(r, q, legs, feet, n)
+    A = lambda x: np.asarray(soa.stack(x, q[0]))  # noqa: E731
+    np.testing.assert_allclose(A(pts.p), A(ref.p), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(A(pts.v), A(ref.v), rtol=0, atol=1e-12)
+    f = [[[jnp.asarray(rng.normal()), jnp.asarray(rng.normal())] for _ in range(n)] for _ in range(2)]
+    C = []
+    for _ in range(2):
+        Cl = []
+        for _ in range(n):
+            a, b, c = (jnp.asarray(v) for v in rng.normal(size=3))
+            Cl.append([[a, b], [b, c]])
+        C.append(Cl)
+    W = contact.foot_wrench_offsets_s(R, f)
+    np.testing.assert_allclose(A(W), A(contact.foot_wrench_s(ref, f, [feet.x[leg][:2] for leg in range(2)])),
+                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(A(contact.wrench_generalized_forces_s(feet.J, W)),
+                               A(contact.generalized_forces_s(ref, f)), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(A(contact.damping_matrix_feet_s(feet.J, R, C)), A(contact.damping_matrix_s(ref, C)),
+                               rtol=0, atol=1e-12)
