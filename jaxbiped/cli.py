@@ -374,7 +374,12 @@ def compilation_cache_dir(environ=None):
     raw = env.get("JAXBIPED_CACHE_DIR")
     if raw is not None:
         return None if raw.strip().lower() in _CACHE_OFF else Path(raw).expanduser()
-    base = env.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    base = env.get("XDG_CACHE_HOME")
+    if not base:
+        try:
+            base = str(Path.home() / ".cache")
+        except RuntimeError:  # no home directory: no cache
+            return None
     return Path(base) / "jaxbiped" / "xla"
 
 

@@ -511,7 +511,7 @@ BLOCK = 512
 # Rows per block are rounded up to a multiple of this where that pads by at most 1/8: XLA's CPU loops then
 # have no remainder, and each of the step's ~270 kernels compiles to a vector loop alone, without the
 # vectorized epilogue and scalar remainder loops LLVM emits for an odd trip count. Measured on the default
-# map's program (2 devices, 510 -> 512 rows each): XLA compile 5.84 -> 4.97 s, run the same.
+# map's program (2 devices, 510 -> 512 rows each): XLA compile 5.84 -> ~5.0 s, run the same.
 ALIGN = 32
 
 
