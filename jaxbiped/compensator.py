@@ -68,16 +68,20 @@ def return_poly_coeffs(u0, v0, a0, Tr, order):
       c, shape broadcast(inputs) + (6,), c[..., i] multiplies t^i; the cubic has c4 = c5 = 0.
     """
     u0, v0, a0, Tr, order = jnp.broadcast_arrays(*(jnp.asarray(x) for x in (u0, v0, a0, Tr, order)))
+    return jnp.stack(_return_poly_coeffs_s(u0, v0, a0, Tr, order), axis=-1)
+
+
+def _return_poly_coeffs_s(u0, v0, a0, Tr, order):
+    """``return_poly_coeffs`` as a tuple of the 6 coefficients, elementwise (any layout of the inputs)."""
     Tr = jnp.where(Tr > 0, Tr, 1.0)  # guard: Tr <= 0 is invalid input; avoid inf/NaN (and NaN gradients)
     T2, T3 = Tr * Tr, Tr * Tr * Tr
-    zero = jnp.zeros_like(u0)
-    cubic = (u0, v0, -(3 * u0 + 2 * v0 * Tr) / T2, (2 * u0 + v0 * Tr) / T3, zero, zero)
+    cubic = (u0, v0, -(3 * u0 + 2 * v0 * Tr) / T2, (2 * u0 + v0 * Tr) / T3, 0.0, 0.0)
     quintic = (u0, v0, 0.5 * a0,
                -(20 * u0 + 12 * v0 * Tr + 3 * a0 * T2) / (2 * T3),
                (30 * u0 + 16 * v0 * Tr + 3 * a0 * T2) / (2 * T3 * Tr),
                -(12 * u0 + 6 * v0 * Tr + a0 * T2) / (2 * T3 * T2))
     is5 = order > 4.0
-    return jnp.stack([jnp.where(is5, q, c) for q, c in zip(quintic, cubic)], axis=-1)
+    return tuple(jnp.where(is5, q, c) for q, c in zip(quintic, cubic))
 
 
 def return_poly_eval(coeffs, t, Tr):
@@ -86,7 +90,11 @@ def return_poly_eval(coeffs, t, Tr):
     coeffs: (..., 6) from return_poly_coeffs; t, Tr broadcast with coeffs[..., 0].
     Clamped: t >= Tr gives (0, 0, 0); t < 0 gives the polynomial's value at t = 0 (u0, v0, 2 c2).
     """
-    c = [coeffs[..., i] for i in range(6)]
+    return _return_poly_eval_s([coeffs[..., i] for i in range(6)], t, Tr)
+
+
+def _return_poly_eval_s(c, t, Tr):
+    """``return_poly_eval`` from the 6 coefficients as a sequence (elementwise, any layout)."""
     tc = jnp.where(t < 0.0, 0.0, jnp.where(t > Tr, Tr, t))  # not jnp.clip: its gradient is 1/2 at t = 0
     u = c[0] + tc * (c[1] + tc * (c[2] + tc * (c[3] + tc * (c[4] + tc * c[5]))))
     ud = c[1] + tc * (2 * c[2] + tc * (3 * c[3] + tc * (4 * c[4] + tc * 5 * c[5])))
@@ -215,10 +223,11 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     # just closed (double support begins) a_cmd is 0 and the base was still accelerating at cs.udd
     # staged (jaxbiped.soa): the branch flags and the polynomial feed every output of the state machine
     u_a, ud_a, a_cmd, on, trig, act = stage((u_a, ud_a, a_cmd, on, trig, act))
-    coeffs_new = return_poly_coeffs(u_a, ud_a, jnp.where(on, a_cmd, cs.udd), c.t_return, c.order)
-    coeffs = stage(jnp.where(trig, coeffs_new, cs.coeffs))
+    # coefficient by coefficient (the state's coeffs is (6,) per run: its first axis), elementwise throughout
+    coeffs_new = _return_poly_coeffs_s(u_a, ud_a, jnp.where(on, a_cmd, cs.udd), c.t_return, c.order)
+    coeffs = stage([jnp.where(trig, coeffs_new[i], cs.coeffs[i]) for i in range(6)])
     t_trig = jnp.where(trig, t, cs.t_trig)
-    u_r, ud_r, udd_r = stage(return_poly_eval(coeffs, t - t_trig, c.t_return))
+    u_r, ud_r, udd_r = stage(_return_poly_eval_s(coeffs, t - t_trig, c.t_return))
     done = returning & (t - t_trig >= c.t_return)
     stay_act = act & ~trig
     u = jnp.where(stay_act, u_a, jnp.where(trig | returning, u_r, 0.0))
@@ -227,4 +236,4 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     mode = jnp.where(stay_act, 1.0, jnp.where((trig | returning) & ~done, 2.0, 0.0)).astype(cs.mode.dtype)
     zero = jnp.zeros_like(u)
     u, ud, udd = (jnp.where(done, zero, x) for x in (u, ud, udd))
-    return CompState(u, ud, udd, mode, t_trig, coeffs)
+    return CompState(u, ud, udd, mode, t_trig, jnp.stack(coeffs))

@@ -99,7 +99,10 @@ def sole_frame_s(robot: Robot, q, legs, feet, n: int):
     matrix then follow from G and per-foot sums (``wrench_generalized_forces_s``, ``damping_matrix_feet_s``),
     with no per-point Jacobian (same values as ``sole_points_s`` and the per-point sums, to round-off).
     legs: ``kinematics.leg_scalars``; feet: ``kinematics.feet_s`` (scalars or arrays)."""
-    r = kin_.sole_points_local(robot, n)
+    dt_ = robot.sole_length.dtype
+    # x of point i in the foot frame, as kinematics.sole_points_local computes it (same rounding), one scalar
+    # per point: elementwise only, so that the step also runs on batch-last arrays (sweep.batch_last)
+    xs = [(jnp.asarray(i, dt_) / (n - 1) - 0.5) * robot.sole_length - robot.ankle_x for i in range(n)]
     P, V, R = [], [], []
     for li, leg in enumerate(legs):
         c, s = leg["cs"][3]
@@ -109,7 +112,7 @@ def sole_frame_s(robot: Robot, q, legs, feet, n: int):
         for i in range(n):
             # all sole points lie on the line z = -ankle_height of the foot frame, as the reference point does:
             # the offset in the foot frame is (x_i, 0), in W R(phi) (x_i, 0) = x_i (c, -s)
-            rx, rz = c * r[i, 0], -s * r[i, 0]
+            rx, rz = c * xs[i], -s * xs[i]
             Pl.append([q[0] + (pf[0] + rx), q[1] + (pf[1] + rz)])  # relative first (see kinematics)
             Vl.append([vx + om * rz, vz - om * rx])
             Rl.append([rx, rz])

@@ -135,3 +135,33 @@ def evaluate_from_params(cfg, params):
 
     s0 = pipeline.initial_state(cfg, params, pipeline.walk_initial_pose(params))
     return evaluate(cfg, params, s0)
+
+
+def evaluate_batch(cfg, params, state):
+    """``vmap(evaluate)`` for a batch (a leading axis on every leaf of params and state), with the step traced
+    on per-run vectors directly instead of through ``vmap``: every leaf is moved to batch-last layout ((9,)
+    per run -> (9, batch), () -> (batch,)), where the step's entry-by-entry code (``jaxbiped.soa``) does the
+    same elementwise operations on (batch,) vectors that ``vmap`` would produce, without vmap's batching pass
+    and the transposes it inserts (measured: tracing the step 0.74 -> 0.36 s). The metrics update stays
+    vmapped on the step's outputs moved back to batch-first. Same results as ``vmap(evaluate)`` to round-off
+    (tests/test_pipeline.py). Not for gradients (use ``evaluate``)."""
+    from jaxbiped import pipeline, soa
+
+    n = jax.tree_util.tree_leaves(state)[0].shape[0]
+    last = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), t)  # noqa: E731
+    first = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), t)  # noqa: E731
+    P = last(params)
+    vupdate = jax.vmap(update, in_axes=(0, 0, 0, None))
+
+    def body(carry, i):
+        s, acc = carry
+        with soa.batch_last():
+            s_new, out = pipeline._step(cfg, P, s)
+        acc = vupdate(acc, params, first(out), i == 0)
+        stop = acc.m.fell | acc.m.diverged  # (batch,): broadcast along every leaf's last (batch) axis
+        s = jax.tree_util.tree_map(lambda a, b: jnp.where(jnp.broadcast_to(stop, a.shape), a, b), s, s_new)
+        return (s, acc), None
+
+    acc0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), init(state.q.dtype))
+    (_, acc), _ = jax.lax.scan(body, (last(state), acc0), jnp.arange(cfg.n_steps))
+    return acc.m

@@ -91,7 +91,9 @@ class Robot:
 
     @property
     def total_mass(self):
-        return self.m_base + 2.0 * jnp.sum(self.m_seg)
+        # entry by entry over m_seg's first axis (not jnp.sum, which would also sum a batch axis of a
+        # batch-last step, see jaxbiped.soa.batch_last)
+        return self.m_base + 2.0 * (self.m_seg[0] + self.m_seg[1] + self.m_seg[2])
 
 
 def default_robot() -> Robot:

@@ -154,13 +154,21 @@ def push_profile(push: Push, t):
     return up - down
 
 
+def push_generalized_force_s(robot: Robot, push: Push, q, t, cs_pitch=None):
+    """Generalized force of the push, J_point^T F, as 9 scalars (the joint entries are the structural 0.0),
+    and the force (2 scalars) in W [N]. cs_pitch: (cos, sin) of the base pitch q[2] if already computed."""
+    mag = push.force * push_profile(push, t)
+    F = [mag * jnp.cos(push.angle), mag * jnp.sin(push.angle)]
+    c, s = (jnp.cos(q[2]), jnp.sin(q[2])) if cs_pitch is None else cs_pitch
+    rx, rz = soa.rot(c, s, push.point[0], push.point[1])  # the push point relative to the base origin
+    tau_pitch = F[0] * rz - F[1] * rx  # F . perp(r)
+    return [F[0], F[1], tau_pitch] + [0.0] * 6, F
+
+
 def push_generalized_force(robot: Robot, push: Push, q, t):
     """(9,) generalized force of the push, J_point^T F, and the force (2,) in W [N]."""
-    F = push.force * push_profile(push, t) * jnp.stack([jnp.cos(push.angle), jnp.sin(push.angle)])
-    r = kin_.rot(q[2], push.point)
-    tau_pitch = F @ kin_.perp(r)
-    Q = jnp.zeros(9, q.dtype).at[0].set(F[0]).at[1].set(F[1]).at[2].set(tau_pitch)
-    return Q, F
+    Q, F = push_generalized_force_s(robot, push, q, t)
+    return soa.stack(Q, q[0]), jnp.stack(F)
 
 
 class StepOut(NamedTuple):
@@ -335,7 +343,7 @@ def _step(cfg: Config, params: Params, state: State):
         d = jnp.where(right, x_feet[1], x_feet[0]) - x_c
         valid = fz_c > params.comp.f_min
         d = jnp.where(valid, d, 0.0)
-        x0 = q[0] + kin_.rot(q[2], robot.c_base)[0]
+        x0 = q[0] + soa.rot(*legs[0]["cs"][0], robot.c_base[0], robot.c_base[1])[0]  # base CoM x
         # evaluated once per step, and staged: its ~250 selects fed ~9 kernels that each recomputed it
         ref = stage(gait.walk_reference(params.gait, state.t, params.walk_steps))
         phase = ref.phase
@@ -348,20 +356,21 @@ def _step(cfg: Config, params: Params, state: State):
         h_filt = state.h_filt + alpha * (wrench - state.h_filt)
         if cfg.controller == "pd":
             tau, kd = pd_controller(params, state)
-            z = jnp.zeros((), q.dtype)
-            cmd = WalkCommand(jnp.zeros(3, q.dtype), jnp.zeros(3, q.dtype), support, z, z, z, d, ss.astype(q.dtype))
+            z = jnp.zeros_like(q[0])  # (shapes built from q's entries: also right for a batch-last step)
+            cmd = WalkCommand(soa.stack([0.0] * 3, z), soa.stack([0.0] * 3, z), support, z, z, z, d, ss.astype(q.dtype))
         else:
             tau, support, cmd = walk_controller(params, state, feet_l, h_filt, cs, d, ss, ref, blk)
-            kd = jnp.zeros(6, q.dtype)
+            kd = [0.0] * 6
         tau = jnp.clip(tau, -robot.torque_limit, robot.torque_limit)
     with jax.named_scope("push"):
         # 4. push
-        Q_push, f_push = push_generalized_force(robot, params.push, q, state.t)
+        Q_push, f_push = push_generalized_force_s(robot, params.push, q, state.t, legs[0]["cs"][0])
+        f_push = jnp.stack(f_push)
     with jax.named_scope("dynamics"):
         # 5. dynamics and integration
         Q = [Q_push[i] + Q_c[0][i] + Q_c[1][i] for i in range(3)]
         Q += [Q_push[3 + 3 * leg + i] + Q_c[leg][3 + i] + tau[3 * leg + i] for leg in range(2) for i in range(3)]
-        damping = jnp.concatenate([jnp.zeros(3, q.dtype), robot.joint_damping + kd])
+        damping = soa.stack([0.0] * 3 + [robot.joint_damping[i] + kd[i] for i in range(6)], q[0])
         Q = jnp.stack(Q)
         Kc = stage(contact.damping_matrix_feet_s(feet_l.J, R, cf.C))
         q_new, qd_new, _ = integrator.semi_implicit_euler(robot, q, qd, Q, damping, cfg.dt, contact_damping=Kc,

@@ -13,6 +13,8 @@ recomputed the whole mass matrix (measured: forward dynamics 6.3k -> 3.9k HLO fl
 """
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 
@@ -90,11 +92,33 @@ def stack(nested, like):
     return array(nested, like)
 
 
+# Trailing batch axes of every array while a batch-last step is traced (``batch_last``): a per-run scalar is
+# then a (batch,) array, a per-run (k,) vector a (k, batch) array, and ``unstack_like`` stops at them.
+_TRAILING = 0
+
+
+@contextlib.contextmanager
+def batch_last():
+    """Within: arrays carry one trailing batch axis (the hot step traced on (batch,) vectors directly, see
+    ``metrics.evaluate_batch``); ``unstack_like`` leaves it alone, and rank promotion is allowed: a per-run
+    scalar, now (batch,), meets per-run vectors (k, batch) by NumPy's trailing-axis broadcasting, which is
+    the per-run product (under vmap, () times (k,)). A per-run vector that misses its batch axis still fails
+    loudly (its last axis k meets the batch axis) unless the batch is 1 or equals k: the equivalence test
+    runs a batch of 5."""
+    global _TRAILING
+    _TRAILING += 1
+    try:
+        with jax.numpy_rank_promotion("allow"):
+            yield
+    finally:
+        _TRAILING -= 1
+
+
 def unstack_like(x):
-    """An array (all its axes) or nested lists -> nested lists of scalars."""
+    """An array (all its per-run axes) or nested lists -> nested lists of scalars."""
     if isinstance(x, (list, tuple)):
         return [unstack_like(y) for y in x]
-    if hasattr(x, "ndim") and x.ndim > 0:
+    if hasattr(x, "ndim") and x.ndim > _TRAILING:
         return [unstack_like(x[i]) for i in range(x.shape[0])]
     return x
 

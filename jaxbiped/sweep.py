@@ -527,15 +527,16 @@ def block_shape(n, block=BLOCK, align=ALIGN):
     return nb, bs
 
 
-def block_map(fn, block=BLOCK, align=ALIGN):
+def block_map(fn, block=BLOCK, align=ALIGN, batched=False):
     """A function of batched arguments (leading axis n, any n) that runs ``fn`` (per run) vmapped over blocks
     of at most ``block`` runs, one block after the other (``lax.map``); n is padded to a whole number of
     equal blocks (of rows a multiple of ``align`` where cheap: ``block_shape``) by repeating the last run,
-    and the padding is dropped from the result."""
+    and the padding is dropped from the result. batched: ``fn`` already takes and returns a leading batch
+    axis (it is not vmapped here)."""
     import jax
     import jax.numpy as jnp
 
-    vfn = jax.vmap(fn)
+    vfn = fn if batched else jax.vmap(fn)
 
     def run(*args):
         n = jax.tree_util.tree_leaves(args)[0].shape[0]
@@ -576,10 +577,12 @@ def _evaluator(cfg, n_dev, warm=False):
     from jaxbiped import metrics, pipeline
 
     block = _block_rows(n_dev)
+    # The step runs batch-last (metrics.evaluate_batch: traced on per-run vectors, not through vmap).
     if warm:  # (params, start states) -> metrics
-        fn = block_map(lambda p, s: metrics.evaluate(cfg, p, s), block)
+        fn = block_map(lambda p, s: metrics.evaluate_batch(cfg, p, s), block, batched=True)
     else:
-        fn = block_map(lambda p: metrics.evaluate_from_params(cfg, p), block)
+        fn = block_map(lambda p: metrics.evaluate_batch(cfg, p, jax.vmap(
+            lambda q: pipeline.initial_state(cfg, q, pipeline.walk_initial_pose(q)))(p)), block, batched=True)
     if n_dev <= 1:
         return pipeline.jit(fn)
     from jax.sharding import Mesh, PartitionSpec as P

@@ -86,3 +86,84 @@ def test_float32_step_stays_float32_with_x64_enabled():
     with jax.numpy_dtype_promotion("strict"):
         s1, out = jax.jit(lambda p, s: pipeline.step(cfg, p, s))(p, s0)
     assert all(x.dtype in (jnp.float32, jnp.int32, jnp.bool_) for x in jax.tree_util.tree_leaves((s1, out)))
+
+
+def _hetero_batch(n):
+    """n runs that differ in every kind of parameter the step reads (robot masses and lengths, gait, ground,
+    gains, push, compensator kind and order), from standing: a batch layout error (a reduction over the
+    batch, a run reading another's parameters) changes their values."""
+    from jaxbiped import sweep
+
+    p = pipeline.default_params()
+    pb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), p)
+    rng = np.random.default_rng(1)
+
+    def vary(path, rel):  # every entry of the leaf scaled by its own random factor in [1 - rel, 1 + rel]
+        nonlocal pb
+        group, field = path.split(".")
+        obj = getattr(pb, group)
+        x = np.asarray(getattr(obj, field))
+        x = jnp.asarray(x * (1.0 + rel * rng.uniform(-1.0, 1.0, x.shape)))
+        pb = dataclasses.replace(pb, **{group: dataclasses.replace(obj, **{field: x})})
+
+    for path, rel in [("robot.m_seg", 0.1), ("robot.m_base", 0.1), ("robot.l_shank", 0.02), ("gait.T", 0.05),
+                      ("ground.k_n", 0.3), ("ground.mu", 0.2), ("imp.Ku", 0.1)]:
+        vary(path, rel)
+    pb = sweep.set_path(pb, "push.force", jnp.asarray(np.linspace(0.0, 60.0, n)))
+    pb = sweep.set_path(pb, "push.start", jnp.asarray(np.linspace(1.5, 1.7, n)))
+    pb = sweep.set_path(pb, "comp.kind", jnp.asarray(np.arange(n) % 3, float))
+    pb = sweep.set_path(pb, "comp.order", jnp.asarray(np.where(np.arange(n) % 2, 3.0, 5.0)))
+    cfg = pipeline.Config(dt=1e-3, n_steps=1, record_every=1)
+    s0 = jax.vmap(lambda q: pipeline.initial_state(cfg, q, pipeline.walk_initial_pose(q)))(pb)
+    return pb, s0
+
+
+def test_batch_last_evaluate_equals_vmapped_evaluate():
+    """metrics.evaluate_batch (the sweep's path: the step traced on per-run vectors, batch-last) gives the
+    same metrics as vmap(metrics.evaluate), and the same states step by step, for runs that differ in every
+    kind of parameter, over the start transition, a push and the compensator (float64; this test process
+    raises on rank promotion, so a per-run vector meeting a batch-last array unbatched is an error)."""
+    from jaxbiped import metrics, soa
+
+    n = 5
+    pb, s0 = _hetero_batch(n)
+    cfg = pipeline.Config(dt=1e-3, n_steps=2200, record_every=1)
+    ref = jax.jit(jax.vmap(lambda p, s: metrics.evaluate(cfg, p, s)))(pb, s0)
+    got = jax.jit(lambda p, s: metrics.evaluate_batch(cfg, p, s))(pb, s0)
+    assert bool(np.any(np.asarray(ref.fell))) and not bool(np.all(np.asarray(ref.fell)))  # a mixed batch
+    for k in ref._fields:
+        np.testing.assert_allclose(np.asarray(getattr(got, k), float), np.asarray(getattr(ref, k), float),
+                                   rtol=1e-9, atol=1e-12, err_msg=k)
+    # a batch of one (the benchmark's batch 1): (batch,) = (1,) broadcasts with anything, so only values tell
+    one = jax.tree_util.tree_map(lambda x: x[3:4], (pb, s0))
+    got1 = jax.jit(lambda p, s: metrics.evaluate_batch(cfg, p, s))(*one)
+    for k in ref._fields:
+        assert np.shape(getattr(got1, k)) == (1,), k
+        np.testing.assert_allclose(np.asarray(getattr(got1, k), float), np.asarray(getattr(ref, k), float)[3:4],
+                                   rtol=1e-9, atol=1e-12, err_msg=k)
+    # and the step itself, state and outputs, after 1200 steps of both
+    c1 = pipeline.Config(dt=1e-3, n_steps=1, record_every=1)
+    last = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), t)  # noqa: E731
+
+    def run_last(p, s):
+        P = last(p)
+
+        def body(s, _):
+            with soa.batch_last():
+                return pipeline._step(c1, P, s)[0], None
+
+        s = jax.lax.scan(body, last(s), None, length=1200)[0]
+        with soa.batch_last():
+            s_new, out = pipeline._step(c1, P, s)
+        return jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), (s_new, out))
+
+    def run_vmap(p, s):
+        s = jax.lax.scan(lambda s, _: (jax.vmap(lambda p, s: pipeline._step(c1, p, s)[0])(p, s), None), s, None,
+                         length=1200)[0]
+        return jax.vmap(lambda p, s: pipeline._step(c1, p, s))(p, s)
+
+    a, b = jax.jit(run_vmap)(pb, s0), jax.jit(run_last)(pb, s0)
+    for (path, x), y in zip(jax.tree_util.tree_flatten_with_path(a)[0], jax.tree_util.tree_leaves(b)):
+        assert x.shape == y.shape, jax.tree_util.keystr(path)
+        np.testing.assert_allclose(np.asarray(y, float), np.asarray(x, float), rtol=1e-9, atol=1e-9,
+                                   err_msg=jax.tree_util.keystr(path))
