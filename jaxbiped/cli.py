@@ -365,9 +365,10 @@ def compilation_cache_dir(environ=None):
     ``JAXBIPED_CACHE_DIR`` if set (``off``/``0``/empty: no cache), else ``$XDG_CACHE_HOME/jaxbiped/xla``
     (default ``~/.cache/jaxbiped/xla``).
 
-    Why: compiling the sweep's program is most of a small sweep's time (the default map's evaluator: ~5.5 s
-    cold on 2 cores, trace and lowering ~1.2 s of it); from the cache the same program loads in ~0.3 s, so a
-    rerun of any sweep configuration, or a sweep of other values on the same axes, compiles in ~1.5 s. A
+    Why: compiling the sweep's programs is most of a small sweep's time (the default map's evaluator: 4.6 s
+    cold on 2 cores, trace and lowering 0.7 s of it, beside the warm-start walk's program); from the cache a
+    program loads in ~0.3 s, so a rerun of any sweep configuration, or a sweep of other values on the same
+    axes, compiles in ~1 s. A
     program is found again only when it is the same computation with the same shapes, XLA options and
     jax/jaxlib version (JAX's cache key), so a cached program is the program XLA would build."""
     env = os.environ if environ is None else environ

@@ -1,7 +1,8 @@
 """Per-run robustness metrics, accumulated inside the jitted rollout (only small arrays leave it).
 
 ``evaluate(cfg, params, state)`` runs ``cfg.n_steps`` steps of ``pipeline.step`` and folds every step's output
-into a ``Metrics`` accumulator, without recording time series. A sweep is ``vmap`` of it.
+into a ``Metrics`` accumulator, without recording time series. ``evaluate_batch`` is ``vmap`` of it with the step
+traced batch-last (what sweeps run).
 
 Definitions (SI units):
 
