@@ -589,7 +589,68 @@ def _evaluator(cfg, n_dev, warm=False):
 
     # one shard of the batch per device (this process's devices only); each device runs its shard in blocks
     mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",))
-    return pipeline.jit(jax.shard_map(fn, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"), check_vma=False))
+    return Pieces(pipeline.jit(jax.shard_map(fn, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"),
+                                             check_vma=False)), n_dev, block)
+
+
+class Pieces:
+    """A jitted batch function run as consecutive calls of one compiled program for a single block per
+    device, where a batch would need several (n_dev x nb x bs rows, ``block_shape``): the program is then the
+    same for every batch size, and it compiles without ``block_map``'s loop over blocks, whose per-block
+    copies of the ~160 parameter and state leaves (the inner scan's operands) were ~80 more kernels and
+    +0.5 s of compile (measured at batch 4096: 5.1 -> 4.6 s; run the same). Batches that do not split
+    evenly fall back to the loop inside one program. ``lower(*args).compile()`` and calling work as on a
+    ``jax.jit`` function; the compiled object also answers ``as_text`` and ``cost_analysis`` (of one piece)."""
+
+    def __init__(self, jitted, n_dev, block):
+        self.jitted, self.n_dev, self.block = jitted, n_dev, block
+
+    def _piece(self, args):
+        import jax
+
+        n = jax.tree_util.tree_leaves(args)[0].shape[0]
+        if n % self.n_dev:
+            return None, 1
+        nb, bs = block_shape(n // self.n_dev, self.block)
+        piece = self.n_dev * bs
+        return (piece, nb) if nb > 1 and nb * piece == n else (None, 1)
+
+    def lower(self, *args):
+        import jax
+
+        piece, nb = self._piece(args)
+        if piece is None:
+            return self.jitted.lower(*args)
+        one = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct((piece,) + x.shape[1:], x.dtype), args)
+        return _PiecesLowered(self.jitted.lower(*one), piece, nb)
+
+    def __call__(self, *args):
+        return self.lower(*args).compile()(*args)
+
+
+class _PiecesLowered:
+    def __init__(self, lowered, piece, nb):
+        self.lowered, self.piece, self.nb = lowered, piece, nb
+
+    def compile(self):
+        return _PiecesCompiled(self.lowered.compile(), self.piece, self.nb)
+
+
+class _PiecesCompiled:
+    def __init__(self, compiled, piece, nb):
+        self.compiled, self.piece, self.nb = compiled, piece, nb
+
+    def __call__(self, *args):
+        import jax
+        import jax.numpy as jnp
+
+        p = self.piece
+        args = jax.tree_util.tree_map(np.asarray, args)  # host views: slicing them is free (CPU arrays share memory)
+        outs = [self.compiled(*jax.tree_util.tree_map(lambda x: x[k * p:(k + 1) * p], args)) for k in range(self.nb)]
+        return jax.tree_util.tree_map(lambda *ys: jnp.concatenate(ys), *outs)
+
+    def __getattr__(self, name):  # as_text, cost_analysis, ...: those of the one piece's program
+        return getattr(self.compiled, name)
 
 
 _EVAL_CACHE = {}

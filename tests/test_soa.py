@@ -61,6 +61,23 @@ def test_block_map_pads_to_aligned_rows():
     assert out["s"].shape == (30,)
 
 
+def test_pieces_equal_one_call():
+    """sweep.Pieces runs a batch as consecutive calls of the one-block program: same values and shapes as
+    one call, one compiled program for the piece."""
+    f = jax.jit(lambda a, b: {"s": jnp.sin(a) * b[:, 0], "v": b * a[:, None]})
+    a = jnp.linspace(0.0, 1.0, 12)
+    b = jnp.arange(24.0).reshape(12, 2)
+    pieces = sweep.Pieces(f, 1, 4)  # 12 rows -> 3 pieces of 4
+    compiled = pieces.lower(a, b).compile()
+    assert compiled.piece == 4 and compiled.nb == 3
+    out, ref = compiled(a, b), f(a, b)
+    for k in ref:
+        np.testing.assert_allclose(out[k], ref[k], rtol=1e-12)
+        assert out[k].shape == ref[k].shape
+    assert "HloModule" in compiled.as_text()  # delegated to the piece's program
+    assert sweep.Pieces(f, 1, 16).lower(a, b).compile()(a, b)["s"].shape == (12,)  # one block: a plain call
+
+
 def test_cpu_devices_flag():
     assert "count=3" in cli.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": "3"})
     assert cli.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": "1"}) == ""
