@@ -99,10 +99,7 @@ def sole_frame_s(robot: Robot, q, legs, feet, n: int):
     matrix then follow from G and per-foot sums (``wrench_generalized_forces_s``, ``damping_matrix_feet_s``),
     with no per-point Jacobian (same values as ``sole_points_s`` and the per-point sums, to round-off).
     legs: ``kinematics.leg_scalars``; feet: ``kinematics.feet_s`` (scalars or arrays)."""
-    dt_ = robot.sole_length.dtype
-    # x of point i in the foot frame, as kinematics.sole_points_local computes it (same rounding), one scalar
-    # per point: elementwise only, so that the step also runs on batch-last arrays (sweep.batch_last)
-    xs = [(jnp.asarray(i, dt_) / (n - 1) - 0.5) * robot.sole_length - robot.ankle_x for i in range(n)]
+    xs = kin_.sole_x_local(robot, n)
     P, V, R = [], [], []
     for li, leg in enumerate(legs):
         c, s = leg["cs"][3]
@@ -128,7 +125,7 @@ class ContactForces(NamedTuple):
     f: (2, n, 2) force on each point in W [N]; f_n: (2, n) normal force magnitude [N];
     anchor: (2, n, 2) updated anchors [m]; active: (2, n) in contact (1.0) or not (0.0);
     C: (2, n, 2, 2) the force's derivative with respect to the point's velocity, -df/dv [N s/m] (symmetric,
-    positive semi-definite), for implicit integration of the contact damping (see ``damping_matrix``).
+    positive semi-definite), for implicit integration of the contact damping (see ``damping_matrix_s``).
     """
 
     f: jnp.ndarray
@@ -237,11 +234,6 @@ def damping_matrix_s(pts: ContactPoints, C):
     return out
 
 
-def damping_matrix(pts: ContactPoints, C):
-    """``damping_matrix_s`` as a (2, 6, 6) array [N s/m, N s, N m s]."""
-    return soa.stack(damping_matrix_s(pts, C), pts.p[0][0][0])
-
-
 def generalized_forces_s(pts: ContactPoints, f):
     """Local generalized forces sum_i J_i^T f_i of each leg, as lists [leg][6] of scalars."""
     out = []
@@ -253,11 +245,6 @@ def generalized_forces_s(pts: ContactPoints, f):
             Q = [soa.add(Q[k], soa.add(soa.mul(Jx[k], fx), soa.mul(Jz[k], fz))) for k in range(6)]
         out.append(Q)
     return out
-
-
-def generalized_forces(pts: ContactPoints, f):
-    """(2, 6) local generalized forces sum_i J_i^T f_i of each leg [N, N m]."""
-    return soa.stack(generalized_forces_s(pts, f), pts.p[0][0][0])
 
 
 def foot_wrench_s(pts: ContactPoints, f, p_ref):
@@ -304,8 +291,8 @@ def wrench_generalized_forces_s(G, W):
 def damping_matrix_feet_s(G, R, C):
     """``damping_matrix_s`` from the feet's Jacobians G[leg] (3 rows of 6) and the points' offsets R
     (``sole_frame_s``): sum_i J_i^T C_i J_i = G^T (sum_i T_i^T C_i T_i) G with T_i = [[1, 0, r_z],
-    [0, 1, -r_x]], so each point adds to one symmetric 3 x 3 matrix per foot and G enters once (about 40 %
-    fewer operations than the sum over 6-column point Jacobians). Returns nested lists [leg][6][6]."""
+    [0, 1, -r_x]], so each point adds to one symmetric 3 x 3 matrix per foot and G enters once (no
+    6-column point Jacobians). Returns nested lists [leg][6][6]."""
     out = []
     for leg in range(2):
         k00 = k01 = k11 = k02 = k12 = k22 = 0.0

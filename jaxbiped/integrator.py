@@ -20,7 +20,7 @@ from jaxbiped import dynamics
 
 def semi_implicit_euler(robot, q, qd, Q, damping, dt, contact_damping=None, blk=None):
     """One step. Q: (9,) generalized force without the joint damping; damping: (9,) diagonal D [N m s/rad or
-    N s/m]; contact_damping: (2, 6, 6) (or nested lists) or None, K_c per leg (``contact.damping_matrix``) [N s/m]; blk: the mass-matrix blocks at (q, qd) if already computed.
+    N s/m]; contact_damping: (2, 6, 6) (or nested lists) or None, K_c per leg (``contact.damping_matrix_feet_s``) [N s/m]; blk: the mass-matrix blocks at (q, qd) if already computed.
 
     Returns (q', qd', qdd)."""
     # contact_damping may be nested lists of scalars (jaxbiped.soa): scale leaf by leaf

@@ -23,12 +23,6 @@ def rot(phi, r):
     return jnp.stack([c * r[..., 0] + s * r[..., 1], -s * r[..., 0] + c * r[..., 1]], axis=-1)
 
 
-def perp(r):
-    """d/dphi R(phi) r at phi = 0 applied to a world vector: the velocity (2,) of a point at offset r from a
-    joint turning at unit rate about +y."""
-    return jnp.stack([r[..., 1], -r[..., 0]], axis=-1)
-
-
 class LegKin(NamedTuple):
     """Kinematics of both legs (leading axis 2: left, right).
 
@@ -143,12 +137,18 @@ def leg_jacobian_to_full(J_local, leg: int):
     return J.at[..., LEG_SLICES[leg]].set(J_local[..., 3:])
 
 
-def sole_points_local(robot: Robot, n: int):
-    """(n, 2) contact points from heel to toe in the foot frame (n static, >= 2)."""
+def sole_x_local(robot: Robot, n: int):
+    """x [m] of the n contact points from heel to toe in the foot frame (n static, >= 2), as n scalars
+    (elementwise in the robot's parameters: also for a batch-last step, see ``soa.batch_last``)."""
     # heel to toe at fractions k/(n-1) - 1/2, computed in the robot's dtype (jnp.linspace would compute in
     # float64 when x64 is enabled and round, so a float32 run would depend on the global x64 flag)
-    s = jnp.arange(n, dtype=robot.sole_length.dtype) / (n - 1) - 0.5
-    x = s * robot.sole_length - robot.ankle_x
+    dt = robot.sole_length.dtype
+    return [(jnp.asarray(k, dt) / (n - 1) - 0.5) * robot.sole_length - robot.ankle_x for k in range(n)]
+
+
+def sole_points_local(robot: Robot, n: int):
+    """(n, 2) contact points from heel to toe in the foot frame (n static, >= 2); z = -ankle_height."""
+    x = jnp.stack(sole_x_local(robot, n))
     return jnp.stack([x, jnp.broadcast_to(-robot.ankle_height, x.shape)], axis=-1)
 
 

@@ -598,12 +598,14 @@ class Pieces:
     device, where a batch would need several (n_dev x nb x bs rows, ``block_shape``): the program is then the
     same for every batch size, and it compiles without ``block_map``'s loop over blocks, whose per-block
     copies of the ~160 parameter and state leaves (the inner scan's operands) were ~80 more kernels and
-    +0.5 s of compile (measured at batch 4096: 5.1 -> 4.6 s; run the same). Batches that do not split
-    evenly fall back to the loop inside one program. ``lower(*args).compile()`` and calling work as on a
-    ``jax.jit`` function; the compiled object also answers ``as_text`` and ``cost_analysis`` (of one piece)."""
+    +0.5 s of compile (measured at batch 4096: 5.1 -> 4.6 s; the run 3 % slower at 300 steps per call, from
+    the host-side slicing and the extra calls). Batches that do not split evenly fall back to the loop inside
+    one program. ``lower(*args).compile()`` and calling work as on a ``jax.jit`` function (a call compiles
+    once per input shapes); the compiled object also answers ``as_text`` and ``cost_analysis`` (of one piece)."""
 
     def __init__(self, jitted, n_dev, block):
         self.jitted, self.n_dev, self.block = jitted, n_dev, block
+        self._compiled = {}
 
     def _piece(self, args):
         import jax
@@ -625,7 +627,15 @@ class Pieces:
         return _PiecesLowered(self.jitted.lower(*one), piece, nb)
 
     def __call__(self, *args):
-        return self.lower(*args).compile()(*args)
+        import jax
+
+        piece, _ = self._piece(args)
+        if piece is None:
+            return self.jitted(*args)  # jax.jit's own cache
+        key = jax.tree_util.tree_structure(args), tuple((x.shape, x.dtype) for x in jax.tree_util.tree_leaves(args))
+        if key not in self._compiled:
+            self._compiled[key] = self.lower(*args).compile()
+        return self._compiled[key](*args)
 
 
 class _PiecesLowered:

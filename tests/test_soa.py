@@ -75,6 +75,9 @@ def test_pieces_equal_one_call():
         np.testing.assert_allclose(out[k], ref[k], rtol=1e-12)
         assert out[k].shape == ref[k].shape
     assert "HloModule" in compiled.as_text()  # delegated to the piece's program
+    for _ in range(2):  # called directly: compiled once for these shapes, then reused
+        np.testing.assert_allclose(pieces(a, b)["s"], ref["s"], rtol=1e-12)
+    assert len(pieces._compiled) == 1
     assert sweep.Pieces(f, 1, 16).lower(a, b).compile()(a, b)["s"].shape == (12,)  # one block: a plain call
 
 
