@@ -3,39 +3,37 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
+import time
 from pathlib import Path
 
+from jaxbiped.errors import SpecError, UsageError
 
-class UsageError(Exception):
-    """Bad user input: printed as one line, exit status 2."""
+
+
+
+def _number(name, positive=False):
+    """argparse type: a finite float (> 0 if ``positive``), else a one-line error naming the option."""
+    def conv(s):
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {s!r}")
+        if not math.isfinite(v) or (positive and not v > 0):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number{' > 0' if positive else ''}, got {s!r}")
+        return v
+
+    return conv
 
 
 def _positive(name):
-    def conv(s):
-        try:
-            v = float(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {s!r}")
-        if not v > 0 or v != v or v == float("inf"):
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0, got {s!r}")
-        return v
-
-    return conv
+    return _number(name, positive=True)
 
 
 def _finite(name):
-    def conv(s):
-        try:
-            v = float(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {s!r}")
-        if v != v or abs(v) == float("inf"):
-            raise argparse.ArgumentTypeError(f"{name} must be finite, got {s!r}")
-        return v
-
-    return conv
+    return _number(name)
 
 
 def _out_dir(path):
@@ -48,62 +46,74 @@ def _out_dir(path):
     return out
 
 
+def _x64(dtype):
+    """Switch JAX to 64-bit floats for a float64 run (process-wide: only the CLI does it), before any of the
+    run's arrays exist."""
+    if dtype == "float64":
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+
+
+def _params_file(path):
+    from jaxbiped.study import paths
+
+    return paths.load_params_file(path) if path else None
+
+
 def cmd_simulate(args):
-    import numpy as np
-
-    from jaxbiped import simulate
-
     out = _out_dir(args.out)
     if args.steps != int(args.steps):
         raise UsageError(f"--steps must be a whole number, got {args.steps}")
-    from jaxbiped import sweep
+    _x64("float64" if args.float64 else "float32")
+    from jaxbiped.plots import single as plots
+    from jaxbiped.study import single
 
-    try:
-        overrides = sweep.load_params_file(args.params) if args.params else None
-        res = simulate.run_single(walk_steps=int(args.steps), push_force=args.push_force,
-                                  push_start=args.push_start, push_duration=args.push_duration,
-                                  float64=args.float64, overrides=overrides)
-    except sweep.SpecError as e:
-        raise UsageError(str(e))
-    files = simulate.plot_single(res, out)
+    res = single.run_single(walk_steps=int(args.steps), push_force=args.push_force, push_start=args.push_start,
+                            push_duration=args.push_duration, float64=args.float64,
+                            overrides=_params_file(args.params))
+    files = plots.plot_single(res, out)
     if args.gif:
-        files.append(simulate.write_gif(res, out / "walk.gif"))
-    summary = {k: (float(v) if np.ndim(v) == 0 else None) for k, v in res["summary"].items()}
+        files.append(plots.write_gif(res, out / "walk.gif"))
+    summary = {k: (None if v is None else float(v)) for k, v in res["summary"].items()}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
     for f in files:
         print(f"wrote {f}")
 
 
+def _distributed(args):
+    """(process index, process count), after joining ``jax.distributed`` when --coordinator is given (before
+    anything touches a JAX backend)."""
+    if not args.coordinator:
+        return 0, 1
+    if args.num_processes is None or args.process_id is None:
+        raise UsageError("--coordinator needs --num-processes and --process-id")
+    if not 0 <= args.process_id < args.num_processes:
+        raise UsageError(f"--process-id must be in [0, {args.num_processes}), got {args.process_id}")
+    import jax
+
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")  # cross-process barriers on CPU
+    jax.distributed.initialize(args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
+    return jax.process_index(), jax.process_count()
+
+
 def cmd_sweep(args):
-    import time
-
-    from jaxbiped import maps, sweep
-
     t0 = time.time()
-    pi, pc = 0, 1
-    if args.coordinator:
-        # before anything touches a JAX backend (load_spec builds default parameters)
-        if args.num_processes is None or args.process_id is None:
-            raise UsageError("--coordinator needs --num-processes and --process-id")
-        if not 0 <= args.process_id < args.num_processes:
-            raise UsageError(f"--process-id must be in [0, {args.num_processes}), got {args.process_id}")
-        import jax
+    pi, pc = _distributed(args)
+    from jaxbiped.study import spec as specs
 
-        jax.config.update("jax_cpu_collectives_implementation", "gloo")  # cross-process barriers on CPU
-        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
-        pi, pc = jax.process_index(), jax.process_count()
-    try:
-        spec = sweep.load_spec(args.spec)
-        if args.params:
-            # package defaults <- parameter file <- the sweep file's [defaults] <- axes
-            spec.defaults = {**sweep.load_params_file(args.params), **spec.defaults}
-        ds = sweep.run_sweep(spec, args.out, resume=args.resume, progress=not args.quiet, process_index=pi,
-                             process_count=pc)
-    except sweep.SpecError as e:
-        raise UsageError(str(e))
+    spec = specs.load_spec(args.spec)
+    if args.params:  # package defaults <- parameter file <- the sweep file's [defaults] <- axes
+        spec.defaults = {**_params_file(args.params), **spec.defaults}
+    _x64(spec.dtype)
+    from jaxbiped.plots import maps
+    from jaxbiped.study import runner
+
+    ds = runner.run_sweep(spec, args.out, resume=args.resume, progress=not args.quiet, process_index=pi,
+                          process_count=pc)
     print(f"done in {time.time() - t0:.1f} s", file=sys.stderr)
-    if ds is not None and (not args.coordinator or args.process_id == 0):
+    if ds is not None and pi == 0:
         print(maps.summary(args.out))
         if not args.no_plot:
             try:
@@ -116,7 +126,7 @@ def cmd_sweep(args):
 
 
 def cmd_plot(args):
-    from jaxbiped import maps
+    from jaxbiped.plots import maps
 
     if not Path(args.path).exists():
         raise UsageError(f"PATH: no sweep results at {args.path!r}")
@@ -132,22 +142,16 @@ def cmd_plot(args):
 
 
 def cmd_reproduce(args):
-    import time
-
-    from jaxbiped import reproduce
-
     out = _out_dir(args.out)
-    if not 1.2 < args.t_end <= reproduce.T_END:
-        raise UsageError(f"--t-end must be in (1.2, {reproduce.T_END}] s (the walk ends at {reproduce.T_END} s and "
-                         f"the stop transition after it is not stable), got {args.t_end}")
-    from jaxbiped import sweep
+    _x64("float64" if args.float64 else "float32")
+    from jaxbiped.study import paper
 
-    try:
-        overrides = sweep.load_params_file(args.params) if args.params else None
-    except sweep.SpecError as e:
-        raise UsageError(str(e))
+    if not 1.2 < args.t_end <= paper.T_END:
+        raise UsageError(f"--t-end must be in (1.2, {paper.T_END}] s (the study's walk ends at {paper.T_END} s), "
+                         f"got {args.t_end}")
+    overrides = _params_file(args.params)
     t0 = time.time()
-    text, files, _ = reproduce.reproduce(out, float64=args.float64, t_end=args.t_end, overrides=overrides)
+    text, files, _ = paper.reproduce(out, float64=args.float64, t_end=args.t_end, overrides=overrides)
     print(text)
     for f in files:
         print(f"wrote {f}")
@@ -176,9 +180,7 @@ def _dtype_list(s):
 
 
 def cmd_bench(args):
-    import math
-
-    from jaxbiped import bench
+    from jaxbiped.study import bench
 
     path = None
     if args.json is not None:
@@ -215,31 +217,24 @@ class _Parser(argparse.ArgumentParser):
 
 
 def cmd_tune(args):
-    from jaxbiped import sweep, tune
-
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {str(out)!r} exists and is not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UsageError(f"--out: cannot create {str(out)!r}: {e.strerror}")
     if args.iterations is not None and (args.iterations < 1 or args.iterations != int(args.iterations)):
         raise UsageError(f"--iterations must be a whole number >= 1, got {args.iterations}")
-    try:
-        spec = tune.load_tune_spec(args.spec)
-        files = tune.run(spec, out, iterations=None if args.iterations is None else int(args.iterations),
-                         learning_rate=args.lr, optimizer=args.optimizer, heldout=not args.no_heldout, grad=args.grad,
-                         log=lambda m: print(m, file=sys.stderr, flush=True))
-    except sweep.SpecError as e:
-        raise UsageError(str(e))
+    from jaxbiped.study import tune
+
+    spec = tune.load_tune_spec(args.spec)
+    _x64(spec.dtype)
+    out = _out_dir(args.out)
+    files = tune.run(spec, out, iterations=None if args.iterations is None else int(args.iterations),
+                     learning_rate=args.lr, optimizer=args.optimizer, heldout=not args.no_heldout, grad=args.grad,
+                     log=lambda m: print(m, file=sys.stderr, flush=True))
     for f in files.values():
         print(f"wrote {f}")
 
 
-def build_parser():
-    p = _Parser(prog="jaxbiped", description=__doc__)
-    sub = p.add_subparsers(dest="command", required=True)
+def _add_simulate(sub):
     s = sub.add_parser("simulate", help="simulate one run and write plots")
     s.add_argument("--out", default="out/simulate", help="output folder (default: out/simulate)")
     s.add_argument("--params", default=None, help="parameter file (TOML [params] of dotted paths, e.g. from "
@@ -252,6 +247,8 @@ def build_parser():
     s.add_argument("--gif", action="store_true", help="also write a stick-figure animation, OUT/walk.gif")
     s.set_defaults(func=cmd_simulate)
 
+
+def _add_sweep(sub):
     s = sub.add_parser("sweep", help="run a sweep file (TOML) of closed-loop walks into a Zarr store, then plot maps",
                        description="Run a declarative sweep (see sweeps/default.toml) and write labeled results "
                                    "(xarray.open_zarr(PATH)) and stability maps next to PATH.")
@@ -270,6 +267,8 @@ def build_parser():
     s.add_argument("--process-id", type=int, default=None, help="this process's index (with --coordinator)")
     s.set_defaults(func=cmd_sweep)
 
+
+def _add_plot(sub):
     s = sub.add_parser("plot", help="draw stability maps from saved sweep results",
                        description="Stability maps (PNG and PDF) from a finished sweep store.")
     s.add_argument("path", help="sweep result store (the --out of `jaxbiped sweep`)")
@@ -279,6 +278,8 @@ def build_parser():
     s.add_argument("--facet", default=None, help="axis of the small multiples (default: the remaining axis)")
     s.set_defaults(func=cmd_plot)
 
+
+def _add_reproduce(sub):
     s = sub.add_parser("reproduce", help="the paper's simulation study (Figs. 4-8): metrics.json, report.md, figures",
                        description="Simulate the paper's Sec. 5 cases (nominal walk; a 15 N push with no "
                                    "compensator, cubic and quintic return, ref. [9]) as one batch, and write "
@@ -292,6 +293,8 @@ def build_parser():
                                                   "to every compensated case (not kind/order)")
     s.set_defaults(func=cmd_reproduce)
 
+
+def _add_bench(sub):
     s = sub.add_parser("bench", help="throughput of the closed-loop step (vmapped metrics.evaluate) vs MuJoCo",
                        description="Env-steps/s of the full closed-loop sweep step at batch 1..16384 in float32 and "
                                    "float64 (each dtype in a fresh process), MuJoCo's multithreaded rollout of the "
@@ -304,6 +307,8 @@ def build_parser():
     s.add_argument("--no-flags", action="store_true", help="skip the variants at batch 4096")
     s.set_defaults(func=cmd_bench)
 
+
+def _add_tune(sub):
     s = sub.add_parser("tune", help="tune the compensator's gains by gradient descent through the closed-loop walk",
                        description="Minimize a smooth push-robustness objective over a batch of pushes by optax "
                                    "(gradients through the closed-loop rollout), write DIR/tuned_params.toml (for "
@@ -321,97 +326,34 @@ def build_parser():
                    help="gradient of every tuned gain: ad = reverse mode through the rollout, fd = central differences "
                         "of the objective (h_max is always fd: its reverse-mode gradient is 0); default: the spec's")
     s.set_defaults(func=cmd_tune)
+
+
+def build_parser():
+    """The ``jaxbiped`` argument parser: one sub-command per job."""
+    p = _Parser(prog="jaxbiped", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+    _add_simulate(sub)
+    _add_sweep(sub)
+    _add_plot(sub)
+    _add_reproduce(sub)
+    _add_bench(sub)
+    _add_tune(sub)
     return p
 
 
-MAX_CPU_DEVICES = 8
-
-
-def cpu_devices_flag(environ=None):
-    """Split the host CPU into one XLA device per core (at most ``MAX_CPU_DEVICES``) unless the user chose:
-    returns the XLA_FLAGS value to use (the environment's, or it plus
-    ``--xla_force_host_platform_device_count=N``).
-
-    Why: XLA's CPU runtime spreads one program's small kernels over the cores poorly (a step is ~250 kernels of
-    a few microseconds); sweeps and the benchmark shard their batch over the local devices instead, one shard
-    per core. Measured on 2 cores, batch 4096 float32: 1.09 -> 1.53 M env-steps/s (see the README). Outcomes are
-    the same and floats agree to round-off (tests/test_sweep.py). Set JAXBIPED_CPU_DEVICES=1 to keep one device,
-    or put the flag in XLA_FLAGS yourself. Only the CPU platform is affected; it must be set before JAX creates
-    its backend, which is why the CLI does it first thing."""
-    env = os.environ if environ is None else environ
-    flags = env.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" in flags:
-        return flags
-    raw = env.get("JAXBIPED_CPU_DEVICES")
-    if raw is None:
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        n = min(n, MAX_CPU_DEVICES)
-    else:
-        try:
-            n = int(raw)
-        except ValueError:
-            raise UsageError(f"JAXBIPED_CPU_DEVICES must be a whole number >= 1, got {raw!r}")
-        if n < 1:
-            raise UsageError(f"JAXBIPED_CPU_DEVICES must be a whole number >= 1, got {raw!r}")
-    return (flags + f" --xla_force_host_platform_device_count={n}").strip() if n > 1 else flags
-
-
-_CACHE_OFF = ("", "0", "off", "none", "false", "no")
-CACHE_MAX_BYTES = 1 << 30
-
-
-def compilation_cache_dir(environ=None):
-    """Where the CLI keeps XLA's compiled programs between runs (JAX's persistent compilation cache), or None:
-    ``JAXBIPED_CACHE_DIR`` if set (``off``/``0``/empty: no cache), else ``$XDG_CACHE_HOME/jaxbiped/xla``
-    (default ``~/.cache/jaxbiped/xla``).
-
-    Why: compiling the sweep's programs is most of a small sweep's time (the default map's evaluator: 4.6 s
-    cold on 2 cores, trace and lowering 0.7 s of it, beside the warm-start walk's program); from the cache a
-    program loads in ~0.3 s, so a rerun of any sweep configuration, or a sweep of other values on the same
-    axes, compiles in ~1 s. A
-    program is found again only when it is the same computation with the same shapes, XLA options and
-    jax/jaxlib version (JAX's cache key), so a cached program is the program XLA would build."""
-    env = os.environ if environ is None else environ
-    raw = env.get("JAXBIPED_CACHE_DIR")
-    if raw is not None:
-        return None if raw.strip().lower() in _CACHE_OFF else Path(raw).expanduser()
-    base = env.get("XDG_CACHE_HOME")
-    if not base:
-        try:
-            base = str(Path.home() / ".cache")
-        except RuntimeError:  # no home directory: no cache
-            return None
-    return Path(base) / "jaxbiped" / "xla"
-
-
-def enable_compilation_cache(path):
-    """Point JAX's persistent compilation cache at ``path`` (created; an unusable path disables the cache
-    quietly: it only saves time). Programs that compile in under a second are not stored."""
-    if path is None:
-        return False
-    try:
-        Path(path).mkdir(parents=True, exist_ok=True)
-        if not os.access(path, os.W_OK):
-            return False
-    except OSError:
-        return False
-    import jax
-
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)  # least recently used evicted
-    return True
-
-
 def main(argv=None):
+    """The ``jaxbiped`` command. Sets the process-wide options (one XLA CPU device per core, the compilation
+    cache; x64 per command) before JAX starts; bad input ends in a one-line error and exit status 2."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        os.environ["XLA_FLAGS"] = cpu_devices_flag()
+        from jaxbiped import engine  # imports JAX, but creates no backend: XLA_FLAGS still applies
+
+        os.environ["XLA_FLAGS"] = engine.cpu_devices_flag()
         if args.command != "bench":  # the benchmark reports cold compile times
-            enable_compilation_cache(compilation_cache_dir())
+            engine.enable_compilation_cache(engine.compilation_cache_dir())
         args.func(args)
-    except UsageError as e:
+    except (UsageError, SpecError) as e:
         print(f"jaxbiped {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

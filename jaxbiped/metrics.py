@@ -1,14 +1,16 @@
 """Per-run robustness metrics, accumulated inside the jitted rollout (only small arrays leave it).
 
-``evaluate(cfg, params, state)`` runs ``cfg.n_steps`` steps of ``pipeline.step`` and folds every step's output
-into a ``Metrics`` accumulator, without recording time series. ``evaluate_batch`` is ``vmap`` of it with the step
-traced batch-last (what sweeps run).
+The one definition of a fall, a divergence and the support margin, used by every sweep, tuning run, single
+run, the paper's study, the plots and the tests. ``observer()`` folds every step's output into a ``Metrics``
+accumulator inside ``pipeline.simulate`` (only small arrays leave the program); ``evaluate(cfg, params,
+state)`` runs it, ``evaluate_batch`` runs it batch-last (what sweeps run). docs/metrics.md has the
+definitions with their reasons.
 
 Definitions (SI units):
 
 * ``fell``: the base left a sane band (height more than ``FALL_DZ`` from the gait's nominal height, pitch
   beyond ``FALL_PITCH``) or a loaded sole tilted beyond ``FALL_TILT`` (the foot tips over its toe or heel).
-  ``t_fall`` is the first such time (inf if none).
+  ``t_fall`` is the first such time, or of the divergence (inf if neither).
 * ``diverged``: the state became non-finite or a speed exceeded ``DIVERGE_QD`` (a numerical blow-up, not a
   fall). Distinct from ``fell``: a diverged run is neither a survivor nor a fall.
   From the first fall or divergence on, the run's state is frozen (no NaN spreads, its metrics stop).
@@ -30,6 +32,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxbiped import pipeline
+
 FALL_DZ = 0.12  # [m]
 FALL_PITCH = 0.5  # [rad]
 FALL_TILT = 0.35  # [rad]
@@ -50,6 +54,9 @@ class Metrics(NamedTuple):
     zdd_desired_max_jump: jax.Array
 
 
+FIELDS = Metrics._fields  # the per-run result names, in order (the sweep store's variables)
+
+
 class _Acc(NamedTuple):
     m: Metrics
     udd_prev: jax.Array
@@ -62,28 +69,55 @@ def init(dtype) -> _Acc:
     return _Acc(Metrics(f, f, inf, inf, -inf, -inf, z), z)
 
 
-def support_margin(out, weight, half_sole):
-    """Distance [m] from the total ZMP to the nearer edge of the hull of the loaded soles (negative outside)."""
-    loaded = out.fz > LOADED * weight
-    heel = jnp.min(jnp.where(loaded, out.sole_x - half_sole, jnp.inf))
-    toe = jnp.max(jnp.where(loaded, out.sole_x + half_sole, -jnp.inf))
+def weight(robot):
+    """The robot's weight [N]."""
+    return robot.total_mass * robot.gravity
+
+
+def loaded(fz, robot):
+    """Which feet carry load: vertical force above ``LOADED`` of the weight. fz: (..., 2) [N]."""
+    return fz > LOADED * weight(robot)
+
+
+def standing(fz, robot):
+    """The robot stands on the ground: its feet carry more than half its weight. fz: (..., 2) [N]."""
+    return jnp.sum(fz, axis=-1) > 0.5 * weight(robot)
+
+
+def support_hull(out, robot):
+    """(heel, toe) x [m] of the support polygon: the hull of the loaded soles (``loaded``), each sole flat
+    (its centre +- half its length); (inf, -inf) when no foot is loaded. out: a ``StepOut`` (or anything with
+    fz (2,) and sole_x (2,))."""
+    half_sole = 0.5 * robot.sole_length
+    on = loaded(out.fz, robot)
+    heel = jnp.min(jnp.where(on, out.sole_x - half_sole, jnp.inf))
+    toe = jnp.max(jnp.where(on, out.sole_x + half_sole, -jnp.inf))
+    return heel, toe
+
+
+def support_margin(out, robot):
+    """Distance [m] from the total ZMP to the nearer edge of the support polygon (``support_hull``), negative
+    outside; -inf when no foot is loaded."""
+    heel, toe = support_hull(out, robot)
     return jnp.minimum(out.zmp - heel, toe - out.zmp)
 
 
-def fall_test(params, out):
-    """(fell, diverged) bools for one step's output."""
+def fall_test(params, out, scale=1.0):
+    """(fell, diverged) bools for one step's output: fell = the base height off the gait's nominal by more
+    than ``FALL_DZ``, the pitch beyond ``FALL_PITCH`` or a loaded sole tilted beyond ``FALL_TILT`` (each
+    threshold times ``scale``; tuning freezes a run at a multiple of them), and not diverged; diverged = a
+    non-finite state or a speed above ``DIVERGE_QD``."""
     q, qd = out.q, out.qd
     finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
     diverged = ~finite | (jnp.max(jnp.abs(jnp.where(finite, qd, 0.0))) > DIVERGE_QD)
-    weight = params.robot.total_mass * params.robot.gravity
-    loaded = out.fz > LOADED * weight
-    tilt = jnp.max(jnp.where(loaded, jnp.abs(out.sole_angle), 0.0))
-    fell = ((jnp.abs(q[1] - params.gait.Hz) > FALL_DZ) | (jnp.abs(q[2]) > FALL_PITCH) | (tilt > FALL_TILT))
+    tilt = jnp.max(jnp.where(loaded(out.fz, params.robot), jnp.abs(out.sole_angle), 0.0))
+    fell = ((jnp.abs(q[1] - params.gait.Hz) > scale * FALL_DZ) | (jnp.abs(q[2]) > scale * FALL_PITCH)
+            | (tilt > scale * FALL_TILT))
     return fell & ~diverged, diverged
 
 
-def update(acc: _Acc, params, out, first) -> _Acc:
-    """Fold one step's ``StepOut`` into the accumulator. first: () bool, the first step (no previous udd)."""
+def update(acc: _Acc, params, out, i) -> _Acc:
+    """Fold step i's ``StepOut`` into the accumulator (i: 0-based step index; step 0 has no previous udd)."""
     m = acc.m
     done = m.fell | m.diverged
     fell, diverged = fall_test(params, out)
@@ -92,12 +126,10 @@ def update(acc: _Acc, params, out, first) -> _Acc:
     push = params.push
     t = out.t
     in_win = (t >= push.start) & (t <= push.start + push.duration + WINDOW_AFTER) & ~done & ~diverged
-    weight = params.robot.total_mass * params.robot.gravity
-    standing = jnp.sum(out.fz) > 0.5 * weight
-    margin = support_margin(out, weight, 0.5 * params.robot.sole_length)
-    ok = in_win & standing & (out.cmd.ss > 0.5)
+    margin = support_margin(out, params.robot)
+    ok = in_win & standing(out.fz, params.robot) & (out.cmd.ss > 0.5)
     udd = out.cmd.comp_udd
-    jump = jnp.where(first, 0.0, jnp.abs(udd - acc.udd_prev))
+    jump = jnp.where(i == 0, 0.0, jnp.abs(udd - acc.udd_prev))
     m = Metrics(
         fell=m.fell | fell,
         diverged=m.diverged | diverged,
@@ -111,58 +143,53 @@ def update(acc: _Acc, params, out, first) -> _Acc:
     return _Acc(m, jnp.where(done, acc.udd_prev, udd))
 
 
+def ended(acc: _Acc):
+    """() bool: the run fell or diverged (``pipeline.simulate`` freezes it from then on)."""
+    return acc.m.fell | acc.m.diverged
+
+
+def observer(freeze=True) -> pipeline.Observer:
+    """The metrics as a ``pipeline.Observer``. freeze: stop the run's state at its first fall or divergence
+    (so a blown-up run cannot produce NaN or slow its neighbours through denormals); without it the state goes
+    on (a recording shows the fall) and the metrics are the same (nothing is folded in after the end)."""
+    return pipeline.Observer(lambda params, state: init(state.q.dtype), update, ended if freeze else None)
+
+
 def evaluate(cfg, params, state):
-    """Run ``cfg.n_steps`` steps from ``state`` and return ``Metrics`` (not jitted here: jit or vmap the caller).
-
-    After a fall or divergence the state is frozen: the step still runs (shapes are static under vmap) but its
-    result is discarded, so a blown-up run cannot produce NaN or slow neighbours through denormals."""
-    from jaxbiped import pipeline
-
-    def body(carry, i):
-        s, acc = carry
-        s_new, out = pipeline.step(cfg, params, s)
-        acc = update(acc, params, out, i == 0)
-        stop = acc.m.fell | acc.m.diverged
-        s = jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), s, s_new)
-        return (s, acc), None
-
-    (_, acc), _ = jax.lax.scan(body, (state, init(state.q.dtype)), jnp.arange(cfg.n_steps))
-    return acc.m
+    """``Metrics`` of ``cfg.n_steps`` steps from ``state``, the run frozen at its end (not jitted here: jit or
+    vmap the caller)."""
+    return pipeline.simulate(cfg, params, state, observer())[1].m
 
 
 def evaluate_from_params(cfg, params):
     """``evaluate`` from the walk's initial standing pose (the usual sweep entry point)."""
-    from jaxbiped import pipeline
-
-    s0 = pipeline.initial_state(cfg, params, pipeline.walk_initial_pose(params))
-    return evaluate(cfg, params, s0)
+    return evaluate(cfg, params, pipeline.initial_state(cfg, params))
 
 
 def evaluate_batch(cfg, params, state):
     """``vmap(evaluate)`` for a batch (a leading axis on every leaf of params and state), with the step traced
-    on per-run vectors directly instead of through ``vmap``: every leaf is moved to batch-last layout ((9,)
-    per run -> (9, batch), () -> (batch,)), where the step's entry-by-entry code (``jaxbiped.soa``) does the
-    same elementwise operations on (batch,) vectors that ``vmap`` would produce, without vmap's batching pass
-    and the transposes it inserts (measured: tracing the step 0.74 -> 0.36 s). The metrics update stays
-    vmapped on the step's outputs moved back to batch-first. Same results as ``vmap(evaluate)`` to round-off
-    (tests/test_pipeline.py). Not for gradients (use ``evaluate``)."""
-    from jaxbiped import pipeline, soa
+    batch-last (``pipeline.simulate(batch_last=True)``): same results to round-off (tests), traced in half the
+    time. Not for gradients (use ``evaluate``)."""
+    return pipeline.simulate(cfg, params, state, observer(), batch_last=True)[1].m
 
-    n = jax.tree_util.tree_leaves(state)[0].shape[0]
-    last = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), t)  # noqa: E731
-    first = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), t)  # noqa: E731
-    P = last(params)
-    vupdate = jax.vmap(update, in_axes=(0, 0, 0, None))
 
-    def body(carry, i):
-        s, acc = carry
-        with soa.batch_last():
-            s_new, out = pipeline._step(cfg, P, s)
-        acc = vupdate(acc, params, first(out), i == 0)
-        stop = acc.m.fell | acc.m.diverged  # (batch,): broadcast along every leaf's last (batch) axis
-        s = jax.tree_util.tree_map(lambda a, b: jnp.where(jnp.broadcast_to(stop, a.shape), a, b), s, s_new)
-        return (s, acc), None
+class _Deviation(NamedTuple):
+    d_max: jax.Array
+    i: jax.Array
 
-    acc0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), init(state.q.dtype))
-    (_, acc), _ = jax.lax.scan(body, (last(state), acc0), jnp.arange(cfg.n_steps))
-    return acc.m
+
+def deviation_observer(n_steps=None) -> pipeline.Observer:
+    """The largest |d| (the support foot's ZMP deviation the compensator reads) inside the compensator's
+    single-support gate, over the first ``n_steps`` steps (all if None; may be a traced per-run count), the run
+    frozen after them. A compensator whose dead zone is wider than this stays idle on that walk: the
+    undisturbed prefix of a warm-started sweep or a tuning window then does not depend on its gains."""
+    def init(params, state):
+        return _Deviation(jnp.zeros((), state.q.dtype), jnp.zeros((), jnp.int32))
+
+    def update(acc, params, out, i):
+        d = jnp.where(out.cmd.ss > 0.5, jnp.abs(out.cmd.d), 0.0)
+        d_max = jnp.maximum(acc.d_max, d) if n_steps is None else jnp.where(i < n_steps, jnp.maximum(acc.d_max, d),
+                                                                             acc.d_max)
+        return _Deviation(d_max, jnp.asarray(i, jnp.int32))
+
+    return pipeline.Observer(init, update, None if n_steps is None else (lambda acc: acc.i >= n_steps))

@@ -7,9 +7,9 @@ imports it inside :func:`load_model`. The exported model is used to
   own multibody algorithms (``tests/test_mujoco.py``), and
 * benchmark MuJoCo's rollout (with its own contact model and, with ``actuators="position"``, its own PD servos).
 
-Units are SI throughout, as in ``jaxbiped.model``: m, kg, kg m^2, s, rad, N, N m, N m s/rad.
+Units are SI throughout, as in ``jaxbiped.params``: m, kg, kg m^2, s, rad, N, N m, N m s/rad.
 
-The model has exactly the coordinates of ``jaxbiped.model``: ``qpos == q`` and ``qvel == qd``, joints in the order
+The model has exactly the coordinates of ``jaxbiped.params``: ``qpos == q`` and ``qvel == qd``, joints in the order
 x (slide, axis 1 0 0), z (slide, axis 0 0 1), pitch (hinge, axis 0 1 0), all three on the base body at its origin,
 then hip, knee, ankle of the left leg and of the right leg (hinges about +y; MuJoCo's hinge sign is the package's
 sign). The planar vectors (x, z) of the package become (x, 0, z). Every body has an explicit ``inertial`` (the
@@ -27,8 +27,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxbiped import kinematics
-from jaxbiped.model import Ground, Robot
+from jaxbiped.physics import kinematics
+from jaxbiped.params import Ground, Robot
 
 LEG_NAMES = ("L", "R")
 JOINT_NAMES = ("x", "z", "pitch") + tuple(f"{j}_{s}" for s in LEG_NAMES for j in ("hip", "knee", "ankle"))

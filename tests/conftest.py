@@ -1,12 +1,87 @@
-"""Test configuration: physics comparisons run in float64, and silent rank broadcasting is an error."""
+"""Test configuration and shared fixtures.
+
+Physics comparisons run in float64 and silent rank broadcasting is an error (a per-run vector meeting a
+batch axis unbatched fails loudly). Tests that start fresh interpreters (the CLI as a user runs it, SIGKILL,
+several processes) are marked ``slow``; CI runs them too (``-m "not slow"`` skips them locally)."""
 import os
 import tempfile
+import textwrap
 
 import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
 
-# The CLI's compilation cache (jaxbiped.cli.compilation_cache_dir): CLI runs in tests (in process and as
+# The CLI's compilation cache (jaxbiped.engine.compilation_cache_dir): CLI runs in tests (in process and as
 # subprocesses) use a shared cache in the temp directory, not the user's ~/.cache.
 os.environ.setdefault("JAXBIPED_CACHE_DIR", os.path.join(tempfile.gettempdir(), f"jaxbiped-test-xla-cache-{os.getuid()}"))
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+from jaxbiped import cli, pipeline  # noqa: E402
+from jaxbiped.params import default_robot  # noqa: E402
+
+
+@pytest.fixture
+def robot():
+    """The default robot, float64."""
+    return default_robot()
+
+
+@pytest.fixture
+def params():
+    """The package's default parameters, float64."""
+    return pipeline.default_params()
+
+
+@pytest.fixture
+def random_states(robot):
+    """Five random configurations and velocities (q, qd), each (5, 9): legs bent within their range, base
+    pitched and moving; for comparisons against an independent reference."""
+    rng = np.random.default_rng(7)
+    q = rng.uniform(-0.5, 0.5, (5, 9))
+    q[:, 1] = rng.uniform(0.5, 0.7, 5)
+    q[:, [4, 7]] = rng.uniform(0.1, 1.2, (5, 2))  # knees flexed
+    qd = rng.normal(0.0, 1.0, (5, 9))
+    return jnp.asarray(q), jnp.asarray(qd)
+
+
+TINY_SPEC = """
+[sweep]
+name = "tiny"
+duration = 1.6
+cycle_step = 0
+chunk_size = 4
+[defaults]
+walk_steps = 1
+"push.start" = 1.2
+[[axis]]
+name = "push.force"
+values = [0.0, 10.0]
+[[axis]]
+name = "comp.variant"
+values = ["none", "quintic"]
+"""
+
+
+@pytest.fixture
+def tiny_spec(tmp_path):
+    """Path of a 4-run sweep file (2 forces x 2 compensator variants, 1.6 s each)."""
+    p = tmp_path / "tiny.toml"
+    p.write_text(textwrap.dedent(TINY_SPEC))
+    return p
+
+
+@pytest.fixture
+def run_cli(capsys):
+    """Run the CLI in this process: run_cli(argv) -> (exit status, stdout, stderr)."""
+    def run(argv):
+        try:
+            rc = cli.main(argv)
+        except SystemExit as e:  # argparse's own errors
+            rc = e.code
+        out = capsys.readouterr()
+        return rc, out.out, out.err
+
+    return run

@@ -1,0 +1,305 @@
+"""The engine: how the simulation programs are compiled and fed, apart from what they compute.
+
+* XLA options of every top-level program (``jit``, ``XLA_OPTIONS``);
+* blocks and alignment: a batch is run in equal blocks of aligned rows (``block_shape``, ``block_map``,
+  ``padded_batch``), padded by repeating its last run (``pad_rows``, the one padding);
+* sharding over the local devices (one XLA CPU device per core, ``cpu_devices_flag``) and ``Pieces``;
+* the sweep's compiled evaluator and its cache (``evaluator``);
+* JAX's persistent compilation cache (``compilation_cache_dir``, ``enable_compilation_cache``);
+* the float64 switch (``require_x64``).
+
+Process-wide settings (XLA flags, devices, x64, the compilation cache) are applied only by ``jaxbiped.cli``;
+the functions here compute what they should be. Measurements behind each choice: docs/performance.md.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec as P
+
+from jaxbiped import metrics, pipeline
+from jaxbiped.errors import UsageError
+
+
+# XLA compile options of every jitted simulation program (per compilation, never the global XLA_FLAGS).
+# The CPU backend's MLIR fusion emitters (XLA's default) compile the step ~30 % slower than the classic
+# emitters and, for the sweep program (parameters as runtime data), run it no faster: measured on the default
+# map (2 cores, float32) compile 8.0 -> 5.7 s, warm-start prefix 5.1 -> 3.4 s, simulation 5.8 -> 5.6 s; the
+# benchmark's table has both settings. All accuracy tests pass either way; outcomes at the fall boundary can
+# differ at round-off level as between chunk sizes (docs/performance.md). The option is a CPU code-generation
+# choice, ignored by other backends. Set JAXBIPED_XLA_DEFAULTS=1 to compile with XLA's defaults instead.
+XLA_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def compiler_options():
+    """The XLA options the package compiles with (``XLA_OPTIONS``; {} if JAXBIPED_XLA_DEFAULTS is set)."""
+    return {} if os.environ.get("JAXBIPED_XLA_DEFAULTS") else dict(XLA_OPTIONS)
+
+
+def jit(fun, **kwargs):
+    """``jax.jit`` with the package's compiler options (see ``XLA_OPTIONS``), for top-level programs only
+    (JAX refuses compiler options on a jit nested in another)."""
+    return jax.jit(fun, compiler_options=compiler_options() or None, **kwargs)
+
+
+
+def pad_rows(tree, n):
+    """Pad the leading (batch) axis of every leaf to n rows by repeating the last run (a padded run is a real
+    run whose result is dropped: no NaN, no extra compile for a ragged batch)."""
+    def f(x):
+        k = x.shape[0]
+        return x if k == n else jnp.concatenate([x, jnp.repeat(x[-1:], n - k, axis=0)], 0)
+
+    return jax.tree_util.tree_map(f, tree)
+
+
+def require_x64(dtype):
+    """Raise ValueError unless ``dtype`` ("float32"/"float64") can be simulated in this process: float64
+    needs ``jax_enable_x64``, a process-wide switch that ``jaxbiped.cli`` sets (in Python:
+    ``jax.config.update("jax_enable_x64", True)`` before anything else)."""
+    if str(dtype) == "float64" and not jax.config.jax_enable_x64:
+        raise ValueError("float64 needs jax_enable_x64: call jax.config.update('jax_enable_x64', True) first "
+                         "(the CLI does so for --float64 and float64 sweeps)")
+
+
+# Runs per block of the evaluator's batch (per device): a device's share of a chunk is run as a sequence of
+# blocks of at most this many runs, each block's whole rollout at once, so that the step's ~250 intermediate
+# arrays stay in cache. Measured, batch 4096 float32 on 2 devices: unblocked (2048 per device) 1.59 M
+# env-steps/s, blocks of 1024 1.68 M, of 512 1.74 M; batch 1024 unblocked (512 per device) 1.74 M.
+BLOCK = 512
+# Rows per block are rounded up to a multiple of this where that pads by at most 1/8: XLA's CPU loops then
+# have no remainder, and each of the step's ~270 kernels compiles to a vector loop alone, without the
+# vectorized epilogue and scalar remainder loops LLVM emits for an odd trip count. Measured on the default
+# map's program (2 devices, 510 -> 512 rows each): XLA compile 5.84 -> ~5.0 s, run the same.
+ALIGN = 32
+
+
+def block_shape(n, block=BLOCK, align=ALIGN):
+    """(number of blocks, rows per block) in which ``block_map`` runs a batch of n runs: the fewest blocks
+    of at most ``block`` rows, of equal size, rounded up to a multiple of ``align`` rows where that pads by
+    at most n / 8 and stays within ``block``."""
+    nb = -(-n // block)
+    bs = -(-n // nb)
+    aligned = -(-bs // align) * align
+    if aligned <= block and 8 * (nb * aligned - n) <= n:
+        bs = aligned
+    return nb, bs
+
+
+def block_map(fn, block=BLOCK, align=ALIGN, batched=False):
+    """A function of batched arguments (leading axis n, any n) that runs ``fn`` (per run) vmapped over blocks
+    of at most ``block`` runs, one block after the other (``lax.map``); n is padded to a whole number of
+    equal blocks (of rows a multiple of ``align`` where cheap: ``block_shape``) by repeating the last run,
+    and the padding is dropped from the result. batched: ``fn`` already takes and returns a leading batch
+    axis (it is not vmapped here)."""
+
+    vfn = fn if batched else jax.vmap(fn)
+
+    def run(*args):
+        n = jax.tree_util.tree_leaves(args)[0].shape[0]
+        nb, bs = block_shape(n, block, align)
+        if nb * bs == n and nb == 1:
+            return vfn(*args)
+
+        args = pad_rows(args, nb * bs)
+        if nb == 1:
+            return jax.tree_util.tree_map(lambda y: y[:n], vfn(*args))
+        out = jax.lax.map(lambda a: vfn(*a), jax.tree_util.tree_map(lambda x: x.reshape((nb, bs) + x.shape[1:]), args))
+        return jax.tree_util.tree_map(lambda y: y.reshape((nb * bs,) + y.shape[2:])[:n], out)
+
+    return run
+
+
+def _block_rows(n_dev):
+    # Blocks only with one device per core: a single device spreads every kernel over all cores, and blocks of
+    # 512 make those kernels too small (measured, batch 4096 float32 on one device: 1.10 M unblocked, 0.94 M
+    # in blocks).
+    return BLOCK if n_dev > 1 else 1 << 62
+
+
+def padded_batch(n, n_dev):
+    """The batch a chunk of n runs is padded to before the evaluator of ``n_dev`` devices runs it: a whole
+    number of equal per-device shares, each a whole number of aligned blocks (``block_shape``), so that the
+    program itself pads nothing (padding inside it cost ~0.2 s of compile)."""
+    nb, bs = block_shape(-(-n // n_dev), _block_rows(n_dev))
+    return n_dev * nb * bs
+
+
+def _evaluator(cfg, n_dev, warm=False):
+    """Build the evaluator (see ``evaluator``)."""
+
+    block = _block_rows(n_dev)
+    # The step runs batch-last (metrics.evaluate_batch: traced on per-run vectors, not through vmap).
+    if warm:  # (params, start states) -> metrics
+        fn = block_map(lambda p, s: metrics.evaluate_batch(cfg, p, s), block, batched=True)
+    else:
+        fn = block_map(lambda p: metrics.evaluate_batch(cfg, p, jax.vmap(
+            lambda q: pipeline.initial_state(cfg, q))(p)), block, batched=True)
+    if n_dev <= 1:
+        return jit(fn)
+
+    # one shard of the batch per device (this process's devices only); each device runs its shard in blocks
+    mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",))
+    return Pieces(jit(jax.shard_map(fn, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"),
+                                             check_vma=False)), n_dev, block)
+
+
+class Pieces:
+    """A jitted batch function run as consecutive calls of one compiled program for a single block per
+    device, where a batch would need several (n_dev x nb x bs rows, ``block_shape``): the program is then the
+    same for every batch size, and it compiles without ``block_map``'s loop over blocks, whose per-block
+    copies of the ~160 parameter and state leaves (the inner scan's operands) were ~80 more kernels and
+    +0.5 s of compile (measured at batch 4096: 5.1 -> 4.6 s; the run 3 % slower at 300 steps per call, from
+    the host-side slicing and the extra calls). Batches that do not split evenly fall back to the loop inside
+    one program. ``lower(*args).compile()`` and calling work as on a ``jax.jit`` function (a call compiles
+    once per input shapes); the compiled object also answers ``as_text`` and ``cost_analysis`` (of one piece)."""
+
+    def __init__(self, jitted, n_dev, block):
+        self.jitted, self.n_dev, self.block = jitted, n_dev, block
+        self._compiled = {}
+
+    def _piece(self, args):
+
+        n = jax.tree_util.tree_leaves(args)[0].shape[0]
+        if n % self.n_dev:
+            return None, 1
+        nb, bs = block_shape(n // self.n_dev, self.block)
+        piece = self.n_dev * bs
+        return (piece, nb) if nb > 1 and nb * piece == n else (None, 1)
+
+    def lower(self, *args):
+
+        piece, nb = self._piece(args)
+        if piece is None:
+            return self.jitted.lower(*args)
+        one = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct((piece,) + x.shape[1:], x.dtype), args)
+        return _PiecesLowered(self.jitted.lower(*one), piece, nb)
+
+    def __call__(self, *args):
+
+        piece, _ = self._piece(args)
+        if piece is None:
+            return self.jitted(*args)  # jax.jit's own cache
+        key = jax.tree_util.tree_structure(args), tuple((x.shape, x.dtype) for x in jax.tree_util.tree_leaves(args))
+        if key not in self._compiled:
+            self._compiled[key] = self.lower(*args).compile()
+        return self._compiled[key](*args)
+
+
+class _PiecesLowered:
+    def __init__(self, lowered, piece, nb):
+        self.lowered, self.piece, self.nb = lowered, piece, nb
+
+    def compile(self):
+        return _PiecesCompiled(self.lowered.compile(), self.piece, self.nb)
+
+
+class _PiecesCompiled:
+    def __init__(self, compiled, piece, nb):
+        self.compiled, self.piece, self.nb = compiled, piece, nb
+
+    def __call__(self, *args):
+
+        p = self.piece
+        args = jax.tree_util.tree_map(np.asarray, args)  # host views: slicing them is free (CPU arrays share memory)
+        outs = [self.compiled(*jax.tree_util.tree_map(lambda x: x[k * p:(k + 1) * p], args)) for k in range(self.nb)]
+        return jax.tree_util.tree_map(lambda *ys: jnp.concatenate(ys), *outs)
+
+    def __getattr__(self, name):  # as_text, cost_analysis, ...: those of the one piece's program
+        return getattr(self.compiled, name)
+
+
+_EVAL_CACHE = {}
+
+
+def evaluator(cfg, n_dev=1, warm=False):
+    """The jitted, vmapped (and, with n_dev > 1, batch-sharded) per-run metrics function; cached per
+    (Config, device count, warm start), so a sweep of any size compiles once per static configuration."""
+    key = (cfg, n_dev, warm)
+    if key not in _EVAL_CACHE:
+        _EVAL_CACHE[key] = _evaluator(cfg, n_dev, warm)
+    return _EVAL_CACHE[key]
+
+
+MAX_CPU_DEVICES = 8
+
+
+def cpu_devices_flag(environ=None):
+    """Split the host CPU into one XLA device per core (at most ``MAX_CPU_DEVICES``) unless the user chose:
+    returns the XLA_FLAGS value to use (the environment's, or it plus
+    ``--xla_force_host_platform_device_count=N``).
+
+    Why: XLA's CPU runtime spreads one program's small kernels over the cores poorly (a step is ~250 kernels of
+    a few microseconds); sweeps and the benchmark shard their batch over the local devices instead, one shard
+    per core. Measured on 2 cores, batch 4096 float32: 1.09 -> 1.53 M env-steps/s (docs/performance.md). Outcomes are
+    the same and floats agree to round-off (tests/study/test_sweep.py). Set JAXBIPED_CPU_DEVICES=1 to keep one device,
+    or put the flag in XLA_FLAGS yourself. Only the CPU platform is affected; it must be set before JAX creates
+    its backend, which is why the CLI does it first thing."""
+    env = os.environ if environ is None else environ
+    flags = env.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags:
+        return flags
+    raw = env.get("JAXBIPED_CPU_DEVICES")
+    if raw is None:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        n = min(n, MAX_CPU_DEVICES)
+    else:
+        try:
+            n = int(raw)
+        except ValueError:
+            raise UsageError(f"JAXBIPED_CPU_DEVICES must be a whole number >= 1, got {raw!r}")
+        if n < 1:
+            raise UsageError(f"JAXBIPED_CPU_DEVICES must be a whole number >= 1, got {raw!r}")
+    return (flags + f" --xla_force_host_platform_device_count={n}").strip() if n > 1 else flags
+
+
+_CACHE_OFF = ("", "0", "off", "none", "false", "no")
+CACHE_MAX_BYTES = 1 << 30
+
+
+def compilation_cache_dir(environ=None):
+    """Where the CLI keeps XLA's compiled programs between runs (JAX's persistent compilation cache), or None:
+    ``JAXBIPED_CACHE_DIR`` if set (``off``/``0``/empty: no cache), else ``$XDG_CACHE_HOME/jaxbiped/xla``
+    (default ``~/.cache/jaxbiped/xla``).
+
+    Why: compiling the sweep's programs is most of a small sweep's time (the default map's evaluator: 4.6 s
+    cold on 2 cores, trace and lowering 0.7 s of it, beside the warm-start walk's program); from the cache a
+    program loads in ~0.3 s, so a rerun of any sweep configuration, or a sweep of other values on the same
+    axes, compiles in ~1 s. A
+    program is found again only when it is the same computation with the same shapes, XLA options and
+    jax/jaxlib version (JAX's cache key), so a cached program is the program XLA would build."""
+    env = os.environ if environ is None else environ
+    raw = env.get("JAXBIPED_CACHE_DIR")
+    if raw is not None:
+        return None if raw.strip().lower() in _CACHE_OFF else Path(raw).expanduser()
+    base = env.get("XDG_CACHE_HOME")
+    if not base:
+        try:
+            base = str(Path.home() / ".cache")
+        except RuntimeError:  # no home directory: no cache
+            return None
+    return Path(base) / "jaxbiped" / "xla"
+
+
+def enable_compilation_cache(path):
+    """Point JAX's persistent compilation cache at ``path`` (created; an unusable path disables the cache
+    quietly: it only saves time). Programs that compile in under a second are not stored."""
+    if path is None:
+        return False
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+        if not os.access(path, os.W_OK):
+            return False
+    except OSError:
+        return False
+
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)  # least recently used evicted
+    return True
+
+

@@ -1,0 +1,156 @@
+"""Entry-by-entry ("structure of arrays") arithmetic for the hot step.
+
+Why: the step is ``vmap``-ed over thousands of environments. Written with small per-environment arrays
+((2, 3, 3) blocks, (2, n, 2, 6) Jacobians, einsums), every fused kernel loops over (batch, 2, 3, 3) with minor
+axes 3 long, reductions over them and index-dependent stacks, which XLA's CPU backend does not vectorize well.
+Written on scalars, every operation under ``vmap`` acts on a (batch,) vector. Vectors and matrices are then
+Python lists of scalars; structural zeros and ones are Python numbers, which ``mul``/``add`` skip (no flop
+spent on them, no zero arrays materialized).
+
+``stage`` marks where intermediates are materialized: XLA's CPU fusion duplicates cheap producers into every
+kernel that consumes them (an ``optimization_barrier`` stops that), and without it each of the 9 accelerations
+recomputed the whole mass matrix (measured: forward dynamics 6.3k -> 3.9k HLO flops per env-step, 1.3x faster).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+# Leaves per stacked group in ``stage``: XLA fuses the producers of a stack of a few leaves into the stack's
+# kernel (each computed once); past ~10 operands it computes them in separate kernels, one per leaf, and
+# the step ran as ~730 small kernels. Measured at batch 4096 float32 (env-steps/s of the full step):
+# 1 leaf 0.14M (the barrier is dropped), 2: 0.74M, 4: 1.07M, 6: 1.08M, 8: 1.13M, 12: 0.94M, all: 0.90M.
+STAGE_GROUP = 8
+
+
+def stage(tree):
+    """Materialize the arrays of ``tree`` (a pytree; Python numbers, the structural zeros and ones, pass
+    through) here, computing each once: they are stacked into one array per shape and dtype behind an
+    ``optimization_barrier``, which XLA does not fuse across, and read back as slices. (A barrier on the
+    separate leaves is not enough: XLA's CPU pipeline drops it and fuses through.) Groups hold at most
+    ``STAGE_GROUP`` leaves. Differentiable,
+    vmappable, numerically the identity."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    groups = {}
+    for i, x in enumerate(leaves):
+        if isinstance(x, (int, float)):
+            continue
+        x = jnp.asarray(x)
+        leaves[i] = x
+        # Weakly typed leaves (derived from Python numbers only) pass through: stacking would make them
+        # strongly typed, and a strong float64 (x64 enabled) would then promote a float32 run to float64.
+        if not jax.typeof(x).weak_type:
+            groups.setdefault((x.shape, x.dtype), []).append(i)
+    for idx_all in groups.values():
+        for c0 in range(0, len(idx_all), STAGE_GROUP):
+            idx = idx_all[c0:c0 + STAGE_GROUP]
+            stacked = jax.lax.optimization_barrier(jnp.stack([leaves[i] for i in idx]))
+            for k, i in enumerate(idx):
+                leaves[i] = stacked[k]
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def is_const(a, v):
+    return isinstance(a, (int, float)) and a == v
+
+
+def mul(a, b):
+    if is_const(a, 0) or is_const(b, 0):
+        return 0.0
+    if is_const(a, 1):
+        return b
+    return a if is_const(b, 1) else a * b
+
+
+def add(a, b):
+    if is_const(a, 0):
+        return b
+    return a if is_const(b, 0) else a + b
+
+
+def dot(u, v):
+    """sum_i u_i v_i over two sequences of scalars."""
+    r = 0.0
+    for a, b in zip(u, v):
+        r = add(r, mul(a, b))
+    return r
+
+
+def array(x, like):
+    """A scalar entry as an array of ``like``'s shape and dtype (structural zeros are Python floats)."""
+    return jnp.full_like(like, x) if isinstance(x, (int, float)) else x
+
+
+def stack(nested, like):
+    """Nested lists of scalars -> array whose leading axes follow the nesting (``like``: shape and dtype of
+    one entry)."""
+    if isinstance(nested, (list, tuple)):
+        return jnp.stack([stack(r, like) for r in nested], axis=0)
+    return array(nested, like)
+
+
+def unstack(x, trailing=0):
+    """Nested lists of scalars from an array (its leading axes; all but ``trailing`` batch axes at the end) or
+    from nested lists (returned as they are: their leaves are scalars already, whatever their shape).
+    trailing: 1 where arrays carry the batch on their last axis (the batch-last step, see
+    ``jaxbiped.pipeline``): a per-run (k,) vector is then a (k, batch) array, a per-run scalar (batch,)."""
+    if isinstance(x, (list, tuple)):
+        return [unstack(y, trailing) if isinstance(y, (list, tuple)) else y for y in x]
+    if hasattr(x, "ndim") and x.ndim > trailing:
+        return [unstack(x[i], trailing) for i in range(x.shape[0])]
+    return x
+
+
+def rot(c, s, r0, r1):
+    """R(phi) r with c = cos(phi), s = sin(phi) (convention of ``jaxbiped.params``), as two scalars."""
+    return c * r0 + s * r1, -s * r0 + c * r1
+
+
+def stack_fields(nt, like):
+    """A NamedTuple whose fields are nested lists of scalars -> the same NamedTuple of stacked arrays."""
+    return type(nt)(*(stack(x, like) for x in nt))
+
+
+def where(c, a, b):
+    """Elementwise select over matching nested lists (or arrays) a and b."""
+    if isinstance(a, (list, tuple)):
+        return [where(c, x, y) for x, y in zip(a, b)]
+    return jnp.where(c, a, b)
+
+
+def matvec(M, v):
+    """M v for a matrix given as rows (lists or an array) and a vector of scalars."""
+    return [dot([M[i][j] for j in range(len(v))], v) for i in range(len(M))]
+
+
+def transpose(M):
+    return [[M[i][j] for i in range(len(M))] for j in range(len(M[0]))]
+
+
+def vadd(*vs):
+    """Elementwise sum of vectors of scalars."""
+    out = list(vs[0])
+    for v in vs[1:]:
+        out = [add(a, b) for a, b in zip(out, v)]
+    return out
+
+
+def solve3(A, b):
+    """Solve the general 3x3 system A x = b by Cramer's rule (cofactors shared; A well conditioned away
+    from singular poses). A: rows of scalars (lists or an array); b: 3 scalars. Returns 3 scalars."""
+    a = [[A[i][j] for j in range(3)] for i in range(3)]
+    c00 = a[1][1] * a[2][2] - a[1][2] * a[2][1]
+    c01 = a[1][2] * a[2][0] - a[1][0] * a[2][2]
+    c02 = a[1][0] * a[2][1] - a[1][1] * a[2][0]
+    inv_det = 1.0 / (a[0][0] * c00 + a[0][1] * c01 + a[0][2] * c02)
+    c10 = a[0][2] * a[2][1] - a[0][1] * a[2][2]
+    c11 = a[0][0] * a[2][2] - a[0][2] * a[2][0]
+    c12 = a[0][1] * a[2][0] - a[0][0] * a[2][1]
+    c20 = a[0][1] * a[1][2] - a[0][2] * a[1][1]
+    c21 = a[0][2] * a[1][0] - a[0][0] * a[1][2]
+    c22 = a[0][0] * a[1][1] - a[0][1] * a[1][0]
+    # x = adj(A) b / det, adj(A)[j][i] = cofactor c_ij
+    return [(c00 * b[0] + c10 * b[1] + c20 * b[2]) * inv_det,
+            (c01 * b[0] + c11 * b[1] + c21 * b[2]) * inv_det,
+            (c02 * b[0] + c12 * b[1] + c22 * b[2]) * inv_det]

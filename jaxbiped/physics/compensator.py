@@ -1,0 +1,149 @@
+"""The paper's on-line ZMP compensator (Sec. 4.2), with the corrections of docs/compensator.md: what it
+measures (the support foot's ZMP deviation d), its command (f(d) with the sign rule, or ref. [9]'s cancelling
+acceleration) and its state machine (idle, acting, returning along the cubic or quintic path).
+
+Everything is elementwise jnp code on per-run scalars of any batch layout: jit/vmap/grad-safe, no Python
+branching on traced values. SI units (m, s, kg, N).
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from jaxbiped.params import Compensator, CompState
+from jaxbiped.physics.algebra import stage
+from jaxbiped.physics.polynomials import return_coeffs, return_eval
+
+
+def support_deviation(c: Compensator, support, sole_x, zmp_feet, fz):
+    """What the compensator reads (the paper measures the reaction force and moment at the support foot):
+    (d, valid, x_c). x_c: () the support sole's centre x [m]; d: () the support foot's own ZMP minus x_c,
+    positive toward the toe [m], 0 where not valid; valid: () bool, the support foot carries more than
+    ``c.f_min`` [N]. support: () 0.0 left / 1.0 right; sole_x, zmp_feet, fz: per foot (2 entries) [m, m, N]."""
+    right = support > 0.5
+    x_c = jnp.where(right, sole_x[1], sole_x[0])
+    fz_c = jnp.where(right, fz[1], fz[0])
+    d = jnp.where(right, zmp_feet[1], zmp_feet[0]) - x_c
+    valid = fz_c > c.f_min
+    return jnp.where(valid, d, 0.0), valid, x_c
+
+
+def gate(c: Compensator, phase):
+    """() bool: the compensator may act, in single support from ``c.t_enable`` after the step's start (the
+    load has moved onto the support foot, whose ZMP sits at its heel by design in the first instants; in double
+    support the rear foot rolls onto its toe by design). phase: the gait's ``PhaseInfo``."""
+    return (phase.support > 0) & (phase.tau >= c.t_enable)
+
+
+def f_of_d(a, d0, ds, amax):
+    """Saturating C1 acceleration profile f(a) of docs/compensator.md section 3 (paper Fig. 3).
+
+    Args:
+      a: |d| >= 0, ZMP deviation magnitude [m], any shape.
+      d0: dead-zone half width [m]; ds: saturation distance [m] (ds > d0); amax: saturation value [m/s^2].
+    Returns:
+      f [m/s^2], same shape: 0 for a <= d0, k(a-d0)^2 up to dm = (d0+ds)/2, amax - k(ds-a)^2 up to ds, amax beyond;
+      k = 2 amax/(ds-d0)^2. f and f' are continuous (f' = 0 at d0 and ds, f' = k(ds-d0) at dm).
+    Clamping a into [d0, ds] first makes every branch a finite polynomial, so gradients are never NaN and are
+    exactly 0 outside (d0, ds).
+    """
+    k = 2.0 * amax / (ds - d0) ** 2
+    dm = 0.5 * (d0 + ds)
+    ac = jnp.where(a < d0, d0, jnp.where(a > ds, ds, a))
+    rise = k * (ac - d0) ** 2
+    fall = amax - k * (ds - ac) ** 2
+    return jnp.where(ac <= dm, rise, fall)
+
+
+def zdd_command(d, x0, SF, SM, d0, ds, amax):
+    """Commanded extra base vertical acceleration [m/s^2] (docs/compensator.md section 2 sign rule; replaces Eq. 13).
+
+    zdd_0,cmd = -sgn(d) * sgn(x0*SF - SM) * f(|d|)
+
+    Args:
+      d: x_zmp - x_c, ZMP deviation from the foot centre, positive toward the toe [m].
+      x0: base-mass x [m]; SF: sum m_i (zdd_i + g) [N] (> 0); SM: sum m_i(zdd_i+g)x_i - sum m_i xdd_i z_i [N m],
+      both about the same frame origin as x0 and x_zmp = SM/SF.
+      d0, ds, amax: see f_of_d.
+    Since d x_zmp / d zdd_0 = m0 (x0 SF - SM)/SF^2 (Eq. 12), the command always moves the ZMP toward x_c.
+    Gradient note: jnp.sign has zero derivative (and sign(0) = 0 gives a zero command); d/dd of the result is
+    -sgn(x0 SF - SM) f'(|d|), continuous because f vanishes on |d| <= d0 (d0 > 0), so |d|'s kink at 0 is harmless.
+    """
+    return -jnp.sign(d) * jnp.sign(x0 * SF - SM) * f_of_d(jnp.abs(d), d0, ds, amax)
+
+
+def exact_cancel_accel(x_star, SF, SM, m0, x0):
+    """Extra base vertical acceleration [m/s^2] that puts the ZMP exactly at x_star [m] (ref. [9],
+    docs/compensator.md section 6): with SF' = SF + m0 a and SM' = SM + m0 a x0, SM'/SF' = x_star gives
+    a = (x_star SF - SM) / (m0 (x0 - x_star)). Singular when x0 == x_star (the base's vertical force has no
+    lever arm about x_star): |m0 (x0 - x_star)| is kept at 1e-6 or more."""
+    den = m0 * (x0 - x_star)
+    den = jnp.where(jnp.abs(den) < 1e-6, 1e-6, den)
+    return (x_star * SF - SM) / den
+
+
+def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM, m0, enable=True) -> CompState:
+    """One step of the compensator's state machine; returns the new offset (u, ud, udd) the base tracks.
+
+    t: () time [s]; dt: () step [s]; d: () ZMP of the support foot minus its sole centre (positive toward the
+    toe) [m]; valid: () bool, the support foot carries enough load for d to mean something; x_c: () the support
+    sole's centre x [m]; x0: () base-mass x
+    [m]; SF: () total vertical ground force [N]; SM: () x_zmp * SF [N m] (same origin as x0); m0: () base mass;
+    enable: () bool, the compensator may act (the walk is in single support: in double support the rear
+    support foot rolls onto its toe by design, which is not a disturbance). When it closes while acting, the
+    command is 0 and, with the ZMP trigger (``trigger`` 0 or 2), the return starts; with the height trigger
+    alone (1) the offset keeps its rate until |u| reaches h_max.
+
+    idle --(|d| > dead zone, kind > 0)--> acting --(trigger)--> returning --(t - t_trig >= Tr)--> idle.
+    While acting, udd = command (semi-implicit Euler into ud, u). At the trigger the polynomial starts from
+    (u, ud, udd) so the quintic is C2 and the cubic C1 (its acceleration jumps, as the paper shows).
+    """
+    a = jnp.abs(d)
+    is9 = c.kind > 1.5
+    on = (c.kind > 0.5) & valid & enable
+    a_paper = zdd_command(d, x0, SF, SM, c.d0, c.ds, c.amax)
+    # ref [9]: beyond the boundary, the acceleration that puts the ZMP exactly on it; bounded (singular pose)
+    x_star = x_c + jnp.sign(d) * c.d_boundary  # the boundary point on d's side
+    a9 = jnp.clip(exact_cancel_accel(x_star, SF, SM, m0, x0), -c.a_cancel_max, c.a_cancel_max)
+    a9 = jnp.where(a > c.d_boundary, a9, 0.0)
+    a_cmd = jnp.where(on, jnp.where(is9, a9, a_paper), 0.0)
+    dead = jnp.where(is9, c.d_boundary, c.d0)
+
+    idle, acting, returning = cs.mode < 0.5, (cs.mode > 0.5) & (cs.mode < 1.5), cs.mode > 1.5
+    start = idle & on & (a > dead)
+    act = acting | start
+    ud_a = cs.ud + dt * a_cmd
+    u_a = cs.u + dt * ud_a
+    back = (a <= dead) | ~on
+    high = jnp.abs(u_a) >= c.h_max
+    trig_kind = jnp.where(c.trigger < 0.5, back, jnp.where(c.trigger < 1.5, high, back | high))
+    trig = act & trig_kind & ~start
+    # the quintic starts from the acceleration last applied: a_cmd while the gate is open, but when the gate
+    # just closed (double support begins) a_cmd is 0 and the base was still accelerating at cs.udd
+    # staged (jaxbiped.physics.algebra): the branch flags and the polynomial feed every output of the state machine
+    u_a, ud_a, a_cmd, on, trig, act = stage((u_a, ud_a, a_cmd, on, trig, act))
+    # coefficient by coefficient (the state's coeffs is (6,) per run: its first axis), elementwise throughout
+    coeffs_new = return_coeffs(u_a, ud_a, jnp.where(on, a_cmd, cs.udd), c.t_return, c.order)
+    coeffs = stage([jnp.where(trig, coeffs_new[i], cs.coeffs[i]) for i in range(6)])
+    t_trig = jnp.where(trig, t, cs.t_trig)
+    u_r, ud_r, udd_r = stage(return_eval(coeffs, t - t_trig, c.t_return))
+    done = returning & (t - t_trig >= c.t_return)
+    stay_act = act & ~trig
+    u = jnp.where(stay_act, u_a, jnp.where(trig | returning, u_r, 0.0))
+    ud = jnp.where(stay_act, ud_a, jnp.where(trig | returning, ud_r, 0.0))
+    udd = jnp.where(stay_act, a_cmd, jnp.where(trig | returning, udd_r, 0.0))
+    mode = jnp.where(stay_act, 1.0, jnp.where((trig | returning) & ~done, 2.0, 0.0)).astype(cs.mode.dtype)
+    zero = jnp.zeros_like(u)
+    u, ud, udd = (jnp.where(done, zero, x) for x in (u, ud, udd))
+    return CompState(u, ud, udd, mode, t_trig, jnp.stack(coeffs))
+
+
+def update(c: Compensator, cs: CompState, t, dt, support, contact, phase, x0, m0):
+    """The compensator's step in the loop: measure d at the support foot (``support_deviation``), gate it to
+    single support (``gate``) and advance the state machine (``comp_update``). contact: the step's
+    ``contact.ContactMeasurement``; phase: the gait's ``PhaseInfo`` at t; x0: () base-mass x [m]; m0: () base
+    mass [kg]. Returns (the new CompState, staged; d (); ss () bool, the gate)."""
+    d, valid, x_c = support_deviation(c, support, contact.sole_x, contact.zmp_feet, contact.fz)
+    ss = gate(c, phase)
+    SF = contact.fz_total
+    cs = stage(comp_update(c, cs, t, dt, d, valid, x_c, x0, SF, contact.zmp * SF, m0, enable=ss))
+    return cs, d, ss

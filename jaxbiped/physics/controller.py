@@ -1,0 +1,275 @@
+"""The impedance controller of the paper's Section 3, realized with the model's dynamics.
+
+Constrained (supporting) leg c, unconstrained leg u, base a_0 = qdd[:3] (x, z, pitch of the base).
+
+* Base impedance, Eq. (6):  M_0 e0dd + B_0 e0d + K_0 e0 = 0  gives the desired base acceleration
+      a_0,des = a_0,ref - M_0^-1 (B_0 e0d + K_0 e0),   e0 = q[:3] - x_0,ref.
+* Unconstrained foot, Eq. (4):  M_u eudd + B_u eud + K_u eu = h_u - f_0  (h_u: measured ground wrench on the
+  foot, f_0: the force the foot should press with). Free in the air it tracks its reference; pressed on the
+  ground (f_0 = [0, w + K_u t_pad, 0], t_pad the penetration below the reference) it settles where the ground
+  carries exactly w. Eq. (5) is this acceleration mapped through the leg: the foot's world acceleration is
+  J_base a_0 + J_leg qdd_u + Jdot qd, so qdd_u = J_leg^-1 (x_u,dd - J_base a_0,des - Jdot qd) and
+  tau_u = H_u qdd_u + G_u a_0,des + D_u h_u + n_u     (Eq. (2)).
+* Constrained leg, Eq. (7): the torque that makes the base accelerate at a_0,des given the measured ground
+  wrenches h of both feet. Eliminating the legs' accelerations from Eqs. (1)-(3) gives Eq. (7); we evaluate it
+  in the equivalent, cheaper order: solve Eq. (3) for qdd_c (Q_c is 3x3 and invertible away from singular leg
+  poses, docs/controller.md section 1), then tau_c from Eq. (1). With the same h, forward dynamics then returns a_0 = a_0,des
+  exactly (tested at round-off). The push is not measured: it is the disturbance.
+
+Weight in double support: the pressing force of the unconstrained foot is w = max(w_t, lever share), where the
+lever share is the load that puts the reference's point-mass ZMP x_ref - xdd_ref/omega^2 between the feet
+(lever rule). During the GCIPM's own double support the ZMP sits at the support foot and the share is 0, so
+w = w_t as in the paper; in the start transition, where the base accelerates over the rear foot, the share
+moves the load continuously from the rear to the front foot. The stop transition does the same in the other
+direction (see ``walk_controller``): the last step's double support keeps the load on its
+support foot (no f_transfer ramp, which leads into a next step), the stop's lever share moves it to the front
+foot, the support switches to the front foot at the midpoint (both feet carrying half, the shares continuous
+across the switch), and the rear foot then presses with its share alone (floor 0 instead of w_t).
+
+Support switching: the constrained leg is state. It follows the gait's schedule (rear foot until walking
+starts, then the support foot of each step, then in the stop the last support foot until the reference ZMP
+passes the midpoint of the feet, then the front foot), but only once the new support foot carries more than
+``f_confirm`` (confirmed by contact).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxbiped.params import CompState, Impedance, Params, State, WalkCommand
+from jaxbiped.physics import algebra as alg
+from jaxbiped.physics import dynamics, gait
+from jaxbiped.physics import kinematics as kin_
+
+
+def base_acceleration_command(imp: Impedance, q, qd, x0_ref, xd0_ref, xdd0_ref):
+    """Eq. (6): a_0,des (3,) from the base impedance about its reference (x, z, pitch)."""
+    e, ed = q[:3] - x0_ref, qd[:3] - xd0_ref
+    return xdd0_ref - (imp.B0 * ed + imp.K0 * e) / imp.M0
+
+
+def swing_torque(imp, part: dynamics.Partition, foot_u, J_u, Jdqd_u, h_u, x_ref, xd_ref, xdd_ref, a0, w_press,
+                 force_press=0.0):
+    """Eqs. (4)-(5) for the unconstrained leg. Returns (tau_u, qdd_u it commands), 3 scalars each.
+
+    foot_u: (x, xd) of the foot reference point, each 3 (x, z, angle); J_u: 3 rows of 6 (local Jacobian);
+    Jdqd_u: 3; h_u: 3, the measured ground wrench on the foot; refs: 3 each; a0: 3, the base acceleration
+    command; w_press: () the force to press with when on the ground [N]; force_press: () 1.0 to press even
+    before the sole touches (the gait's double support: the foot must reach the ground, not hover at its
+    surface). Arrays or lists of scalars (``jaxbiped.physics.algebra``)."""
+    x_u, xd_u = foot_u
+    e = [x_u[i] - x_ref[i] for i in range(3)]
+    ed = [xd_u[i] - xd_ref[i] for i in range(3)]
+    # "pressed": smooth in the measured vertical force (no switching chatter, differentiable)
+    pressed = jnp.maximum(jnp.clip(h_u[1] / imp.f_pressed, 0.0, 1.0), force_press)
+    t_pad = jnp.maximum(-e[1], 0.0)
+    f0 = [0.0, pressed * (w_press + imp.Ku[1] * t_pad), 0.0]
+    xdd_des = [xdd_ref[i] + (h_u[i] - f0[i] - imp.Bu[i] * ed[i] - imp.Ku[i] * e[i]) / imp.Mu[i] for i in range(3)]
+    Jb = [[J_u[i][j] for j in range(3)] for i in range(3)]
+    Jl = [[J_u[i][3 + j] for j in range(3)] for i in range(3)]
+    qdd_u = alg.stage(alg.solve3(Jl, [xdd_des[i] - alg.dot(Jb[i], a0) - Jdqd_u[i] for i in range(3)]))
+    tau_u = alg.vadd(alg.matvec(part.H_u, qdd_u), alg.matvec(part.G_u, a0), alg.matvec(part.D_u, h_u), part.n_u)
+    return tau_u, qdd_u
+
+
+def support_torque(part: dynamics.Partition, a0, qdd_u, J_c, Jdqd_c, h_u, xdd_c=None):
+    """Eq. (7) with the support constraint: the constrained foot is held still (its task acceleration is 0),
+    which fixes qdd_c = J_leg^-1 (-J_base a0 - Jdot qd); Eq. (3) is then solved for the wrench h_c that the
+    ground must supply (P_c = -J_base^T is always invertible), and Eq. (1) gives tau_c. The unconstrained
+    foot's measured wrench h_u enters as in the paper. Returns (tau_c, h_c the required wrench), 3 scalars
+    each (arguments: arrays or lists of scalars, see ``swing_torque``)."""
+    xdd_c = [0.0, 0.0, 0.0] if xdd_c is None else xdd_c
+    Jb = [[J_c[i][j] for j in range(3)] for i in range(3)]
+    Jl = [[J_c[i][3 + j] for j in range(3)] for i in range(3)]
+    qdd_c = alg.stage(alg.solve3(Jl, [xdd_c[i] - alg.dot(Jb[i], a0) - Jdqd_c[i] for i in range(3)]))
+    rhs = alg.vadd(alg.matvec(part.Q_c, qdd_c), alg.matvec(part.Q_u, qdd_u), alg.matvec(part.R, a0),
+                   alg.matvec(part.P_u, h_u), part.g)
+    h_c = alg.stage(alg.solve3(part.P_c, [-r for r in alg.stage(rhs)]))
+    tau_c = alg.vadd(alg.matvec(part.H_c, qdd_c), alg.matvec(part.G_c, a0), alg.matvec(part.D_c, h_c), part.n_c)
+    return tau_c, h_c
+
+
+def lever_share(total_weight, x_c, x_u, p):
+    """Vertical load [N] on the foot at x_u that, with the rest at x_c, puts the ZMP at p (clipped)."""
+    den = x_u - x_c
+    den = jnp.where(jnp.abs(den) < 1e-3, 1e-3, den)  # feet side by side: no lever, avoid 0/0
+    return total_weight * jnp.clip((p - x_c) / den, 0.0, 1.0)
+
+
+def pressing_force(imp: Impedance, weight, walking, in_ds, u_ds, x_c, x_u, p_ref, tau=None, w_min=None):
+    """Force [N] the unconstrained foot presses with (the w of f_0).
+
+    * Walking, single support: 0 (the swing foot is free).
+    * Walking, double support: w_t at touch-down, ramped (C1) to ``f_transfer`` of the weight by the end of
+      double support over its last ``transfer_window`` fraction, so that the load is on the new support foot when the support switches (an instantaneous
+      switch of the whole load throws the robot off the stiff ground).
+    * Standing, start and stop transitions (and the last step's double support, which leads into the stop):
+      max(w_min, lever share), the lever share putting the reference's point-mass ZMP p_ref between the feet.
+      w_min defaults to w_t; the stop passes 0 once the front foot is constrained (the stop's reference ZMP
+      comes within 3 cm of the front toe, and w_t on the rear foot would push the front foot's ZMP beyond it).
+    walking, in_ds: () bools; u_ds: () fraction of the double support elapsed; x_c, x_u: () feet x [m];
+    w_min: () [N] or None."""
+    u = jnp.clip((u_ds - 1.0) / imp.transfer_window + 1.0, 0.0, 1.0)
+    walk_ds = imp.w_t + (imp.f_transfer * weight - imp.w_t) * u * u * (3.0 - 2.0 * u)
+    # after the switch, the new swing foot releases the rest of the load over t_release instead of at once
+    r = jnp.clip(tau / imp.t_release, 0.0, 1.0) if tau is not None else 1.0
+    walk_ss = (1.0 - imp.f_transfer) * weight * (1.0 - r * r * (3.0 - 2.0 * r))
+    stand = jnp.maximum(imp.w_t if w_min is None else w_min, lever_share(weight, x_c, x_u, p_ref))
+    return jnp.where(walking, jnp.where(in_ds, walk_ds, walk_ss), stand)
+
+
+def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_ref, w_press,
+                      force_press=0.0, blk=None, feet=None):
+    """Joint torques (6,) [N m] ordered as q[3:] (left hip, knee, ankle, right hip, knee, ankle).
+
+    support: () 0.0 left constrained / 1.0 right constrained; h: (2, 3) measured wrenches on the feet
+    (F_x, F_z, M_y about the foot reference points); base_ref: (x0, xd0, xdd0) each (3,);
+    foot_ref: (x, xd, xdd) each (2, 3) for both feet; w_press: () force the unconstrained foot presses with
+    while on the ground [N] (see ``pressing_force``). blk, feet: ``dynamics.blocks_s`` and
+    ``kinematics.feet_s`` at (q, qd) (arrays or nested lists) if already computed. Also returns the base
+    acceleration command a0 (3,). Computed entry by entry (``jaxbiped.physics.algebra``)."""
+    if blk is None:
+        blk = dynamics.blocks_s(robot, q, qd)
+    if feet is None:
+        feet = kin_.feet_s(robot, q, qd)
+    part = alg.stage(dynamics.partition_s(blk, feet, support))
+    right = support > 0.5
+
+    def pick_u(x):
+        return alg.where(right, alg.unstack(x[0]), alg.unstack(x[1]))
+
+    def pick_c(x):
+        return alg.where(right, alg.unstack(x[1]), alg.unstack(x[0]))
+
+    a0 = base_acceleration_command(imp, q, qd, *base_ref)
+    a0 = [a0[i] for i in range(3)]
+    h_u = pick_u(h)
+    a0, h_u = alg.stage((a0, h_u))
+    tau_u, qdd_u = swing_torque(imp, part, (pick_u(feet.x), pick_u(feet.xd)), pick_u(feet.J), pick_u(feet.Jdqd),
+                                h_u, pick_u(foot_ref[0]), pick_u(foot_ref[1]), pick_u(foot_ref[2]), a0, w_press,
+                                force_press)
+    # the support foot is commanded to stand still: its velocity on the compliant ground is damped out
+    xd_c = pick_c(feet.xd)
+    xdd_c = [-imp.foot_damping[i] * xd_c[i] for i in range(3)]
+    tau_c, _ = support_torque(part, a0, qdd_u, pick_c(feet.J), pick_c(feet.Jdqd), h_u, xdd_c)
+    tau_u, tau_c = alg.stage((tau_u, tau_c))
+    tau = alg.where(right, tau_u + tau_c, tau_c + tau_u)
+    return jnp.stack(tau), jnp.stack(a0)
+
+
+def pd_controller(params: Params, state: State):
+    """Joint PD servo. Returns (tau (6,), implicit damping (6,))."""
+    pd = params.pd
+    tau = pd.kp * (pd.q_ref - state.q[3:])
+    return tau, pd.kd
+
+
+def scheduled_support(gp, t, n_steps, p_ref=None):
+    """Constrained leg by the gait's schedule (1.0 right, 0.0 left): the rear (left) foot before walking, the
+    support foot of step k (right for even k) while walking; in the stop transition the last step's support
+    (rear) foot until the reference ZMP ``p_ref`` passes the midpoint of the last two footprints, then the
+    front foot (without ``p_ref``: the front foot from the end of the walk).
+
+    Why the stop switches at the midpoint: the last step's double support keeps the load on its support (rear)
+    foot (the GCIPM's DS ZMP sits there; see ``walk_controller``), and the stop quintic moves the reference ZMP
+    from the rear to the front foot (0.28 -> 0.40 m in the first ~70 ms for 4 steps). The lever share moves the
+    load with it, and at the midpoint both feet carry half, so the switch hands over a loaded, flat foot and the
+    new unconstrained (rear) foot keeps pressing with the same force (the lever share is continuous across the
+    switch: the shares of the two feet add up to the weight). For n_steps = 0 the walk ends at step 0's start,
+    where the start transition has already put the reference ZMP on the front foot: the front foot at once."""
+    t0 = gp.t_hold + gp.t_start
+    n = jnp.asarray(n_steps, dtype=t.dtype)
+    k = jnp.clip(jnp.floor((t - t0) / gp.T), -1.0, n)
+    if p_ref is not None:
+        stop_rear = (t >= t0 + n * gp.T) & (n > 0.5) & (p_ref < (n - 0.5) * gp.S)
+        k = jnp.where(stop_rear, n - 1.0, k)
+    return jnp.where(jnp.mod(k, 2.0) < 0.5, 1.0, 0.0).astype(t.dtype)
+
+
+def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d, ss, ref=None, blk=None):
+    """The paper's impedance controller following the GCIPM walk, its base height offset by the compensator.
+
+    The stop transition (after the last step) moves the load from the rear to the front foot like the start
+    transition moves it forward: the last step's double support presses like a transition (w_t, the load stays
+    on the support foot where the GCIPM's DS ZMP is), the lever share of the stop moves the load to the front
+    foot, ``scheduled_support`` switches the support to the front foot at the midpoint, and the rear foot then
+    presses with its lever share alone, down to 0 when standing over the front foot (docs/controller.md
+    section 6; the design it replaced: docs/design-notes.md section 4).
+
+    feet: ``kinematics.feet_s`` (or ``feet``) at the state; blk: ``dynamics.blocks_s`` (or ``blocks``) or None;
+    wrench: (2, 3) the (filtered) measured foot wrenches; cs: the compensator's state for this step; d: ()
+    the measured ZMP deviation and ss: () bool, the single-support gate (recorded only). Returns (tau (6,), support, WalkCommand)."""
+    gp = params.gait
+    robot = params.robot
+    ref = gait.walk_reference(gp, state.t, params.walk_steps) if ref is None else ref
+    p_ref = ref.base_x - ref.base_xdd * gp.Hz / gp.g  # point-mass ZMP of the base reference
+    # Support switching at the schedule, confirmed by contact: the new support foot must carry f_confirm.
+    sched = scheduled_support(gp, state.t, params.walk_steps, p_ref)
+    fz_new = jnp.where(sched > 0.5, wrench[1][1], wrench[0][1])
+    support = jnp.where(fz_new > params.imp.f_confirm, sched, state.support)
+    zero = jnp.zeros_like(ref.base_x)
+    base_ref = (jnp.stack([ref.base_x, ref.base_z + cs.u, ref.base_pitch]),
+                jnp.stack([ref.base_xd, ref.base_zd + cs.ud, ref.base_pitchd]),
+                jnp.stack([ref.base_xdd, ref.base_zdd + cs.udd, ref.base_pitchdd]))
+    foot = lambda f, a, b: [getattr(f, a), getattr(f, b), zero]  # noqa: E731  (x, z, angle) as scalars
+    foot_ref = tuple([foot(ref.left, a, b), foot(ref.right, a, b)] for a, b in (("x", "z"), ("xd", "zd"), ("xdd", "zdd")))
+    right = support > 0.5
+    x_c = jnp.where(right, feet.x[1][0], feet.x[0][0])
+    x_u = jnp.where(right, feet.x[0][0], feet.x[1][0])
+    u_ds = (ref.phase.tau - gp.Ts) / jnp.maximum(gp.T - gp.Ts, 1e-6)
+    in_ds = ref.phase.walking & (ref.phase.support == 0)
+    # The last step's double support leads into the stop, not into another step: its landing foot presses
+    # like in the transitions (max(w_t, lever share), = w_t there since the GCIPM's DS ZMP sits on the support
+    # foot) instead of taking f_transfer of the weight by the end of DS (docs/controller.md section 5).
+    last_ds = in_ds & (ref.phase.step_index >= params.walk_steps - 1.0)
+    # In the stop, once the front foot is constrained, the rear foot presses with its lever share alone (no w_t
+    # floor): the stop quintic's reference ZMP overshoots to ~3 cm behind the front toe (x - xdd/omega^2, the
+    # base decelerating), and w_t = 30 N on the rear foot would put the front foot's ZMP ~2 cm beyond its toe
+    # (measured: it tipped 0.17 rad). Standing at rest over the front foot the share is 0: the rear foot rests
+    # on the ground, unloaded.
+    stopping = state.t >= gp.t_hold + gp.t_start + params.walk_steps * gp.T
+    stop_front = stopping & (support == scheduled_support(gp, state.t, params.walk_steps))
+    w_press = pressing_force(params.imp, robot.total_mass * robot.gravity, ref.phase.walking & ~last_ds,
+                                        ref.phase.support == 0, u_ds, x_c, x_u, p_ref, ref.phase.tau,
+                                        w_min=jnp.where(stop_front, 0.0, params.imp.w_t))
+    tau, a0 = impedance_control(robot, params.imp, state.q, state.qd, support, wrench, base_ref,
+                                           foot_ref, w_press, force_press=in_ds.astype(w_press.dtype), blk=blk,
+                                           feet=feet)
+    return tau, support, WalkCommand(base_ref[0], a0, support, cs.u, cs.udd, cs.mode, d, ss.astype(a0.dtype))
+
+
+class Control(NamedTuple):
+    """The controller's output at one step: tau (6,) joint torques within the limits [N m]; kd: 6 joint
+    dampings it adds, integrated implicitly [N m s/rad]; support: () the constrained leg after this step's
+    switch; h_filt: (2, 3) the filtered foot wrenches (its force sensors' state); cmd: ``WalkCommand``."""
+
+    tau: jax.Array
+    kd: list
+    support: jax.Array
+    h_filt: jax.Array
+    cmd: WalkCommand
+
+
+def control(kind, dt, params: Params, state: State, feet, blk, wrench, cs: CompState, ref, d, ss, trailing=0):
+    """The controller ``kind`` ("walk": ``walk_controller``; "pd": ``pd_controller``, static) at one step:
+    its force sensors low-pass filter the measured foot wrenches (2, 3) [N, N m] (``imp.tau_filter``), then
+    the torques are computed and clipped at ``robot.torque_limit``. feet, blk: ``kinematics.feet_s`` and
+    ``dynamics.blocks_s`` at the state; cs: the compensator's state for this step; ref: the gait's
+    ``WalkRef`` at t; d, ss: the compensator's measured deviation and gate (recorded); trailing: batch axes
+    at the end of every array (1 in the batch-last step). Returns ``Control``."""
+    alpha = dt / (params.imp.tau_filter + dt)
+    h_filt = state.h_filt + alpha * (wrench - state.h_filt)
+    q = state.q
+    if kind == "pd":
+        tau, kd = pd_controller(params, state)
+        z = jnp.zeros_like(q[0])  # (shapes built from q's entries: also right for a batch-last step)
+        cmd = WalkCommand(alg.stack([0.0] * 3, z), alg.stack([0.0] * 3, z), state.support, z, z, z, d,
+                          ss.astype(q.dtype))
+        support = state.support
+    else:
+        tau, support, cmd = walk_controller(params, state, feet, alg.unstack(h_filt, trailing), cs, d, ss, ref, blk)
+        kd = [0.0] * 6
+    limit = params.robot.torque_limit
+    return Control(jnp.clip(tau, -limit, limit), kd, support, h_filt, cmd)

@@ -1,0 +1,188 @@
+"""Stability maps from saved sweep results (reads the Zarr store only; never simulates).
+
+* ``success`` heatmap over two axes (mean over the ensemble and any other axes), with the 50% contour, small
+  multiples over a third axis (e.g. compensator variant), single/double-support bands shaded when an axis is
+  ``push.phase``; diverged runs drawn as hatched cells, never as survivors or falls;
+* the same for the minimum ZMP margin;
+* "largest survivable push vs phase": per variant, the largest push force at which the success fraction is
+  still >= 50 %, at each phase.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxbiped.study.store import open_results  # noqa: E402
+
+LABELS = {"push.force": "push force [N]", "push.phase": "push phase in the gait cycle",
+          "push.start": "push start [s]", "push.duration": "push duration [s]", "comp.variant": "compensator",
+          "comp.d0": "d0 [m]", "comp.amax": "amax [m/s^2]"}
+
+
+def label(name):
+    return LABELS.get(name, name)
+
+
+def phase_bands(ax, gp_ratio, horizontal):
+    """Shade the double-support parts of the cycle: phase in [Ts/2T, 1/2) and [1/2 + Ts/2T, 1)."""
+    for a, b in ((gp_ratio / 2, 0.5), (0.5 + gp_ratio / 2, 1.0)):
+        (ax.axvspan if horizontal else ax.axhspan)(a, b, color="k", alpha=0.08, lw=0)
+
+
+def cell_edges(v):
+    """Axis limits that show the outer cells of a pcolormesh with 'nearest' shading in full."""
+    if len(v) < 2:
+        return v[0] - 0.5, v[0] + 0.5
+    return v[0] - 0.5 * (v[1] - v[0]), v[-1] + 0.5 * (v[-1] - v[-2])
+
+
+def _dims(ds, x, y, facet):
+    dims = [d for d in ds["success"].dims if d != "member"]
+    if x is None or y is None:
+        num = [d for d in dims if ds[d].dtype.kind in "fi"]
+        if len(num) < 2:
+            raise ValueError(f"need two numeric axes for a map, the sweep has {dims}")
+        y = y or ("push.force" if "push.force" in num else num[0])
+        x = x or ("push.phase" if "push.phase" in num and y != "push.phase" else [d for d in num if d != y][0])
+    for name, d in (("--x", x), ("--y", y)):
+        if d not in dims:
+            raise ValueError(f"{name} {d!r} is not an axis of the sweep (axes: {', '.join(dims)})")
+    if facet is None:
+        rest = [d for d in dims if d not in (x, y)]
+        facet = rest[0] if rest else None
+    elif facet not in dims:
+        raise ValueError(f"--facet {facet!r} is not an axis of the sweep (axes: {', '.join(dims)})")
+    return x, y, facet
+
+
+def reduce(ds, var, keep):
+    """Mean of ``var`` over every dim not in ``keep`` (diverged runs excluded from the mean)."""
+    da = ds[var].where(~ds["diverged"])
+    other = [d for d in da.dims if d not in keep]
+    return da.mean(other, skipna=True).transpose(*keep)
+
+
+class _Map(NamedTuple):
+    """What every figure of one store shares: the axes, the facets and the reduced variables."""
+    x: str
+    y: str
+    facet: str | None
+    facets: list
+    xs: np.ndarray
+    ys: np.ndarray
+    div: object  # diverged fraction per cell (xarray)
+    n_runs: int
+    ts_ratio: float
+    out_dir: Path
+
+    def cell(self, var, f):
+        return var.sel({self.facet: f}).values if self.facet else var.values
+
+
+def plot_maps(path, out_dir=None, x=None, y=None, facet=None, ts_ratio=0.8):
+    """Write ``stability_map.{png,pdf}``, ``margin_map.png`` and ``survivable_push.png`` next to the store
+    (or in ``out_dir``). ts_ratio: Ts/T of the gait, for the support bands. Returns the written paths."""
+    ds = open_results(path)
+    x, y, facet = _dims(ds, x, y, facet)
+    out_dir = Path(out_dir) if out_dir is not None else Path(path).parent
+    out_dir.mkdir(parents=True, exist_ok=True)
+    keep = (facet, y, x) if facet else (y, x)
+    div = ds["diverged"].astype(float).mean([d for d in ds["diverged"].dims if d not in keep]).transpose(*keep)
+    m = _Map(x, y, facet, list(ds[facet].values) if facet else [None], ds[x].values.astype(float),
+             ds[y].values.astype(float), div, int(np.prod(ds["success"].shape)), ts_ratio, out_dir)
+    succ = reduce(ds, "success", keep)
+    marg = reduce(ds, "min_margin_m", keep)
+    written = _heatmap(m, succ, "stability_map", "success fraction (black: 50% contour)", "RdYlGn", 0.0, 1.0,
+                       "success fraction", contour50=True, pdf=True)
+    v = marg.values
+    lim = float(np.nanmax(np.abs(v[np.isfinite(v)]))) if np.isfinite(v).any() else 0.1
+    written += _heatmap(m, marg * 100.0, "margin_map", "min ZMP margin in single support [cm]", "RdBu", -lim * 100,
+                        lim * 100, "min ZMP margin [cm]")
+    written.append(_survivable(m, succ))
+    return written
+
+
+def _heatmap(m: _Map, var, fname, title, cmap, vmin, vmax, cbar, contour50=False, pdf=False):
+    """One map per facet of ``var`` (y, x), diverged cells hatched, double support shaded."""
+    fig, axs = plt.subplots(1, len(m.facets), figsize=(3.6 * len(m.facets) + 1.2, 3.8), sharey=True,
+                            squeeze=False, constrained_layout=True)
+    im = None
+    for k, f in enumerate(m.facets):
+        ax = axs[0, k]
+        v, dv = m.cell(var, f), m.cell(m.div, f)
+        im = ax.pcolormesh(m.xs, m.ys, v, cmap=cmap, vmin=vmin, vmax=vmax, shading="nearest")
+        if contour50 and np.nanmin(v) < 0.5 < np.nanmax(v) and len(m.xs) > 1 and len(m.ys) > 1:
+            ax.contour(m.xs, m.ys, v, levels=[0.5], colors="k", linewidths=1.5)
+        if (dv > 0).any():
+            ax.contourf(m.xs, m.ys, dv > 0, levels=[0.5, 1.5], hatches=["xxx"], colors="none")
+        if m.x == "push.phase":
+            phase_bands(ax, m.ts_ratio, True)
+        if m.y == "push.phase":
+            phase_bands(ax, m.ts_ratio, False)
+        ax.set_xlim(*cell_edges(m.xs))
+        ax.set_ylim(*cell_edges(m.ys))
+        ax.set_xlabel(label(m.x))
+        if k == 0:
+            ax.set_ylabel(label(m.y))
+        ax.set_title(f"{label(m.facet)} = {f}" if m.facet else "", fontsize=10)
+    fig.colorbar(im, ax=axs[0, :].tolist(), label=cbar, shrink=0.9)
+    fig.suptitle(f"{title}  ({m.n_runs} walks; shaded: double support; hatched: diverged)", fontsize=10)
+    written = []
+    for ext in ("png", "pdf") if pdf else ("png",):
+        p = m.out_dir / f"{fname}.{ext}"
+        fig.savefig(p, dpi=110)
+        written.append(p)
+    plt.close(fig)
+    return written
+
+
+def _survivable(m: _Map, succ):
+    """``survivable_push.png``: per facet, the largest y with success >= 50 % at it and at every smaller y,
+    against x."""
+    fig, ax = plt.subplots(figsize=(7, 3.8), constrained_layout=True)
+    for k, f in enumerate(m.facets):
+        ok = m.cell(succ, f) >= 0.5  # (y, x)
+        best = np.full(len(m.xs), np.nan)
+        for j in range(len(m.xs)):
+            # the largest y below which every value survives (a push that survives but whose smaller pushes
+            # fall is not "survivable" in a robust sense)
+            col = ok[:, j]
+            n = np.argmin(col) if not col.all() else len(col)
+            best[j] = m.ys[n - 1] if n > 0 else np.nan
+        ax.plot(m.xs, best, marker="os^vD*"[k % 6], ls=["-", "--", ":", "-."][k % 4], ms=4 + (len(m.facets) - k),
+                mfc="none", lw=1.5, label=str(f) if f is not None else None)
+    if m.x == "push.phase":
+        phase_bands(ax, m.ts_ratio, True)
+    ax.set_xlabel(label(m.x))
+    ax.set_ylabel(f"largest survivable {label(m.y)}")
+    ax.set_title(f"largest {label(m.y)} with success >= 50% (and at all smaller values)", fontsize=10)
+    if m.facet:
+        ax.legend(title=label(m.facet), fontsize=8)
+    p = m.out_dir / "survivable_push.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
+
+
+def summary(path):
+    """Per-facet numbers for the CLI: success fraction, mean min margin, diverged count."""
+    ds = open_results(path)
+    dims = [d for d in ds["success"].dims if d != "member"]
+    facet = "comp.variant" if "comp.variant" in dims else None
+    lines = [f"{int(np.prod(ds['success'].shape))} walks; axes: "
+             + ", ".join(f"{d} ({ds.sizes[d]})" for d in ds['success'].dims)]
+    groups = list(ds[facet].values) if facet else [None]
+    for g in groups:
+        sub = ds.sel({facet: g}) if facet else ds
+        s = float(sub["success"].where(~sub["diverged"]).mean())
+        mm = float(sub["min_margin_m"].where(sub["success"] > 0).mean())
+        nd = int(sub["diverged"].sum())
+        lines.append(f"  {g if g is not None else 'all'}: success {100 * s:5.1f}%, mean min margin of survivors "
+                     f"{100 * mm:5.2f} cm, diverged {nd}")
+    return "\n".join(lines)

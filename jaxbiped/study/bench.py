@@ -1,0 +1,583 @@
+"""Throughput benchmark: the full closed-loop step of a sweep against MuJoCo's multithreaded batch rollout.
+
+What is timed
+-------------
+* ``jaxbiped``: the sweep's evaluator (``metrics.evaluate`` vmapped in blocks, sharded over the local devices),
+  exactly what a sweep runs: per env and step the walking
+  controller (impedance control of the GCIPM walk), the ZMP compensator, the compliant ground with its
+  tangential anchors, a push, the forward dynamics, semi-implicit Euler and the in-scan robustness metrics.
+  The batch starts from one mid-walk state (single support of the first step, reached by a warm-up rollout) and
+  every env gets its own push (0-30 N for 0.1 s, from behind or in front, starting inside the timed window), so
+  the batch is not degenerate: a part of it falls (``fell_fraction`` in the records; a fallen run is frozen but
+  still computed, as in a sweep).
+  float32 and float64 each run in their own worker process (``jax_enable_x64`` must be set before JAX starts).
+* ``mujoco``: ``mujoco.rollout`` of the same robot exported by :func:`jaxbiped.mjcf.to_mjcf` (same contact points,
+  same time step, Euler), with MuJoCo's own position servos on the 6 leg joints (gains of ``Params.pd``) holding
+  the walk's initial pose: a joint-PD standing task, initial base speeds varied over the batch. One ``MjData``
+  per thread, ``nthread`` = the CPUs this process may use. MuJoCo computes in float64 only.
+
+The MuJoCo task is a cheaper controller (a PD servo inside the actuator model) than jaxbiped's walking
+controller + compensator + metrics, and MuJoCo's rollout also writes the full physics state of every step to
+memory; the comparison is "what a sweep costs per env-step" in each engine.
+
+Definitions: env-steps/s = batch * n_steps / wall time of one call (median of ``repeats`` calls, after a first
+call that is not timed). ``compile_s``: jaxbiped, trace + lower + XLA compile (ahead of time, excludes the first
+execution); MuJoCo, the MJCF -> MjModel compile. ``peak_rss_mb``: ``ru_maxrss`` of the worker process that ran
+the record, read right after it (the batches of one worker run in ascending order, so it is the peak over this
+batch and the smaller ones before it, compilation included). n_steps per call is chosen so that a call takes
+about ``target_s`` seconds (resized and recompiled once if the first call misses by more than a factor ~2.5).
+
+Shared machines: the workers (one per dtype, one for MuJoCo) stay up and take turns batch by batch, so the
+engines compared at a batch size ran minutes apart at most. Other processes still decide whether an engine gets
+one core or two (XLA's CPU runtime and MuJoCo's pool both use a free second core), so each record also has
+``env_steps_per_s_best`` (the fastest call), ``cpu_util`` (CPU seconds / wall seconds over the timed calls:
+the cores it got), ``env_steps_per_cpu_s`` (the steadier per-core throughput), ``ratio_per_cpu_s`` and
+``loadavg_1m``. ``hlo_flops_per_env_step`` (also transcendentals, bytes) is XLA's cost analysis of the timed
+executable divided by the batch: the analysis counts a while loop's body once, i.e. one step.
+``hlo_*_one_step``: the same for one unbatched step (full run only).
+
+Parameters are runtime data, one value per env, as in a sweep (XLA cannot fold them: with the default
+parameters as compile-time constants the step runs ~1.3x faster, see the ``constant_params`` variant), and the
+programs are compiled with the package's options (``engine.XLA_OPTIONS``).
+
+The variants (full run; ``VARIANTS`` at batch ``FLAG_BATCH`` float32: XLA's default compile options, a wider
+vector width, the batch sharded over 2 CPU devices, constant parameters, the PD controller as a reference for
+what the walking controller costs) run each in its own process, XLA_FLAGS being read when JAX starts, and are
+timed in ``FLAG_ROUNDS`` interleaved rounds. The package's flags are not changed.
+
+Run: ``jaxbiped bench [--json PATH] [--quick]``; from Python :func:`run`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxbiped import engine, metrics, mjcf, pipeline
+
+BATCHES = (1, 64, 256, 1024, 4096, 16384)
+QUICK_BATCHES = (1, 64)
+DTYPES = ("float32", "float64")
+QUICK_STEPS = 20
+TARGET_S = 1.0
+REPEATS = 3
+FLAG_BATCH = 4096
+FLAG_ROUNDS = 3
+VWIDTH = "--xla_cpu_prefer_vector_width=512"
+# Variants of the jaxbiped float32 measurement at FLAG_BATCH, each in its own process: (name, extra environment,
+# spec changes). "package" is what the package runs (its compile options, engine.XLA_OPTIONS, parameters as
+# runtime data); the others change one thing.
+VARIANTS = (
+    ("package", {}, {}),
+    ("xla_defaults", {"JAXBIPED_XLA_DEFAULTS": "1"}, {}),
+    ("vector_width_512", {"XLA_FLAGS": VWIDTH}, {}),
+    ("one_cpu_device", {}, {"n_devices": 1}),
+    ("one_cpu_device_xla_defaults", {"JAXBIPED_XLA_DEFAULTS": "1"}, {"n_devices": 1}),
+    ("constant_params", {}, {"params": "constant"}),
+    ("pd_controller", {}, {"controller": "pd"}),
+)
+WARM_T = 1.6  # [s] warm-up walk: the first step's single support (t_hold + t_start = 1.2 s, T = 1 s)
+DT = 1e-3
+PUSH_MAX_N = 30.0  # pushes of 0-30 N for 0.1 s, from behind or in front: ~40 % of the runs fall within 3 s
+WALK_STEPS = 1000.0
+N_CONTACTS = 4
+# Guesses of env-steps/s used to size the first call (resized after it if far off).
+_RATE_GUESS = {"jaxbiped": {1: 4e4, 64: 7e5, 256: 9e5, 1024: 1.1e6, 4096: 1.2e6, 16384: 1.2e6},
+               "mujoco": {1: 6.5e4, 64: 1.8e5, 256: 1.8e5, 1024: 1.8e5, 4096: 1.8e5, 16384: 1.8e5}}
+_RESULT = "BENCH_RESULT "
+RECORD_FIELDS = ("engine", "dtype", "batch", "env_steps_per_s", "compile_s", "peak_rss_mb", "n_steps")
+
+
+def _guess(kind, batch):
+    table = _RATE_GUESS[kind]
+    return table[min(table, key=lambda b: abs(math.log(b) - math.log(batch)))]
+
+
+def _steps_for(rate, batch, target_s, lo=10, hi=200_000):
+    return int(min(hi, max(lo, round(target_s * rate / batch))))
+
+
+def _peak_rss_mb():
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kilobytes on Linux
+    return kb / 1024.0 if sys.platform != "darwin" else kb / 2**20
+
+
+def _cpu_s():
+    """User + system CPU seconds of this process, all threads."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _loadavg():
+    """1-minute system load average (other processes competing for the cores make every number here slower)."""
+    try:
+        return os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return None
+
+
+def _log(msg):
+    print(msg, file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------------- jaxbiped
+def _warm_state_file(path, quick):
+    """Write the batch's start state (npz of the State's leaves, float32): mid-walk after a warm-up rollout, or
+    the walk's initial standing pose in quick mode."""
+    params = pipeline.default_params()
+    cfg = pipeline.Config(dt=DT, n_steps=int(round(WARM_T / DT)), record_every=100, n_contacts=N_CONTACTS)
+    s0 = jax.jit(lambda p: pipeline.initial_state(cfg, p, pipeline.walk_initial_pose(p)))(params)
+    if not quick:
+        s0, _ = pipeline.rollout(cfg, params, s0)
+    leaves = jax.tree_util.tree_leaves(s0)
+    if not all(np.all(np.isfinite(np.asarray(x))) for x in leaves):
+        raise RuntimeError("warm-up walk diverged")
+    np.savez(path, *[np.asarray(x) for x in leaves])
+
+
+def _jaxbiped_session(spec):
+    """Set up in a fresh process (XLA_FLAGS and x64 are read when JAX starts). Returns (measure(batch) -> record,
+    extra() -> dict of HLO costs of one unbatched step)."""
+    dtype_name = spec["dtype"]
+    if dtype_name == "float64":  # this worker's own process: before any of its arrays exist
+        jax.config.update("jax_enable_x64", True)
+    dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
+    controller = spec.get("controller", "walk")
+    params = pipeline.default_params()
+    # A walk long enough for every call (batch 1 runs ~30 s of simulated time): no stop transition in the window.
+    params = pipeline.canonical(dataclasses.replace(params, walk_steps=jnp.asarray(WALK_STEPS)), dtype)
+    cfg0 = pipeline.Config(dt=DT, n_steps=1, record_every=1, n_contacts=N_CONTACTS, controller=controller)
+    template = jax.eval_shape(lambda p: pipeline.initial_state(cfg0, p, pipeline.walk_initial_pose(p)), params)
+    treedef = jax.tree_util.tree_structure(template)
+    with np.load(spec["state_file"]) as z:
+        leaves = [z[f"arr_{i}"] for i in range(len(z.files))]
+    s0 = pipeline.canonical(jax.tree_util.tree_unflatten(treedef, leaves), dtype)
+    t0 = float(s0.t)
+
+    def one_step_cost():
+        # One unbatched step of evaluate's loop body, new state kept (evaluate with n_steps = 1 would let XLA
+        # drop the dynamics: the metrics of a step read only its input state). Parameters are runtime data.
+        def one(p, s, acc):
+            s_new, out = pipeline.step(cfg0, p, s)
+            acc = metrics.update(acc, p, out, 1)  # not the first step
+            stop = acc.m.fell | acc.m.diverged
+            return jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), s, s_new), acc
+
+        return _cost(engine.jit(one).lower(params, s0, metrics.init(dtype)).compile(), 1)
+
+    def build(n_steps, n_dev):
+        cfg = dataclasses.replace(cfg0, n_steps=n_steps)
+        if spec.get("params", "batched") == "constant":
+            # the default parameters as compile-time constants (XLA folds the zero offsets, the flat ground...)
+            def run_c(force, angle, start, s):
+                push = dataclasses.replace(params.push, force=force, angle=angle, start=start,
+                                           duration=jnp.asarray(0.1, dtype))
+                return metrics.evaluate(cfg, dataclasses.replace(params, push=push), s)
+
+            return engine.jit(jax.vmap(run_c, (0, 0, 0, None)))
+
+        # as a sweep runs it (the sweep's own evaluator): every parameter is runtime data, one value per env,
+        # the batch sharded over the devices and run in blocks of engine.BLOCK per device
+        return engine.evaluator(cfg, n_dev, warm=True)
+
+    def inputs(batch, n_steps):
+        rng = np.random.default_rng(batch)
+        span = n_steps * DT
+        force = rng.uniform(0.0, PUSH_MAX_N, batch)
+        angle = np.where(rng.random(batch) < 0.5, 0.0, np.pi) + rng.uniform(-0.3, 0.3, batch)
+        start = t0 + rng.uniform(0.0, 0.5 * span, batch)
+        push = tuple(jnp.asarray(a, dtype) for a in (force, angle, start))
+        if spec.get("params", "batched") == "constant":
+            return push + (s0,)
+        pb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), params)
+        pb = dataclasses.replace(pb, push=dataclasses.replace(pb.push, force=push[0], angle=push[1], start=push[2],
+                                                               duration=jnp.full(batch, 0.1, dtype)))
+        sb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), s0)
+        return pb, sb
+
+    def n_devices(batch):
+        # the batch sharded over the local devices (the CLI makes one CPU device per core), as sweeps do; a
+        # batch that does not divide runs on one device
+        if spec.get("params", "batched") == "constant":
+            return 1
+        n = int(spec.get("n_devices") or len(jax.local_devices()))
+        return n if batch % n == 0 else 1
+
+    cache = {}  # batch -> the compiled call, reused when a batch is measured again (interleaved rounds)
+
+    def prepare(batch):
+        fixed = spec.get("n_steps")
+        n_steps = fixed or _steps_for(_guess("jaxbiped", batch) * (0.6 if dtype_name == "float64" else 1.0),
+                                      batch, spec["target_s"])
+        for attempt in range(2):
+            args = inputs(batch, n_steps)
+            tc = time.perf_counter()
+            compiled = build(n_steps, n_devices(batch)).lower(*args).compile()
+            compile_s = time.perf_counter() - tc
+            tf = time.perf_counter()
+            m = jax.block_until_ready(compiled(*args))
+            first_s = time.perf_counter() - tf
+            if fixed or attempt or 0.4 * spec["target_s"] <= first_s <= 2.5 * spec["target_s"]:
+                break
+            n_steps = _steps_for(batch * n_steps / first_s, batch, spec["target_s"])
+            _log(f"  jaxbiped {dtype_name} batch {batch}: first call {first_s:.2f} s, resizing to {n_steps} steps")
+        return compiled, args, n_steps, compile_s, first_s, m
+
+    def measure(batch):
+        if batch not in cache:
+            cache[batch] = prepare(batch)
+        compiled, args, n_steps, compile_s, first_s, m = cache[batch]
+        times = []
+        cpu0 = _cpu_s()
+        for _ in range(spec["repeats"]):
+            tr = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            times.append(time.perf_counter() - tr)
+        cpu = _cpu_s() - cpu0
+        med = statistics.median(times)
+        rec = dict(engine="jaxbiped", dtype=dtype_name, batch=batch, env_steps_per_s=batch * n_steps / med,
+                   compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps, first_call_s=first_s,
+                   times_s=times, env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu / sum(times),
+                   env_steps_per_cpu_s=batch * n_steps * len(times) / cpu, cpu_s=cpu,
+                   controller=controller, xla_flags=os.environ.get("XLA_FLAGS", ""), n_devices=n_devices(batch),
+                   backend=jax.default_backend(), jax_version=jax.__version__,
+                   fell_fraction=float(np.mean(np.asarray(m.fell))),
+                   diverged_fraction=float(np.mean(np.asarray(m.diverged))),
+                   experiment=spec.get("experiment", "main"), loadavg_1m=_loadavg())
+        # XLA's cost analysis counts a while loop's body once (not times its trip count): per env-step = / batch.
+        # The program is sharded (the analysis is per device) and runs a device's share in blocks of at most
+        # engine.BLOCK runs (a loop whose body, one block, is also counted once): per env-step = / block rows.
+
+        local = batch // n_devices(batch)
+        blocked = spec.get("params", "batched") != "constant" and n_devices(batch) > 1  # as engine.evaluator
+        rows = engine.block_shape(local, engine.BLOCK if blocked else 1 << 62)[1]
+        loop = " while(" in compiled.as_text()
+        rec.update({f"hlo_{k}_per_env_step": v for k, v in _cost(compiled, rows * (1 if loop else n_steps)).items()})
+        _log(f"  jaxbiped {dtype_name:7s} batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "
+             f"(n_steps {n_steps}, compile {compile_s:.1f} s, times {', '.join(f'{t:.3f}' for t in times)} s)")
+        return rec
+
+    def extra():
+        return {f"hlo_{k}_one_step": v for k, v in one_step_cost().items()}
+
+    return measure, extra
+
+
+def _cost(compiled, n_env_steps):
+    """HLO cost analysis (flops, transcendentals, bytes accessed) divided by the env-steps of one call."""
+    try:
+        ca = compiled.cost_analysis()
+    except Exception:  # not every backend implements it
+        return {}
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else {}
+    out = {}
+    for key, name in (("flops", "flops"), ("transcendentals", "transcendentals"), ("bytes accessed", "bytes")):
+        if ca and key in ca:
+            out[name] = float(ca[key]) / n_env_steps
+    return out
+
+
+# ------------------------------------------------------------------------------------------------------ mujoco
+def _mujoco_session(spec):
+    import mujoco  # optional dependency
+    from mujoco import rollout
+
+    params = pipeline.default_params()
+    tc = time.perf_counter()
+    m = mjcf.load_model(params.robot, ground=params.ground, n_contacts=N_CONTACTS, dt=DT, actuators="position",
+                        kp=np.asarray(params.pd.kp, float), kv=np.asarray(params.pd.kd, float))
+    compile_s = time.perf_counter() - tc
+    q0 = np.asarray(pipeline.walk_initial_pose(params), float)
+    nthread = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    d = mujoco.MjData(m)
+    d.qpos[:] = q0
+    sspec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    nstate = mujoco.mj_stateSize(m, sspec)
+    x = np.empty(nstate)
+    mujoco.mj_getState(m, d, x, sspec)
+    datas = [mujoco.MjData(m) for _ in range(nthread)]  # one MjData per thread
+    qvel_adr = 1 + m.nq  # FULLPHYSICS: time, qpos, qvel, ...
+    pool = rollout.Rollout(nthread=nthread)
+
+    def measure(batch):
+        rng = np.random.default_rng(batch)
+        x0 = np.tile(x, (batch, 1))
+        x0[:, qvel_adr] = rng.uniform(-0.3, 0.3, batch)  # base x speed [m/s]
+        ctrl = np.tile(q0[3:], (batch, 1, 1))  # servo targets: hold the pose
+        fixed = spec.get("n_steps")
+        n_steps = fixed or _steps_for(_guess("mujoco", batch), batch, spec["target_s"])
+        cap = max(10, int(512e6 / (8 * nstate * batch)))  # the state output array <= 512 MB
+        for attempt in range(2):
+            n_steps = min(n_steps, cap)
+            out = np.empty((batch, n_steps, nstate))
+            tf = time.perf_counter()
+            pool.rollout(m, datas, x0, ctrl, nstep=n_steps, state=out)
+            first_s = time.perf_counter() - tf
+            if fixed or attempt or 0.4 * spec["target_s"] <= first_s <= 2.5 * spec["target_s"]:
+                break
+            n_steps = _steps_for(batch * n_steps / first_s, batch, spec["target_s"])
+        times = []
+        cpu0 = _cpu_s()
+        for _ in range(spec["repeats"]):
+            tr = time.perf_counter()
+            pool.rollout(m, datas, x0, ctrl, nstep=n_steps, state=out)
+            times.append(time.perf_counter() - tr)
+        cpu = _cpu_s() - cpu0
+        med = statistics.median(times)
+        fin = np.isfinite(out[:, -1]).all(axis=1)
+        rec = dict(engine="mujoco", dtype="float64", batch=batch, env_steps_per_s=batch * n_steps / med,
+                   compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps,
+                   first_call_s=first_s, times_s=times,
+                   env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu / sum(times),
+                   env_steps_per_cpu_s=batch * n_steps * len(times) / cpu, cpu_s=cpu,
+                   controller="position servo (PD)", nthread=nthread, mujoco_version=mujoco.__version__,
+                   diverged_fraction=float(1.0 - fin.mean()), experiment="main", loadavg_1m=_loadavg())
+        _log(f"  mujoco   float64 batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "
+             f"(n_steps {n_steps}, {nthread} threads, times {', '.join(f'{t:.3f}' for t in times)} s)")
+        return rec
+
+    return measure, lambda: {}
+
+
+# ---------------------------------------------------------------------------------------------- orchestration
+class _Worker:
+    """A worker process (fresh interpreter) that measures one batch size per request, so that the engines can
+    be measured batch by batch, close in time (under the same load from other processes)."""
+
+    def __init__(self, kind, spec, env_extra=None):
+        env = dict(os.environ)
+        for k, v in (env_extra or {}).items():
+            env[k] = (env.get(k, "") + " " + v).strip() if k == "XLA_FLAGS" else v
+        self.name = f"{kind} {spec.get('dtype', '')} {spec.get('experiment', '')}".strip()
+        self.error = None
+        cmd = [sys.executable, "-m", "jaxbiped.study.bench", "--worker", kind, json.dumps(spec)]
+        self.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None,
+                                     text=True, bufsize=1)
+        self._answer("start")  # wait until it is set up: workers set up one at a time, not during a measurement
+
+    def _answer(self, request):
+        try:
+            for line in self.proc.stdout:
+                if line.startswith(_RESULT):
+                    return json.loads(line[len(_RESULT):])
+        except OSError:
+            pass
+        self.error = f"{self.name} worker exited with status {self.proc.wait()} at request {request}"
+        return None
+
+    def ask(self, request):
+        """Send one request (dict); returns its answer, or None (and sets ``error``) if the worker died."""
+        if self.error:
+            return None
+        try:
+            self.proc.stdin.write(json.dumps(request) + "\n")
+            self.proc.stdin.flush()
+        except OSError:
+            self.error = f"{self.name} worker exited with status {self.proc.wait()} at request {request}"
+            return None
+        return self._answer(request)
+
+    def close(self):
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        rc = self.proc.wait()
+        if rc and not self.error:
+            self.error = f"{self.name} worker exited with status {rc}"
+
+
+def _flag_experiment(base, state_file, log, rounds=FLAG_ROUNDS):
+    """jaxbiped float32 at batch FLAG_BATCH under each of ``VARIANTS`` (one process each: XLA reads its flags
+    at start): all compiled first, then timed in ``rounds`` interleaved rounds so that the variants share the
+    same background load; one record per variant with the times of all rounds."""
+    workers, recs, errors = [], {}, []
+    try:
+        for name, env, change in VARIANTS:
+            experiment = f"variant:{name}"
+            log(f"{experiment}: environment {env or '(unchanged)'}, spec {change or '(unchanged)'}, float32 batch "
+                f"{FLAG_BATCH}")
+            workers.append((experiment, _Worker("jaxbiped", dict(base, dtype="float32", state_file=state_file,
+                                                                 experiment=experiment, **change), env)))
+        for k in range(rounds):
+            log(f"variants: round {k + 1} of {rounds}")
+            for experiment, w in workers:
+                rec = w.ask({"batch": FLAG_BATCH})
+                if rec is None:
+                    continue
+                if experiment in recs:  # pool the rounds: median and best over all timed calls
+                    prev = recs[experiment]
+                    rec["times_s"] = prev["times_s"] + rec["times_s"]
+                    rec["cpu_s"] += prev["cpu_s"]
+                n = rec["batch"] * rec["n_steps"]
+                rec["env_steps_per_s"] = n / statistics.median(rec["times_s"])
+                rec["env_steps_per_s_best"] = n / min(rec["times_s"])
+                rec["cpu_util"] = rec["cpu_s"] / sum(rec["times_s"])
+                rec["env_steps_per_cpu_s"] = n * len(rec["times_s"]) / rec["cpu_s"]
+                rec["rounds"] = k + 1
+                rec["variant_env"] = dict(next(v[1] for v in VARIANTS if f"variant:{v[0]}" == experiment))
+                recs[experiment] = rec
+    finally:
+        for _, w in workers:
+            w.close()
+            errors += [w.error] if w.error else []
+    return [recs[e] for e, _ in workers if e in recs], errors
+
+
+def mujoco_available():
+    try:
+        import mujoco  # noqa: F401
+        from mujoco import rollout  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, target_s=TARGET_S,
+        repeats=REPEATS, log=print):
+    """Run the benchmark; returns (records, errors): the list of records (see the module docstring and
+    ``RECORD_FIELDS``) and a list of one-line messages of workers that failed (their records are missing).
+
+    quick: batches 1 and 64, ``QUICK_STEPS`` steps per call, from the initial pose, no variants.
+    flags: run the variants (``VARIANTS``) at batch ``FLAG_BATCH`` float32 (default: not quick)."""
+    if batches is None:
+        batches = QUICK_BATCHES if quick else BATCHES
+    batches = sorted(set(int(b) for b in batches))
+    if flags is None:
+        flags = not quick
+    base = dict(target_s=target_s, repeats=repeats, n_steps=QUICK_STEPS if quick else None)
+    records, errors = [], []
+    with tempfile.TemporaryDirectory(prefix="jaxbiped-bench-") as tmp:
+        state_file = os.path.join(tmp, "state.npz")
+        _warm_state_file(state_file, quick)
+        workers = [_Worker("jaxbiped", dict(base, dtype=d, state_file=state_file)) for d in dtypes]
+        if use_mujoco and mujoco_available():
+            workers.append(_Worker("mujoco", dict(base)))
+        elif use_mujoco:
+            log("mujoco: not installed, skipped")
+        try:
+            for batch in batches:
+                log(f"batch {batch}: " + ", ".join(w.name for w in workers))
+                for w in workers:
+                    rec = w.ask({"batch": batch})
+                    records += [rec] if rec else []
+            if not quick:
+                for w, d in zip(workers, dtypes):
+                    cost = w.ask({"extra": True})
+                    for r in records:
+                        if cost and r["engine"] == "jaxbiped" and r["dtype"] == d:
+                            r.update(cost)
+        finally:
+            for w in workers:
+                w.close()
+                errors += [w.error] if w.error else []
+        if flags:
+            recs, errs = _flag_experiment(base, state_file, log)
+            records += recs
+            errors += errs
+    mj = {r["batch"]: r["env_steps_per_s"] for r in records if r["engine"] == "mujoco"}
+    mj_cpu = {r["batch"]: r["env_steps_per_cpu_s"] for r in records if r["engine"] == "mujoco"}
+    default = next((r for r in records if r["experiment"] == "variant:package"), None)
+    for r in records:
+        if r["engine"] == "jaxbiped":
+            r["ratio"] = r["env_steps_per_s"] / mj[r["batch"]] if r["batch"] in mj else None
+            r["ratio_per_cpu_s"] = r["env_steps_per_cpu_s"] / mj_cpu[r["batch"]] if r["batch"] in mj_cpu else None
+            if r["experiment"].startswith("variant:") and default:
+                r["speedup_vs_default_flags"] = r["env_steps_per_s"] / default["env_steps_per_s"]
+                r["speedup_per_cpu_s_vs_default_flags"] = r["env_steps_per_cpu_s"] / default["env_steps_per_cpu_s"]
+    for e in errors:
+        log(f"error: {e}")
+    return records, errors
+
+
+def format_table(records):
+    """The main table (engines x dtypes x batches) and the variants, as text."""
+    lines = []
+    loads = [r["loadavg_1m"] for r in records if r.get("loadavg_1m") is not None]
+    if loads:
+        lines.append(f"{os.cpu_count()} CPUs; 1-min load average during the run {min(loads):.1f}-{max(loads):.1f} "
+                     "(this run's own worker counts ~1-2)")
+        lines.append("")
+    main = [r for r in records if r["experiment"] == "main"]
+    if main:
+        lines.append("| engine | dtype | batch | n_steps/call | env-steps/s (median) | best of repeats | cores busy "
+                     "| env-steps per CPU-s | compile s | peak RSS MB | HLO flops/env-step | jaxbiped/mujoco "
+                     "| jaxbiped/mujoco per CPU-s |")
+        lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+        order = {"jaxbiped": 0, "mujoco": 1}
+        for r in sorted(main, key=lambda r: (r["batch"], order[r["engine"]], r["dtype"])):
+            ratio = f"{r['ratio']:.2f}x" if r.get("ratio") else ""
+            ratio_cpu = f"{r['ratio_per_cpu_s']:.2f}x" if r.get("ratio_per_cpu_s") else ""
+            best = f"{r['env_steps_per_s_best']:.3g}" if r.get("env_steps_per_s_best") else ""
+            util = f"{r['cpu_util']:.2f}" if r.get("cpu_util") else ""
+            per_cpu = f"{r['env_steps_per_cpu_s']:.3g}" if r.get("env_steps_per_cpu_s") else ""
+            flops = f"{r['hlo_flops_per_env_step']:.0f}" if r.get("hlo_flops_per_env_step") else ""
+            lines.append(f"| {r['engine']} | {r['dtype']} | {r['batch']} | {r['n_steps']} | "
+                         f"{r['env_steps_per_s']:.3g} | {best} | {util} | {per_cpu} | {r['compile_s']:.2f} | "
+                         f"{r['peak_rss_mb']:.0f} | {flops} | {ratio} | {ratio_cpu} |")
+    fl = [r for r in records if r["experiment"].startswith("variant:")]
+    if fl:
+        lines.append("")
+        rounds = max(r.get("rounds", 1) for r in fl)
+        calls = max(len(r.get("times_s", ())) for r in fl)
+        lines.append(f"Variants, jaxbiped float32 batch {FLAG_BATCH} (each in its own process; {rounds} interleaved "
+                     f"round(s), {calls} timed calls in all; 'package' is what sweeps run):")
+        lines.append("")
+        lines.append("| variant | changed | env-steps/s (median) | vs package | best of repeats | cores busy "
+                     "| env-steps per CPU-s | vs package per CPU-s | compile s | HLO flops/env-step |")
+        lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+        for r in fl:
+            sp = r.get("speedup_vs_default_flags")
+            sp_cpu = r.get("speedup_per_cpu_s_vs_default_flags")
+            flops = r.get("hlo_flops_per_env_step")
+            best = f"{r['env_steps_per_s_best']:.3g}" if r.get("env_steps_per_s_best") else ""
+            name = r["experiment"].split(":", 1)[1]
+            what = next((", ".join([f"{k}={v}" for k, v in env.items()] + [f"{k}={v}" for k, v in ch.items()])
+                         for n, env, ch in VARIANTS if n == name), "")
+            lines.append(f"| {name} | `{what or '-'}` | "
+                         f"{r['env_steps_per_s']:.3g} | {f'{sp:.2f}x' if sp else ''} | {best} | "
+                         f"{r.get('cpu_util', float('nan')):.2f} | {r.get('env_steps_per_cpu_s', float('nan')):.3g} | "
+                         f"{f'{sp_cpu:.2f}x' if sp_cpu else ''} | {r['compile_s']:.2f} | {f'{flops:.0f}' if flops else ''} |")
+    cost = {}
+    for r in main:
+        if r["engine"] == "jaxbiped" and "hlo_flops_one_step" in r:
+            cost[r["dtype"]] = r
+    if cost:
+        lines.append("")
+        lines.append("HLO cost analysis of one closed-loop step + metrics update (one env, unbatched, new state kept): "
+                     + "; ".join(f"{k}: {v['hlo_flops_one_step']:.0f} flops, "
+                                 f"{v.get('hlo_transcendentals_one_step', float('nan')):.0f} transcendentals"
+                                 for k, v in sorted(cost.items())))
+    return "\n".join(lines)
+
+
+def _worker_main(kind, spec_json):
+    """Worker loop: one JSON request per stdin line ({"batch": B} or {"extra": true}), one answer per line."""
+    spec = json.loads(spec_json)
+    measure, extra = _jaxbiped_session(spec) if kind == "jaxbiped" else _mujoco_session(spec)
+    print(_RESULT + json.dumps("ready"), flush=True)
+    for line in sys.stdin:
+        req = json.loads(line)
+        ans = extra() if req.get("extra") else measure(int(req["batch"]))
+        print(_RESULT + json.dumps(ans), flush=True)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 4 and sys.argv[1] == "--worker":
+        _worker_main(sys.argv[2], sys.argv[3])
+    else:
+        print("usage: jaxbiped bench [--json PATH] [--quick] (this module's --worker mode is internal)",
+              file=sys.stderr)
+        sys.exit(2)

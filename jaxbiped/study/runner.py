@@ -1,0 +1,208 @@
+"""The sweep runner: a parsed ``Spec`` -> chunks of closed-loop walks through the engine's compiled evaluator
+-> the result store, resumable.
+
+``run_sweep`` checks every input first (nothing is compiled for a bad sweep), compiles the evaluator once per
+static configuration (in a thread, beside the warm-start walk), then runs the chunks that are not done yet,
+writing each to the store as it finishes. With ``warm_start`` (only push and compensator parameters vary)
+the undisturbed walk is simulated once and each run starts from its state ``warm_start`` seconds before its
+push. Several processes may share the chunks (``jax.distributed``); process 0 writes the labeled dataset.
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import multihost_utils
+
+from jaxbiped import engine, metrics, pipeline
+from jaxbiped.errors import SpecError
+from jaxbiped.study import validate
+from jaxbiped.study.paths import set_path
+from jaxbiped.study.spec import Spec, build_params, point_table, resolved_defaults
+from jaxbiped.study.store import Store, open_results
+
+# The per-run results stored (bool or float) and what the labeled dataset derives from them.
+FIELDS = {m: (bool if m in ("fell", "diverged") else "f8") for m in metrics.FIELDS}
+DERIVED = {"success": lambda a: (~a["fell"] & ~a["diverged"]).astype("f8")}
+
+
+def config(spec: Spec) -> pipeline.Config:
+    """The run configuration of a sweep's evaluator (one compile per such value)."""
+    return pipeline.Config(dt=spec.dt, n_steps=int(round(spec.duration / spec.dt)), record_every=1)
+
+
+def nominal_prefix(spec: Spec, n_steps):
+    """The walk without push and compensator, from standing: (states, d_max) with states a State whose leaves
+    have a leading axis of n_steps (the state at t = i dt, before step i) and d_max the largest |d| in the
+    compensator's gate (``metrics.deviation_observer``)."""
+    dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
+    base = set_path(set_path(resolved_defaults(spec), "push.force", 0.0), "comp.kind", 0.0)
+    base = pipeline.canonical(base, dtype)
+    cfg = pipeline.Config(dt=spec.dt, n_steps=max(int(n_steps), 1), record_every=1)
+
+    @engine.jit
+    def run(p):
+        _, dev, states = pipeline.simulate(cfg, p, pipeline.initial_state(cfg, p), metrics.deviation_observer(),
+                                           record=lambda s, out: s)
+        return states, dev.d_max
+
+    states, d_max = run(base)
+    return jax.tree_util.tree_map(np.asarray, states), float(d_max)
+
+
+def _warm_states(spec, params, states):
+    """Start states (batched) of the runs in ``params``: the nominal walk's state warm_start before each push."""
+    idx = np.rint((np.asarray(params.push.start, float) - spec.warm_start) / spec.dt).astype(int)
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a[idx]), states)
+
+
+def _compile_evaluator(fn, spec, cols, pad_to, cfg, warm):
+    """(compiled evaluator for one padded chunk, seconds it took). Only shapes are needed: the start states'
+    shapes come from ``initial_state``, so this can run before the warm-start walk exists."""
+    t0 = time.time()
+    params = engine.pad_rows(build_params(spec, cols, slice(0, min(spec.chunk_size, spec.n_runs))), pad_to)
+    args = (params,)
+    if warm:
+        args = (params, jax.eval_shape(jax.vmap(lambda p: pipeline.initial_state(cfg, p)), params))
+    return fn.lower(*args).compile(), time.time() - t0
+
+
+def check(spec: Spec, cols):
+    """Every check of a sweep that needs its resolved parameters, before anything is compiled; returns all
+    runs' parameters (numpy)."""
+    all_p = jax.tree_util.tree_map(np.asarray, build_params(spec, cols, slice(None)))
+    validate.check(all_p, spec.dt, duration=None if spec.warm_start else spec.duration)
+    if spec.warm_start:
+        starts = np.asarray(all_p.push.start, float) - spec.warm_start
+        if starts.min() < 0:
+            raise SpecError(f"sweep.warm_start {spec.warm_start:g} s is longer than the earliest push start "
+                            f"({starts.min() + spec.warm_start:g} s)")
+    return all_p
+
+
+def _warm_prefix(spec: Spec, all_p, progress):
+    """The undisturbed walk to the latest warm start, with the check that no compensator acts in it."""
+    starts = np.asarray(all_p.push.start, float) - spec.warm_start
+    t_p = time.time()
+    prefix, d_max = nominal_prefix(spec, int(np.rint(starts.max() / spec.dt)) + 1)
+    if progress:
+        print(f"warm start: the undisturbed walk to {starts.max():.2f} s simulated in {time.time() - t_p:.1f} s "
+              f"(compile included)", file=sys.stderr)
+    c = all_p.comp
+    dead = np.where(np.asarray(c.kind) > 1.5, np.asarray(c.d_boundary), np.asarray(c.d0))
+    active = np.asarray(c.kind) > 0.5
+    if active.any() and dead[active].min() <= d_max:
+        raise SpecError(f"sweep.warm_start: the undisturbed walk reaches |d| = {d_max:.4f} m, inside which a "
+                        f"compensator dead zone of {dead[active].min():g} m would already act before the "
+                        f"push; use warm_start = 0")
+    return prefix
+
+
+def _open_store(out, spec, resume, process_index, process_count):
+    """The store, created by process 0 (the others open it once it exists); locked when one process writes."""
+    if process_count == 1:
+        store = Store(out, spec, resume, FIELDS, DERIVED)
+        store.acquire()
+        return store
+    if process_index == 0:
+        store = Store(out, spec, resume, FIELDS, DERIVED)
+    multihost_utils.sync_global_devices("jaxbiped-sweep-store-created")
+    return store if process_index == 0 else Store(out, spec, True, FIELDS, DERIVED)
+
+
+def _store_finished(out, spec, resume):
+    """True when a resumed store has every chunk done (then nothing needs compiling)."""
+    if not (resume and Path(out).exists()):
+        return False
+    try:
+        return bool(Store(out, spec, True, FIELDS, DERIVED).done().all())
+    except SpecError:
+        return False  # reported when the store is opened
+
+
+def _run_chunks(spec, store, todo, compiled, inputs, progress):
+    """Run and store the chunks ``todo``; returns the number of runs simulated."""
+    t_start, n_runs = time.time(), 0
+    for k, i in enumerate(todo):
+        sl = slice(i * spec.chunk_size, min((i + 1) * spec.chunk_size, spec.n_runs))
+        t0 = time.time()
+        m = jax.block_until_ready(compiled(*inputs(sl)))
+        n = sl.stop - sl.start
+        store.write_chunk(i, {name: np.asarray(getattr(m, name))[:n] for name in FIELDS})
+        n_runs += n
+        if progress:
+            rate = n_runs / (time.time() - t_start)
+            eta = (len(todo) - k - 1) * spec.chunk_size / rate if rate > 0 else float("nan")
+            print(f"\rchunk {k + 1}/{len(todo)} ({i + 1} of {store.n_chunks}): {rate:7.1f} runs/s, "
+                  f"last {time.time() - t0:.1f} s, ETA {eta:5.0f} s", end="", flush=True, file=sys.stderr)
+    if progress and todo:
+        el = max(time.time() - t_start, 1e-9)
+        print(f"\nsimulated {n_runs} walks in {el:.1f} s ({n_runs / el:.1f} walks/s, "
+              f"{n_runs * int(round(spec.duration / spec.dt)) / el / 1e6:.3f} M env-steps/s)", file=sys.stderr)
+    return n_runs
+
+
+def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, process_index=0, process_count=1,
+              max_chunks=None):
+    """Run (or resume) a sweep into the Zarr store ``out``. Returns the xarray Dataset when complete (else None).
+
+    n_devices: local devices to shard each chunk over (default all). process_index / process_count: this
+    process's share of the chunks (round robin) when several processes write the same store; only process 0
+    finalizes. max_chunks: stop after this many chunks (testing). float64 sweeps need jax_enable_x64
+    (``engine.require_x64``)."""
+    try:
+        engine.require_x64(spec.dtype)
+    except ValueError as e:
+        raise SpecError(f"sweep.dtype = 'float64': {e}")
+    cols = point_table(spec)
+    all_p = check(spec, cols)
+    if process_index == 0 and not resume and Path(out).exists():  # before the compile starts: fail at once
+        raise SpecError(f"output {str(out)!r} exists; pass --resume to continue it or choose another path")
+    n_dev = len(jax.local_devices()) if n_devices is None else n_devices
+    pad_to = engine.padded_batch(spec.chunk_size, n_dev)  # a multiple of the device count, in aligned blocks
+    warm = spec.warm_start > 0
+    cfg = config(spec)
+    fn = engine.evaluator(cfg, n_dev, warm)
+    # Compile the evaluator (from the chunks' shapes alone) in a thread while the warm-start walk compiles and
+    # runs: XLA compiles outside the GIL, and the two compilations are most of a small sweep's time.
+    compiling = None
+    if not _store_finished(out, spec, resume):
+        pool = concurrent.futures.ThreadPoolExecutor(1)
+        compiling = pool.submit(_compile_evaluator, fn, spec, cols, pad_to, cfg, warm)
+        pool.shutdown(wait=False)
+    prefix = _warm_prefix(spec, all_p, progress) if warm else None
+    store = _open_store(out, spec, resume, process_index, process_count)
+    try:
+        def inputs(sl):
+            params = build_params(spec, cols, sl)
+            if not warm:
+                return (engine.pad_rows(params, pad_to),)
+            return engine.pad_rows(params, pad_to), engine.pad_rows(_warm_states(spec, params, prefix), pad_to)
+
+        done = store.done()
+        todo = [i for i in range(store.n_chunks) if not done[i] and i % process_count == process_index]
+        if progress:
+            print(f"sweep {spec.name!r}: {spec.n_runs} walks of {spec.duration:g} s in {store.n_chunks} chunks of "
+                  f"{spec.chunk_size} ({spec.dtype}, {n_dev} device(s)) -> {out}; {int(done.sum())} chunks done "
+                  f"before, {len(todo)} to run here", file=sys.stderr)
+        todo = todo if max_chunks is None else todo[:max_chunks]
+        # compiled ahead of the first chunk, so that compile time and simulation speed are reported apart
+        compiled, compile_s = compiling.result() if compiling is not None else (None, 0.0)
+        if todo and progress:
+            print(f"compiled in {compile_s:.1f} s" + (" (alongside the warm start)" if warm else ""), file=sys.stderr)
+        _run_chunks(spec, store, todo, compiled, inputs, progress)
+        if process_count > 1:  # every process has written its chunks before process 0 assembles the dataset
+            multihost_utils.sync_global_devices("jaxbiped-sweep-chunks-done")
+        if process_index == 0 and store.done().all():
+            store.finalize(cols)
+        if process_count > 1:
+            multihost_utils.sync_global_devices("jaxbiped-sweep-finalized")
+        return open_results(out) if store.done().all() else None
+    finally:
+        if process_count == 1:
+            store.release()

@@ -1,0 +1,87 @@
+"""The impedance controller realizes its commands exactly for the model (float64)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxbiped.physics import controller
+from jaxbiped.physics import dynamics
+from jaxbiped.physics import kinematics
+from jaxbiped import params as jparams
+import reference
+
+
+def _state(seed):
+    rng = np.random.default_rng(seed)
+    robot = jparams.default_robot()
+    q = kinematics.standing_pose(robot, 0.58, x=0.1, dx_feet=(-0.06, 0.05))
+    q = q + jnp.array(rng.normal(0, 0.05, 9))
+    qd = jnp.array(rng.normal(0, 0.3, 9))
+    return robot, q, qd, rng
+
+
+def _full_wrench_force(robot, q, qd, h):
+    """Generalized force (9,) of foot wrenches h (2, 3) at the foot reference points."""
+    feet = kinematics.feet(robot, q, qd)
+    return sum(reference.leg_jacobian_to_full(feet.J[l], l).T @ h[l] for l in (0, 1))
+
+
+@pytest.mark.parametrize("support", [0.0, 1.0])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_support_leg_realizes_commanded_base_acceleration(support, seed):
+    """With the support foot on the ground (it receives the wrench the controller requires and stays still),
+    forward dynamics returns the commanded base acceleration and the commanded swing-foot acceleration."""
+    robot, q, qd, rng = _state(seed)
+    imp = jparams.default_impedance()
+    h_meas = jnp.array(rng.normal(0, 10, (2, 3))).at[:, 1].add(40.0)
+    base_ref = (q[:3] + jnp.array(rng.normal(0, 0.01, 3)), jnp.array(rng.normal(0, 0.1, 3)), jnp.array(rng.normal(0, 1, 3)))
+    foot_ref = tuple(jnp.array(rng.normal(0, s, (2, 3))) for s in (0.3, 0.3, 1.0))
+    tau, a0 = controller.impedance_control(robot, imp, q, qd, jnp.array(support), h_meas, base_ref, foot_ref,
+                                           jnp.array(0.0))
+    c = int(support)
+    u = 1 - c
+    feet = kinematics.feet(robot, q, qd)
+    # the support foot is commanded to damp its own velocity (it is on the ground): xdd_c = -D xd_c
+    xdd_c = -imp.foot_damping * feet.xd[c]
+    qdd_c = reference.solve3(feet.J[c][:, 3:], xdd_c - feet.J[c][:, :3] @ a0 - feet.Jdqd[c])
+    h = jnp.zeros((2, 3)).at[u].set(h_meas[u])
+
+    # Independently of the controller: find the support wrench for which the support foot moves as commanded.
+    def foot_acc(hc):
+        hh = h.at[c].set(hc)
+        Q = jnp.zeros(9).at[3:].set(tau) + _full_wrench_force(robot, q, qd, hh)
+        qdd = dynamics.forward_dynamics(robot, q, qd, Q)
+        Jc = reference.leg_jacobian_to_full(feet.J[c], c)
+        return Jc @ qdd + feet.Jdqd[c] - xdd_c, qdd
+
+    A = jax.jacfwd(lambda hc: foot_acc(hc)[0])(jnp.zeros(3))
+    hc_true = jnp.linalg.solve(A, -foot_acc(jnp.zeros(3))[0])
+    _, qdd = foot_acc(hc_true)
+    np.testing.assert_allclose(qdd[:3], a0, atol=1e-9)
+    np.testing.assert_allclose(qdd[jparams.LEG_SLICES[c]], qdd_c, atol=1e-9)
+    # the swing foot accelerates as its impedance law says (Eq. (4)); in the air here (h_u passed as measured)
+    x_u, xd_u = feet.x[u], feet.xd[u]
+    e, ed = x_u - foot_ref[0][u], xd_u - foot_ref[1][u]
+    pressed = jnp.clip(h_meas[u][1] / imp.f_pressed, 0.0, 1.0)
+    f0 = pressed * jnp.array([0.0, 0.0 + imp.Ku[1] * jnp.maximum(-e[1], 0.0), 0.0])
+    xdd_u = foot_ref[2][u] + (h_meas[u] - f0 - imp.Bu * ed - imp.Ku * e) / imp.Mu
+    Ju = reference.leg_jacobian_to_full(feet.J[u], u)
+    np.testing.assert_allclose(Ju @ qdd + feet.Jdqd[u], xdd_u, atol=1e-8)
+
+
+@pytest.mark.parametrize("support", [0.0, 1.0])
+def test_eq7_with_measured_wrench_is_exact(support):
+    """The paper's Eq. (7) literally: given the measured h, forward dynamics returns a0 = a0_des."""
+    robot, q, qd, rng = _state(5)
+    part = reference.partition(robot, q, qd, support)
+    a0 = jnp.array(rng.normal(0, 1, 3))
+    qdd_u = jnp.array(rng.normal(0, 1, 3))
+    h = jnp.array(rng.normal(0, 10, (2, 3)))
+    c, u = int(support), 1 - int(support)
+    tau_u = part.H_u @ qdd_u + part.G_u @ a0 + part.D_u @ h[u] + part.n_u
+    tau_c = reference.support_torque_measured(part, a0, qdd_u, h[c], h[u])
+    tau = jnp.zeros(6).at[3 * c:3 * c + 3].set(tau_c).at[3 * u:3 * u + 3].set(tau_u)
+    Q = jnp.zeros(9).at[3:].set(tau) + _full_wrench_force(robot, q, qd, h)
+    qdd = dynamics.forward_dynamics(robot, q, qd, Q)
+    np.testing.assert_allclose(qdd[:3], a0, atol=1e-10)
+    np.testing.assert_allclose(qdd[jparams.LEG_SLICES[u]], qdd_u, atol=1e-10)

@@ -1,0 +1,42 @@
+"""The one loop (``pipeline.simulate``): a stop freezes the state, and the metrics do not depend on whether the
+run is frozen at its end. (``rollout`` is ``simulate`` recording every sample's output; tests/pipeline/test_walk.py.)"""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxbiped import metrics, pipeline
+
+
+def _pushed(params, force):
+    return dataclasses.replace(params, push=dataclasses.replace(params.push, force=jnp.asarray(force),
+                                                                start=jnp.asarray(1.25)))
+
+
+def test_observer_recording_and_freeze(params):
+    """Two runs, one pushed to a fall: (1) the metrics observed with and without freezing are identical;
+    (2) frozen, the state stops changing at the fall, not frozen the fall goes on; (3) the survivor's run is
+    the same either way."""
+    cfg = pipeline.Config(n_steps=1400, record_every=10)
+    pb = jax.tree_util.tree_map(lambda *x: jnp.stack(x), _pushed(params, 10.0), _pushed(params, 150.0))
+    s0 = jax.vmap(lambda p: pipeline.initial_state(cfg, p))(pb)
+
+    @jax.jit
+    @jax.vmap
+    def run(p, s):
+        free = pipeline.simulate(cfg, p, s, metrics.observer(freeze=False), record=lambda s, o: o.q)
+        frozen = pipeline.simulate(cfg, p, s, metrics.observer(freeze=True), record=lambda s, o: o.q)
+        return free, frozen
+
+    (s_free, acc_free, q_free), (s_frozen, acc_frozen, q_frozen) = run(pb, s0)
+    fell = np.asarray(acc_free.m.fell)
+    assert fell.tolist() == [False, True]
+    for a, b in zip(acc_free.m, acc_frozen.m):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    t_fall = float(acc_frozen.m.t_fall[1])
+    k = int(np.ceil((t_fall + 1e-9) / (cfg.dt * cfg.record_every)))  # first recorded sample after the fall
+    q = np.asarray(q_frozen[1])
+    assert np.all(q[k + 1:] == q[k])  # frozen
+    assert not np.all(np.asarray(q_free[1])[k + 1:] == np.asarray(q_free[1])[k])  # not frozen: the fall goes on
+    np.testing.assert_array_equal(np.asarray(s_frozen.q[0]), np.asarray(s_free.q[0]))  # the survivor: the same

@@ -1,0 +1,72 @@
+"""The engine's plumbing: blocked evaluation equals plain vmap, blocks are aligned where cheap, Pieces equal
+one call, and the CLI's CPU-device default obeys the user."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxbiped import engine
+from jaxbiped.errors import UsageError
+
+
+@pytest.mark.parametrize("n", [1, 7, 12])
+def test_block_map_equals_vmap_for_any_batch(n):
+    f = lambda a, b: {"s": jnp.sin(a) * b[0], "v": b * a}  # noqa: E731
+    a = jnp.linspace(0.0, 1.0, n)
+    b = jnp.arange(2.0 * n).reshape(n, 2)
+    ref = jax.vmap(f)(a, b)
+    out = jax.jit(engine.block_map(f, block=5))(a, b)  # 12 -> 3 blocks of 4; 7 -> 2 of 4 (one padded row)
+    for k in ref:
+        np.testing.assert_allclose(out[k], ref[k], rtol=1e-12)
+        assert out[k].shape == ref[k].shape
+
+
+def test_block_shape_aligns_rows_where_cheap():
+    assert engine.block_shape(510) == (1, 512)  # the default map's share per device: 2 rows of padding
+    assert engine.block_shape(2048) == (4, 512)
+    assert engine.block_shape(1000) == (2, 512)
+    assert engine.block_shape(1) == (1, 1)  # padding 1 -> 32 would cost 31x: left as is
+    assert engine.block_shape(100, 1 << 62) == (1, 100)  # 128 would pad by more than 1/8
+    assert engine.block_shape(250, 1 << 62) == (1, 256)
+    assert engine.block_shape(12, 5) == (3, 4)  # aligned rows would not fit a block of 5
+    assert engine.padded_batch(1020, 2) == 1024 and engine.padded_batch(1020, 1) == 1024
+    assert engine.padded_batch(7, 2) == 8 and engine.padded_batch(3, 1) == 3
+
+
+def test_block_map_pads_to_aligned_rows():
+    f = lambda a: {"s": jnp.sin(a) * 2.0}  # noqa: E731
+    a = jnp.linspace(0.0, 1.0, 30)
+    out = jax.jit(engine.block_map(f, block=1 << 62, align=8))(a)  # 30 -> 32 rows inside, 30 out
+    np.testing.assert_allclose(out["s"], np.sin(np.asarray(a)) * 2.0, rtol=1e-6)
+    assert out["s"].shape == (30,)
+
+
+def test_pieces_equal_one_call():
+    """engine.Pieces runs a batch as consecutive calls of the one-block program: same values and shapes as
+    one call, one compiled program for the piece."""
+    f = jax.jit(lambda a, b: {"s": jnp.sin(a) * b[:, 0], "v": b * a[:, None]})
+    a = jnp.linspace(0.0, 1.0, 12)
+    b = jnp.arange(24.0).reshape(12, 2)
+    pieces = engine.Pieces(f, 1, 4)  # 12 rows -> 3 pieces of 4
+    compiled = pieces.lower(a, b).compile()
+    assert compiled.piece == 4 and compiled.nb == 3
+    out, ref = compiled(a, b), f(a, b)
+    for k in ref:
+        np.testing.assert_allclose(out[k], ref[k], rtol=1e-12)
+        assert out[k].shape == ref[k].shape
+    assert "HloModule" in compiled.as_text()  # delegated to the piece's program
+    for _ in range(2):  # called directly: compiled once for these shapes, then reused
+        np.testing.assert_allclose(pieces(a, b)["s"], ref["s"], rtol=1e-12)
+    assert len(pieces._compiled) == 1
+    assert engine.Pieces(f, 1, 16).lower(a, b).compile()(a, b)["s"].shape == (12,)  # one block: a plain call
+
+
+def test_cpu_devices_flag():
+    assert "count=3" in engine.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": "3"})
+    assert engine.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": "1"}) == ""
+    user = "--xla_force_host_platform_device_count=5"
+    assert engine.cpu_devices_flag({"XLA_FLAGS": user, "JAXBIPED_CPU_DEVICES": "2"}) == user  # the user's flag wins
+    assert engine.cpu_devices_flag({"XLA_FLAGS": "--xla_foo=1", "JAXBIPED_CPU_DEVICES": "2"}).startswith("--xla_foo=1 ")
+    for bad in ("0", "two", "-1"):
+        with pytest.raises(UsageError, match="JAXBIPED_CPU_DEVICES"):
+            engine.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": bad})

@@ -1,0 +1,70 @@
+"""`jaxbiped bench --quick`: runs end to end and writes valid records; bad arguments exit 2."""
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+from jaxbiped.study import bench
+
+
+def _cli(*args, timeout=170):
+    return subprocess.run([sys.executable, "-m", "jaxbiped", "bench", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.mark.parametrize("dtype", bench.DTYPES)
+def test_quick_bench_writes_valid_json(tmp_path, dtype):
+    """`--quick` for one dtype at a time (each compile takes ~6 s; the two dtypes run in parallel under xdist)."""
+    path = tmp_path / "bench.json"
+    p = _cli("--quick", "--dtypes", dtype, "--json", str(path))
+    assert p.returncode == 0, p.stderr[-3000:]
+    records = json.loads(path.read_text())
+    assert isinstance(records, list) and records
+    for r in records:
+        for k in bench.RECORD_FIELDS:
+            assert k in r, (k, r)
+        assert r["engine"] in ("jaxbiped", "mujoco")
+        assert r["dtype"] in ("float32", "float64")
+        for k in ("env_steps_per_s", "compile_s", "peak_rss_mb"):
+            assert isinstance(r[k], (int, float)) and math.isfinite(r[k]) and r[k] > 0, (k, r)
+        assert isinstance(r["n_steps"], int) and r["n_steps"] == bench.QUICK_STEPS
+    jb = {(r["dtype"], r["batch"]) for r in records if r["engine"] == "jaxbiped"}
+    assert jb == {(dtype, b) for b in bench.QUICK_BATCHES}
+    if bench.mujoco_available():
+        mj = [r for r in records if r["engine"] == "mujoco"]
+        assert {r["batch"] for r in mj} == set(bench.QUICK_BATCHES)
+        for r in records:
+            if r["engine"] == "jaxbiped":
+                assert r["ratio"] == pytest.approx(
+                    r["env_steps_per_s"] / next(m["env_steps_per_s"] for m in mj if m["batch"] == r["batch"]))
+    # the table printed on stdout has one row per record
+    assert p.stdout.count("\n| jaxbiped |") + p.stdout.count("\n| mujoco |") == len(records)
+
+
+@pytest.mark.parametrize("args", [["--batches", "0"], ["--batches", "a,b"], ["--dtypes", "float16"],
+                                  ["--json", "/nonexistent-folder/x.json"], ["--json", "/proc/x.json"],
+                                  ["--frobnicate"]])
+def test_bad_arguments_exit_2(args, capsys):
+    from jaxbiped import cli
+
+    try:
+        rc = cli.main(["bench", *args])
+    except SystemExit as e:  # argparse's own errors
+        rc = e.code
+    assert rc == 2
+    assert "error" in capsys.readouterr().err.strip().splitlines()[-1]
+
+
+def test_format_table_and_ratio_columns():
+    recs = [dict(engine="jaxbiped", dtype="float32", batch=64, env_steps_per_s=2e5, compile_s=5.0,
+                 peak_rss_mb=700.0, n_steps=100, ratio=2.0, experiment="main"),
+            dict(engine="mujoco", dtype="float64", batch=64, env_steps_per_s=1e5, compile_s=0.1,
+                 peak_rss_mb=300.0, n_steps=100, experiment="main"),
+            dict(engine="jaxbiped", dtype="float32", batch=4096, env_steps_per_s=3e5, compile_s=5.0,
+                 peak_rss_mb=700.0, n_steps=100, experiment="variant:package", xla_flags="",
+                 speedup_vs_default_flags=1.0, hlo_flops_per_env_step=3000.0)]
+    text = bench.format_table(recs)
+    assert "| jaxbiped | float32 | 64 | 100 | 2e+05 |" in text and "2.00x" in text
+    assert "| package | `-` | 3e+05 | 1.00x |" in text

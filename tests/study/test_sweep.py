@@ -1,0 +1,321 @@
+"""Sweep runner: equals a Python loop, chunking and sharding do not change results, resume is exact, the CLI
+runs end to end, and a sweep compiles once."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from jaxbiped import metrics
+from jaxbiped import pipeline
+from jaxbiped.study import store
+from jaxbiped.study import spec as specs
+from jaxbiped.study import runner
+from jaxbiped.errors import SpecError
+from jaxbiped import engine
+
+TINY = """
+[sweep]
+name = "tiny"
+chunk_size = {chunk}
+duration = 1.6
+cycle_step = 0
+dtype = "float64"
+seed = 3
+[defaults]
+walk_steps = 1
+"push.duration_ms" = 150
+"push.start" = 1.2
+[[axis]]
+name = "comp.variant"
+values = ["none", "quintic"]
+[[axis]]
+name = "push.force"
+values = [0.0, 40.0]
+[ensemble]
+n = 2
+[ensemble.perturb]
+"push.phase" = {{uniform = [0.0, 0.05]}}
+"""
+
+
+def _spec(tmp_path, chunk=4, name="tiny.toml"):
+    p = tmp_path / name
+    p.write_text(TINY.format(chunk=chunk))
+    return specs.load_spec(p)
+
+
+def _arrays(ds):
+    return {m: np.asarray(ds[m].values) for m in runner.FIELDS}
+
+
+def test_spec_points_and_units(tmp_path):
+    spec = _spec(tmp_path)
+    assert spec.shape == (2, 2, 2) and spec.n_runs == 8
+    assert spec.defaults["push.duration"] == pytest.approx(0.15)  # _ms suffix -> SI
+    cols = specs.point_table(spec)
+    params = specs.build_params(spec, cols, slice(0, 8))
+    # C order: variant, force, member
+    np.testing.assert_array_equal(np.asarray(params.comp.kind), [0, 0, 0, 0, 1, 1, 1, 1])
+    np.testing.assert_array_equal(np.asarray(params.comp.order), [5] * 8)
+    np.testing.assert_array_equal(np.asarray(params.push.force), [0, 0, 40, 40] * 2)
+    start = np.asarray(params.push.start)
+    assert np.all((start >= 1.2) & (start <= 1.2 + 2 * 0.05))  # phase 0 + jitter of the cycle from step 0
+    assert len(np.unique(start)) == 8  # seeded jitter, different per run
+
+
+def test_sweep_equals_python_loop_and_chunking(tmp_path):
+    spec4 = _spec(tmp_path, chunk=4)
+    ds4 = runner.run_sweep(spec4, tmp_path / "a.zarr", progress=False)
+    spec3 = _spec(tmp_path, chunk=3, name="tiny3.toml")
+    ds3 = runner.run_sweep(spec3, tmp_path / "b.zarr", progress=False)
+    a4, a3 = _arrays(ds4), _arrays(ds3)
+    # The chunk size changes the compiled program's batch shape, so XLA may fuse and vectorize it differently
+    # (a run's lane position decides whether it goes through the vectorized or the scalar remainder loop):
+    # outcomes are the same and floats agree to round-off.
+    for m in runner.FIELDS:
+        np.testing.assert_allclose(a4[m].astype(float), a3[m].astype(float), rtol=1e-10, atol=1e-13, err_msg=m)
+    for m in ("fell", "diverged"):
+        np.testing.assert_array_equal(a4[m], a3[m], err_msg=m)
+    # a Python loop over the same points, one run at a time
+    cols = specs.point_table(spec4)
+    cfg = pipeline.Config(dt=spec4.dt, n_steps=int(round(spec4.duration / spec4.dt)), record_every=1)
+    one = jax.jit(lambda p: metrics.evaluate_from_params(cfg, p))
+    batched = specs.build_params(spec4, cols, slice(0, 8))
+    for i in range(8):
+        p_i = jax.tree_util.tree_map(lambda x: x[i], batched)
+        m = one(p_i)
+        idx = np.unravel_index(i, spec4.shape)
+        for name in runner.FIELDS:
+            np.testing.assert_allclose(np.asarray(getattr(m, name), float), a4[name][idx].astype(float),
+                                       rtol=1e-9, atol=1e-12, err_msg=f"{name} run {i}")
+    # the physics is not trivial: the 40 N pushes fall, the unpushed walks do not
+    assert not a4["fell"][:, 0].any() and a4["fell"][:, 1].all()
+    assert not a4["diverged"].any()
+    assert np.all(ds4["success"].values[:, 0] == 1.0)
+
+
+def test_resume_equals_uninterrupted_and_compiles_once(tmp_path):
+    spec = _spec(tmp_path, chunk=2)
+    full = _arrays(runner.run_sweep(spec, tmp_path / "full.zarr", progress=False))
+    n_compiled = len(engine._EVAL_CACHE)
+    fn = next(iter(engine._EVAL_CACHE.values()))
+    n_traces = fn._cache_size()  # one per chunk shape this process has seen
+    assert runner.run_sweep(spec, tmp_path / "part.zarr", progress=False, max_chunks=2) is None
+    assert store.Store(tmp_path / "part.zarr", spec, resume=True).done().tolist() == [True, True, False, False]
+    with pytest.raises(SpecError, match="exists; pass --resume"):
+        runner.run_sweep(spec, tmp_path / "part.zarr", progress=False)
+    resumed = _arrays(runner.run_sweep(spec, tmp_path / "part.zarr", resume=True, progress=False))
+    for m in runner.FIELDS:
+        np.testing.assert_array_equal(full[m], resumed[m], err_msg=m)
+    # one compiled evaluator per static Config and chunk shape: the partial and resumed sweeps (new values,
+    # same Config and chunk size) reuse the compilation of the first
+    assert len(engine._EVAL_CACHE) == n_compiled
+    assert fn._cache_size() == n_traces
+
+
+@pytest.mark.slow
+def test_sharded_over_two_devices_equals_unsharded(tmp_path):
+    spec = _spec(tmp_path, chunk=4)
+    ref = _arrays(runner.run_sweep(spec, tmp_path / "one.zarr", progress=False, n_devices=1))
+    code = textwrap.dedent(f"""
+        import json, jax, numpy as np
+        jax.config.update("jax_enable_x64", True)  # the spec is float64 (a process-wide switch the CLI sets)
+        from jaxbiped.study import runner, spec as specs
+        assert len(jax.devices()) == 2
+        spec = specs.load_spec({str(tmp_path / 'tiny.toml')!r})
+        ds = runner.run_sweep(spec, {str(tmp_path / 'two.zarr')!r}, progress=False)
+        print(json.dumps({{m: np.asarray(ds[m].values, float).tolist() for m in runner.FIELDS}}))
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    two = json.loads(r.stdout.strip().splitlines()[-1])
+    # the outcomes are identical; the float metrics agree to round-off (the sharded program is compiled for a
+    # per-device batch of 2 and XLA may fuse it differently: 1e-14 relative measured)
+    for m in ("fell", "diverged"):
+        np.testing.assert_array_equal(np.asarray(two[m]), ref[m].astype(float), err_msg=m)
+    for m in runner.FIELDS:
+        np.testing.assert_allclose(np.asarray(two[m]), ref[m].astype(float), rtol=1e-10, atol=1e-13, err_msg=m)
+
+
+@pytest.mark.slow
+def test_cli_sweep_and_plot_end_to_end(tmp_path):
+    spec_file = tmp_path / "map.toml"
+    spec_file.write_text(textwrap.dedent("""
+        [sweep]
+        chunk_size = 4
+        duration = 1.5
+        cycle_step = 0
+        [defaults]
+        walk_steps = 1
+        [[axis]]
+        name = "comp.variant"
+        values = ["none", "quintic"]
+        [[axis]]
+        name = "push.force"
+        linspace = [0.0, 40.0, 2]
+        [[axis]]
+        name = "push.phase"
+        values = [0.0, 0.1]
+    """))
+    out = tmp_path / "res" / "map.zarr"
+    cmd = [sys.executable, "-m", "jaxbiped", "sweep", str(spec_file), "--out", str(out), "--quiet"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "success" in r.stdout
+    for f in ("stability_map.png", "stability_map.pdf", "margin_map.png", "survivable_push.png"):
+        assert (tmp_path / "res" / f).stat().st_size > 1000, f
+    import xarray as xr
+
+    ds = xr.open_zarr(str(out), consolidated=False)  # the one line a scientist types
+    assert dict(ds["success"].sizes) == {"comp.variant": 2, "push.force": 2, "push.phase": 2, "member": 1}
+    meta = json.loads(ds.attrs["jaxbiped_meta"])
+    assert meta["dtype"] == "float32" and "push.phase" in meta["spec_text"]
+    r = subprocess.run([sys.executable, "-m", "jaxbiped", "plot", str(out), "--out", str(tmp_path / "p")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "p" / "stability_map.png").exists()
+    # existing output without --resume: one line, exit 2, no traceback
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "--resume" in r.stderr
+
+
+@pytest.mark.slow
+def test_two_processes_jax_distributed_equal_one(tmp_path):
+    """Two processes on loopback (jax.distributed) split the chunks of one store; the result equals a
+    single-process run."""
+    import socket
+
+    spec_file = tmp_path / "tiny.toml"
+    spec_file.write_text(TINY.format(chunk=2))
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    # the single-process reference through the CLI too (the same local devices per process; this test process
+    # has x64 enabled, under which XLA may fuse, and round, the same program differently)
+    subprocess.run([sys.executable, "-m", "jaxbiped", "sweep", str(spec_file), "--out", str(tmp_path / "one.zarr"),
+                    "--quiet", "--no-plot"], check=True, capture_output=True, env=env, timeout=400)
+    ref = _arrays(store.open_results(tmp_path / "one.zarr"))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "two.zarr"
+    procs = [subprocess.Popen([sys.executable, "-m", "jaxbiped", "sweep", str(spec_file), "--out", str(out),
+                               "--quiet", "--no-plot", "--coordinator", f"127.0.0.1:{port}", "--num-processes",
+                               "2", "--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env=env) for i in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=400)
+        assert p.returncode == 0, err[-2000:]
+    two = _arrays(store.open_results(out))
+    for m in runner.FIELDS:
+        np.testing.assert_array_equal(two[m], ref[m], err_msg=m)
+
+
+def test_random_mode_is_seeded_and_labeled(tmp_path):
+    spec_text = textwrap.dedent("""
+        [sweep]
+        mode = "random"
+        samples = 5
+        seed = 42
+        duration = 1.8
+        cycle_step = 0
+        [defaults]
+        walk_steps = 1
+        [[axis]]
+        name = "push.force"
+        range = [0.0, 40.0]
+        [[axis]]
+        name = "push.phase"
+        range = [0.0, 0.1]
+    """)
+    (tmp_path / "r.toml").write_text(spec_text)
+    spec = specs.load_spec(tmp_path / "r.toml")
+    a, b = specs.point_table(spec), specs.point_table(spec)
+    np.testing.assert_array_equal(a["push.force"], b["push.force"])  # seeded: the same points twice
+    assert np.all((a["push.force"] >= 0) & (a["push.force"] <= 40)) and len(np.unique(a["push.force"])) == 5
+    ds = runner.run_sweep(spec, tmp_path / "r.zarr", progress=False)
+    assert dict(ds["success"].sizes) == {"sample": 5, "member": 1}
+    np.testing.assert_allclose(ds["push.force"].values, a["push.force"])
+    # the forces decide: the larger pushes are the falls
+    f, ok = ds["push.force"].values, ds["success"].values[:, 0]
+    assert ok[f < 10].all() and not ok[f > 35].any()
+
+
+WARM = """
+[sweep]
+duration = {duration}
+warm_start = {warm}
+cycle_step = 0
+chunk_size = 8
+dtype = "float64"
+[defaults]
+walk_steps = 2
+"push.start" = 1.9
+"push.duration" = 0.15
+[[axis]]
+name = "comp.variant"
+values = ["none", "cubic", "quintic", "ref9"]
+[[axis]]
+name = "push.force"
+values = [0.0, 25.0]
+"""
+
+
+def test_warm_start_equals_runs_from_standing(tmp_path):
+    """Starting each run from the undisturbed walk's state 0.05 s before its push gives the metrics of
+    simulating it from standing (same end time), for every compensator variant."""
+    (tmp_path / "full.toml").write_text(WARM.format(duration=2.6, warm=0.0))
+    (tmp_path / "warm.toml").write_text(WARM.format(duration=round(2.6 - 1.85, 6), warm=0.05))
+    full = _arrays(runner.run_sweep(specs.load_spec(tmp_path / "full.toml"), tmp_path / "f.zarr", progress=False))
+    warm = _arrays(runner.run_sweep(specs.load_spec(tmp_path / "warm.toml"), tmp_path / "w.zarr", progress=False))
+    # same outcomes; the float metrics agree to round-off (the prefix is one differently fused program: the
+    # start states differ from the from-standing runs' states in the last bits; 3e-13 relative measured)
+    for m in ("fell", "diverged"):
+        np.testing.assert_array_equal(warm[m], full[m], err_msg=m)
+    for m in runner.FIELDS:
+        np.testing.assert_allclose(warm[m].astype(float), full[m].astype(float), rtol=1e-9, atol=1e-12, err_msg=m)
+    assert full["fell"][:, 1].any() and not full["fell"][:, 0].any()  # not vacuous
+    # a warm start is refused where the walk before the push differs between runs
+    bad = WARM.format(duration=1.0, warm=0.05) + '[[axis]]\nname = "robot.m_base"\nvalues = [9.0, 11.0]\n'
+    (tmp_path / "bad.toml").write_text(bad)
+    with pytest.raises(SpecError, match="warm_start needs every axis"):
+        specs.load_spec(tmp_path / "bad.toml")
+
+
+def test_compilation_cache_dir_from_environment(tmp_path):
+
+    assert engine.compilation_cache_dir({"JAXBIPED_CACHE_DIR": str(tmp_path)}) == tmp_path
+    for off in ("off", "0", "", "None"):
+        assert engine.compilation_cache_dir({"JAXBIPED_CACHE_DIR": off}) is None
+    assert engine.compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path)}) == tmp_path / "jaxbiped" / "xla"
+    assert not engine.enable_compilation_cache(None)
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert not engine.enable_compilation_cache(blocker / "sub")  # cannot be created: no cache, no error
+
+
+@pytest.mark.slow
+def test_rerun_loads_compiled_programs_from_cache_with_identical_results(tmp_path):
+    """The CLI stores its compiled programs (JAX's persistent cache); a rerun loads them and gives the same
+    results bit for bit."""
+    spec_file = tmp_path / "tiny.toml"
+    spec_file.write_text(TINY.format(chunk=4))
+    cache = tmp_path / "cache"
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAXBIPED_CACHE_DIR=str(cache))
+    runs = []
+    for name in ("a.zarr", "b.zarr"):
+        r = subprocess.run([sys.executable, "-m", "jaxbiped", "sweep", str(spec_file), "--out", str(tmp_path / name),
+                            "--no-plot"], capture_output=True, text=True, env=env, timeout=400)
+        assert r.returncode == 0, r.stderr[-2000:]
+        runs.append(r.stderr)
+        if name == "a.zarr":
+            entries = sorted(p.name for p in cache.glob("*-cache"))
+            assert any(e.startswith("jit_run") for e in entries), entries  # the evaluator (compiles > 1 s)
+    assert sorted(p.name for p in cache.glob("*-cache")) == entries  # nothing new compiled and stored
+    a, b = _arrays(store.open_results(tmp_path / "a.zarr")), _arrays(store.open_results(tmp_path / "b.zarr"))
+    for m in runner.FIELDS:
+        np.testing.assert_array_equal(a[m], b[m], err_msg=m)

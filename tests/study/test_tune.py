@@ -1,0 +1,154 @@
+"""Tuning the compensator's gains by gradients through the closed-loop walk (jaxbiped.tune).
+
+One compile of the jitted tuning update (float64, conftest enables x64) serves the whole gradient test: a few
+optimizer iterations, then reverse-mode gradients against central finite differences of the same objective,
+for a smooth window (single support, the compensator acting, no touch-down) and a contact-rich one (the swing
+foot's touch-down, the single-support gate closing and the return starting inside the window)."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxbiped.study import tune
+from jaxbiped.study import paths
+from jaxbiped.errors import SpecError
+
+# walk starts at 1.2 s; step 0's single support is [1.2, 2.0) s, the left foot touches down at ~2.0 s
+SMOOTH_START, CONTACT_START = 1.50, 1.88
+
+
+def tiny_spec(grad_h_max="ad", **tune_fields):
+    d = {
+        "tune": {"name": "test", "dtype": "float64", "lead": 0.02, "window": 0.2, "chunk": 50,
+                 "learning_rate": 0.1, "iterations": 3, "clip_run": 1e6, "clip_norm": 1e6, **tune_fields},
+        "defaults": {"walk_steps": 2, "push.duration": 0.2, "comp.kind": "paper", "comp.order": "quintic"},
+        "params": {"comp.d0": {"range": [0.025, 0.08], "init": 0.03}, "comp.ds": {"gap": [0.005, 0.1]},
+                   "comp.amax": {"range": [0.05, 6.0]}, "comp.t_return": {"range": [0.1, 1.2]},
+                   "comp.h_max": {"range": [0.004, 0.05], "grad": grad_h_max}},
+        "objective": {"zmp_safe": 0.03, "rise_safe": 0.005},
+        "train": {"push.force": [14.0], "push.start": [SMOOTH_START, CONTACT_START]},
+        "heldout": {"push.force": [10.0]},
+    }
+    return tune.parse_tune_spec(d)
+
+
+def test_spec_errors():
+    with pytest.raises(SpecError, match="tunable parameters"):
+        tune.parse_tune_spec({"defaults": {"comp.kind": "paper"}, "params": {"comp.f_min": {"range": [0, 1]}},
+                              "train": {"push.force": [1.0]}, "heldout": {"push.force": [1.0]}})
+    with pytest.raises(SpecError, match="not inside"):
+        tune.parse_tune_spec({"defaults": {"comp.kind": "paper"}, "params": {"comp.d0": {"range": [0.05, 0.08]}},
+                              "train": {"push.force": [1.0]}, "heldout": {"push.force": [1.0]}})
+    with pytest.raises(SpecError, match="paper"):
+        tune.parse_tune_spec({"params": {"comp.d0": {"range": [0.02, 0.08]}},
+                              "train": {"push.force": [1.0]}, "heldout": {"push.force": [1.0]}})
+    with pytest.raises(SpecError, match="multiple of tune.chunk"):
+        tiny_spec(window=0.125)
+    spec = tune.load_tune_spec("sweeps/tune.toml")  # the shipped spec parses
+    assert {p.path for p in spec.params} == set(tune.TUNABLE)
+
+
+def test_reparametrization_keeps_ranges():
+    spec = tiny_spec()
+    z0 = tune.initial_z(spec)
+    g0 = tune.gains(spec, z0)
+    assert g0["comp.d0"] == pytest.approx(0.03) and g0["comp.ds"] == pytest.approx(0.09)
+    assert g0["comp.amax"] == pytest.approx(1.0) and g0["comp.h_max"] == pytest.approx(0.015)
+    for z in (np.full_like(z0, -30.0), np.full_like(z0, 30.0), np.random.default_rng(0).normal(0, 5, z0.shape)):
+        g = tune.gains(spec, z)
+        assert 0.025 <= g["comp.d0"] <= 0.08 and g["comp.ds"] > g["comp.d0"]
+        assert 0.05 <= g["comp.amax"] <= 6.0 and 0.1 <= g["comp.t_return"] <= 1.2
+
+
+def test_params_file_roundtrip(tmp_path):
+    """What `jaxbiped tune` writes (tune.write_tuned_params -> paths.write_params_file) is what --params reads."""
+    spec = tiny_spec()
+    z = tune.initial_z(spec) + np.array([0.3, -0.2, 0.5, 0.1, -0.4])
+    gains = tune.gains(spec, z)
+    meta = dict(tool="jaxbiped tune", best_iteration=3, objective_best=1.25, gradients={"comp.d0": "ad"})
+    path = tune.write_tuned_params(tmp_path / "tuned_params.toml", spec, gains, meta)
+    back = paths.load_params_file(path)
+    assert set(back) == {"comp.kind", "comp.order", *tune.TUNABLE}
+    assert back["comp.kind"] == 1.0 and back["comp.order"] == 5.0
+    for k, v in gains.items():
+        assert back[k] == v  # repr round trip: exact
+    # and it is what --params applies under a sweep's [defaults]
+    from jaxbiped import pipeline
+
+    p = paths.apply_overrides(pipeline.default_params(), back)
+    assert float(p.comp.amax) == pytest.approx(gains["comp.amax"])
+    assert float(p.comp.ds) > float(p.comp.d0)
+
+
+def test_tuning_compiles_once_reduces_objective_and_gradients_match_fd():
+    spec = tiny_spec()
+    logs = []
+    res = tune.tune(spec, log=logs.append)
+    hist = res.history
+    # the window starts are computed once without gradients, with the compensator idle
+    assert res.d_prefix_max < 0.025
+    # a few Adam steps reduce the objective; one compile for all of them
+    assert hist[-1]["J"] < hist[0]["J"] - 1e-3, [h["J"] for h in hist]
+    assert res.step_fn._cache_size() == 1
+    assert not any(h["fell"] for h in hist)
+
+    # gradients at the start point: reverse mode vs central differences of the same objective (float64)
+    z0 = jnp.asarray(tune.initial_z(spec), jnp.float64)
+    st = res.opt.init(z0)
+    step = res.step_fn
+    info = step(z0, st, res.params, res.states)[2]
+    g_ad = np.asarray(info.run_grads)  # (2 runs, 5 params)
+    h = 1e-4
+    g_fd = np.zeros_like(g_ad)
+    for i in range(4):
+        e = jnp.zeros_like(z0).at[i].set(h)
+        jp = np.asarray(step(z0 + e, st, res.params, res.states)[2].J_runs)
+        jm = np.asarray(step(z0 - e, st, res.params, res.states)[2].J_runs)
+        g_fd[:, i] = (jp - jm) / (2 * h)
+    assert step._cache_size() == 1
+    smooth, contact = 0, 1
+    # smooth window: d0, ds and amax act (the return does not start inside it: t_return's gradient is 0)
+    err_s = np.linalg.norm(g_ad[smooth, :4] - g_fd[smooth, :4]) / np.linalg.norm(g_fd[smooth, :4])
+    assert np.all(np.abs(g_ad[smooth, :3]) > 1e-4), g_ad[smooth]
+    assert err_s < 1e-3, (g_ad[smooth], g_fd[smooth])
+    # contact-rich window: the touch-down and the return (t_return acts) inside it
+    print("AD", g_ad, "FD", g_fd, sep="\n")
+    assert abs(g_ad[contact, 3]) > 1e-5, g_ad[contact]
+    err_c = np.linalg.norm(g_ad[contact, :4] - g_fd[contact, :4]) / np.linalg.norm(g_fd[contact, :4])
+    assert err_c < 1e-2, (g_ad[contact], g_fd[contact])
+    # h_max enters only through the height trigger's comparison: its reverse-mode gradient is exactly 0
+    assert np.all(g_ad[:, 4] == 0.0)
+    print(f"gradient check: smooth rel err {err_s:.2e}, contact-rich rel err {err_c:.2e}")
+    print("AD", g_ad, "FD", g_fd, sep="\n")
+
+
+def test_fd_gradients_compile_once():
+    """grad = "fd" for every gain (no reverse pass): the update's gradient is the central difference of each
+    run's objective with the spec's z step, and the update compiles once."""
+    spec = tune.with_grad(tiny_spec(grad_h_max="fd", dtype="float32", window=0.1), "fd")
+    assert all(p.grad == "fd" for p in spec.params)
+    res = tune.tune(spec, iterations=2, log=lambda m: None)
+    assert res.step_fn._cache_size() == 1
+    z0 = jnp.asarray(tune.initial_z(spec), jnp.float32)
+    st = res.opt.init(z0)
+    info = res.step_fn(z0, st, res.params, res.states)[2]
+    h = spec.fd_step
+    for i in (2, 4):
+        e = jnp.zeros_like(z0).at[i].set(h)
+        jp = np.asarray(res.step_fn(z0 + e, st, res.params, res.states)[2].J_runs)
+        jm = np.asarray(res.step_fn(z0 - e, st, res.params, res.states)[2].J_runs)
+        # float32: the two programs (FD inside the update, FD of separate calls) round differently; the
+        # objective's round-off (~1e-6 after the walk's amplification) over 2 h bounds the difference
+        np.testing.assert_allclose(np.asarray(info.run_grads)[:, i], (jp - jm) / (2 * h), rtol=1e-3, atol=2e-5)
+    assert res.step_fn._cache_size() == 1
+
+
+def test_cli_errors(tmp_path, capsys):
+    from jaxbiped import cli
+
+    assert cli.main(["tune", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[tune]\noptimizer = "newton"\n')
+    assert cli.main(["tune", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "tune.optimizer" in capsys.readouterr().err
