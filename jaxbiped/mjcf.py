@@ -4,7 +4,7 @@ MuJoCo is an optional extra (``pip install jaxbiped[test]``): nothing in the sim
 imports it inside :func:`load_model`. The exported model is used to
 
 * cross-check ``jaxbiped.dynamics.mass_matrix`` / ``bias_forces`` and ``jaxbiped.kinematics`` against MuJoCo's
-  own multibody algorithms (``tests/test_mujoco.py``), and
+  own multibody algorithms (``tests/physics/test_mujoco.py``), and
 * benchmark MuJoCo's rollout (with its own contact model and, with ``actuators="position"``, its own PD servos).
 
 Units are SI throughout, as in ``jaxbiped.params``: m, kg, kg m^2, s, rad, N, N m, N m s/rad.

@@ -232,7 +232,7 @@ def default_gait(**overrides) -> GaitParams:
     t_start <= 2 V0*/|Xdd*(0)| ~ 0.431 s and t_stop <= 2 V0*/Xdd*(T) ~ 0.483 s (their t^3 coefficient at the rest
     end changes sign there); 0.6 s would swing the base back by ~0.1 mm.  At 0.4 s the base's point-mass ZMP
     x - xdd/w^2 keeps >= 1.9 cm (start, rear heel) and >= 2.7 cm (stop, front toe) inside the double-support
-    polygon [rear foot - 0.10, front foot + 0.10] (tests/test_gait.py).
+    polygon [rear foot - 0.10, front foot + 0.10] (tests/physics/test_gait.py).
     """
     vals = dict(S=0.1, T=1.0, Ts=0.8, Hz=0.6, hf=0.05, M=10.0, m=2.0, g=9.81, exact_forcing=1.0,
                 t_hold=0.8, t_start=0.4, t_stop=0.4)

@@ -119,6 +119,44 @@ def where(c, a, b):
     return jnp.where(c, a, b)
 
 
+def scaled(s, M):
+    """s M for a scalar s and a matrix given as rows (each entry scaled; structural zeros stay)."""
+    return [[mul(s, x) for x in row] for row in M]
+
+
+def outer(u, v, s=1.0):
+    """The matrix s u v^T (entries s u_i v_j), u, v: sequences of scalars."""
+    return [[mul(mul(a, b), s) for b in v] for a in u]
+
+
+def gram(A, B, extra=None):
+    """The symmetric matrix A^T B (+ extra) for A, B given as rows of equal length n (A^T B is symmetric when
+    A's rows are multiples of B's, as m J and J): entry (i, j) = sum_r A[r][i] B[r][j] (+ extra[i][j]), computed
+    for j >= i and mirrored."""
+    n = len(A[0])
+    G = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i, n):
+            v = dot([a[i] for a in A], [b[j] for b in B])
+            G[i][j] = G[j][i] = v if extra is None else add(v, extra[i][j])
+    return G
+
+
+def sym_add(M, G):
+    """M + G for symmetric matrices (rows of scalars; the upper triangle is summed and mirrored)."""
+    n = len(G)
+    out = [list(row) for row in M]
+    for i in range(n):
+        for j in range(i, n):
+            out[i][j] = out[j][i] = add(M[i][j], G[i][j])
+    return out
+
+
+def matvec_t(A, v):
+    """A^T v for A given as rows and v one scalar per row."""
+    return [dot([a[i] for a in A], v) for i in range(len(A[0]))]
+
+
 def matvec(M, v):
     """M v for a matrix given as rows (lists or an array) and a vector of scalars."""
     return [dot([M[i][j] for j in range(len(v))], v) for i in range(len(M))]

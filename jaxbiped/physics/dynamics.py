@@ -33,7 +33,7 @@ import jax.numpy as jnp
 
 from jaxbiped.physics import kinematics as kin_
 from jaxbiped.physics import algebra as alg
-from jaxbiped.physics.algebra import add as _add, dot as _dot, mul as _mul, stage
+from jaxbiped.physics.algebra import dot as _dot, mul as _mul, stage
 from jaxbiped.params import LEG_SLICES, N_Q, Robot
 
 
@@ -68,38 +68,27 @@ def blocks_s(robot: Robot, q, qd, legs=None) -> Blocks:
         for s in range(3):
             off = alg.rot(*leg["cs"][s + 1], robot.c_seg[s, 0], robot.c_seg[s, 1])
             js = leg["joints"][s + 1]
-            p = (js[0] + off[0], js[1] + off[1])
-            Jx, Jz = kin_.point_jacobian_scalars(leg, s, p)
+            J = kin_.point_jacobian_scalars(leg, s, (js[0] + off[0], js[1] + off[1]))  # rows (Jx, Jz) of 6
             ax, az = kin_.point_vp_accel_scalars(leg, s, off)
-            az = az + g
             m, inertia = robot.m_seg[s], robot.I_seg[s]
             w = [0, 0, 1, 1, int(s >= 1), int(s >= 2)]  # angular Jacobian of the segment
-            mJx, mJz = [_mul(m, x) for x in Jx], [_mul(m, z) for z in Jz]
-            for i in range(6):
-                for j in range(i, 6):
-                    v = _add(_mul(mJx[i], Jx[j]), _mul(mJz[i], Jz[j]))
-                    M6[i][j] = _add(M6[i][j], _add(v, inertia if (w[i] and w[j]) else 0.0))
-                b6[i] = _add(b6[i], _add(_mul(mJx[i], ax), _mul(mJz[i], az)))
-        for i in range(3):
-            for j in range(i, 3):
-                A[i][j] = _add(A[i][j], M6[i][j])
-            bb[i] = _add(bb[i], b6[i])
+            mJ = alg.scaled(m, J)
+            M6 = alg.sym_add(M6, alg.gram(mJ, J, alg.outer(w, w, inertia)))  # m J^T J + I w w^T
+            b6 = alg.vadd(b6, alg.matvec_t(mJ, [ax, az + g]))  # J^T m (Jdot qd + g e_z)
+        A = alg.sym_add(A, [row[:3] for row in M6[:3]])
+        bb = alg.vadd(bb, b6[:3])
         Bs.append([[M6[i][3 + j] for j in range(3)] for i in range(3)])
-        Cs.append([[M6[3 + min(i, j)][3 + max(i, j)] for j in range(3)] for i in range(3)])
+        Cs.append([[M6[3 + i][3 + j] for j in range(3)] for i in range(3)])
         bls.append(b6[3:])
     # base body: CoM at c_base rotated by pitch; its Jacobian over [x, z, pitch]
     cb, sb = legs[0]["cs"][0]
     pb = alg.rot(cb, sb, robot.c_base[0], robot.c_base[1])
     Jb = [[1.0, 0.0, pb[1]], [0.0, 1.0, -pb[0]]]
     w2 = qd[2] * qd[2]
-    ab = (-w2 * pb[0], -w2 * pb[1] + g)
     mb = robot.m_base
-    for i in range(3):
-        for j in range(i, 3):
-            A[i][j] = _add(A[i][j], _mul(mb, _add(_mul(Jb[0][i], Jb[0][j]), _mul(Jb[1][i], Jb[1][j]))))
-        bb[i] = _add(bb[i], _mul(mb, _add(_mul(Jb[0][i], ab[0]), _mul(Jb[1][i], ab[1]))))
-    A[2][2] = A[2][2] + robot.I_base
-    A = [[A[min(i, j)][max(i, j)] for j in range(3)] for i in range(3)]
+    A = alg.sym_add(A, alg.scaled(mb, alg.gram(Jb, Jb)))  # m_b J_b^T J_b
+    bb = alg.vadd(bb, [_mul(mb, x) for x in alg.matvec_t(Jb, [-w2 * pb[0], -w2 * pb[1] + g])])
+    A[2][2] = A[2][2] + robot.I_base  # the base's pitch inertia
     return Blocks(A, Bs, Cs, bb, bls)
 
 

@@ -74,6 +74,7 @@ from jaxbiped.errors import SpecError
 from jaxbiped.plots import tuning
 from jaxbiped.study import paths, runner
 from jaxbiped.study import spec as sweep_specs
+from jaxbiped.study import validate
 from jaxbiped.study.validate import number
 
 TUNABLE = ("comp.d0", "comp.ds", "comp.amax", "comp.t_return", "comp.h_max")
@@ -163,10 +164,6 @@ def _check_fields(table, allowed, where):
             raise SpecError(f"unknown field {where}.{k} (allowed: {', '.join(sorted(allowed))})")
 
 
-def _num(field, v, positive=False, integer=False):
-    return number(field, v, positive=positive, integer=integer)
-
-
 def _axes(table, where):
     allowed = ("push.force", "push.phase", "push.start", "push.angle", "push.duration", "push.point[0]",
                "push.point[1]")
@@ -179,11 +176,12 @@ def _axes(table, where):
             a = v["linspace"]
             if not (isinstance(a, list) and len(a) == 3):
                 raise SpecError(f"{where}.{k}.linspace must be [start, stop, num], got {a!r}")
-            v = list(np.linspace(_num(f"{where}.{k}", a[0]), _num(f"{where}.{k}", a[1]),
-                                 int(_num(f"{where}.{k}", a[2], positive=True, integer=True))))
+            n = int(number(f"{where}.{k}", a[2], positive=True, integer=True))
+            validate.check_size((n,), what=f"{where}.{k}.linspace")  # before allocating
+            v = list(np.linspace(number(f"{where}.{k}", a[0]), number(f"{where}.{k}", a[1]), n))
         if not isinstance(v, list) or not v:
             raise SpecError(f"{where}.{k} must be a non-empty list of numbers or {{linspace = [a, b, n]}}, got {v!r}")
-        out[k] = [_num(f"{where}.{k}", x) for x in v]
+        out[k] = [number(f"{where}.{k}", x) for x in v]
     if "push.force" not in {paths.split_unit(k)[0] for k in out}:
         raise SpecError(f"[{where}] needs at least push.force")
     return out
@@ -203,10 +201,10 @@ def parse_tune_spec(d, text="") -> TuneSpec:
     dtype = tu.get("dtype", "float32")
     if dtype not in ("float32", "float64"):
         raise SpecError(f"tune.dtype must be 'float32' or 'float64', got {dtype!r}")
-    dt = _num("tune.dt", tu.get("dt", 1e-3), positive=True)
-    lead = _num("tune.lead", tu.get("lead", 0.02), positive=True)
-    window = _num("tune.window", tu.get("window", 0.8), positive=True)
-    chunk = int(_num("tune.chunk", tu.get("chunk", 50), positive=True, integer=True))
+    dt = number("tune.dt", tu.get("dt", 1e-3), positive=True)
+    lead = number("tune.lead", tu.get("lead", 0.02), positive=True)
+    window = number("tune.window", tu.get("window", 0.8), positive=True)
+    chunk = int(number("tune.chunk", tu.get("chunk", 50), positive=True, integer=True))
     n_win = int(round(window / dt))
     if n_win % chunk:
         raise SpecError(f"tune.window {window:g} s = {n_win} steps must be a multiple of tune.chunk = {chunk} steps")
@@ -221,7 +219,28 @@ def parse_tune_spec(d, text="") -> TuneSpec:
         base = paths.set_path(base, p, v)
     if float(base.comp.kind) != 1.0:
         raise SpecError("defaults: the tuned compensator is the paper's: set \"comp.kind\" = \"paper\"")
-    raw = _table(d, "params")
+    params = _tuned_params(_table(d, "params"), base)
+    objective = _objective(_table(d, "objective"))
+    train = _axes(_table(d, "train"), "train")
+    heldout = _axes(_table(d, "heldout"), "heldout")
+    spec = TuneSpec(
+        name=tu.get("name", "tune"), description=tu.get("description", ""), dtype=dtype, dt=dt,
+        cycle_step=float(number("tune.cycle_step", tu.get("cycle_step", 2), integer=True)), lead=lead, window=window,
+        chunk=chunk, optimizer=opt, learning_rate=number("tune.learning_rate", tu.get("learning_rate", 0.1), positive=True),
+        iterations=int(number("tune.iterations", tu.get("iterations", 40), positive=True, integer=True)),
+        clip_norm=number("tune.clip_norm", tu.get("clip_norm", 1.0), positive=True),
+        clip_run=number("tune.clip_run", tu.get("clip_run", 1.0), positive=True),
+        fd_step=number("tune.fd_step", tu.get("fd_step", 0.25), positive=True),
+        defaults=defaults, params=params, objective=objective, train=train, heldout=heldout,
+        heldout_duration=number("tune.heldout_duration", tu.get("heldout_duration", 6.4), positive=True), text=text)
+    if lead <= 0.5 * float(base.push.ramp):
+        raise SpecError(f"tune.lead {lead:g} s must exceed half the push's ramp ({0.5 * float(base.push.ramp):g} s)")
+    return spec
+
+
+def _tuned_params(raw, base):
+    """The [params] table: a ``TunedParam`` per tuned gain (its range, start value inside it, gradient source);
+    base: the defaults with the spec's [defaults] applied."""
     if not raw:
         raise SpecError(f"[params] is empty: name at least one of {', '.join(TUNABLE)}")
     params = []
@@ -237,10 +256,10 @@ def parse_tune_spec(d, text="") -> TuneSpec:
         if not (isinstance(r, list) and len(r) == 2):
             raise SpecError(f"params.{k}.{key} must be [lo, hi]" + (" (bounds of ds - d0)" if gap else "")
                             + f", got {r!r}")
-        lo, hi = (_num(f"params.{k}.{key}", x) for x in r)
+        lo, hi = (number(f"params.{k}.{key}", x) for x in r)
         if not 0 <= lo < hi:
             raise SpecError(f"params.{k}.{key} must satisfy 0 <= lo < hi, got {r!r}")
-        init = float(_num(f"params.{k}.init", v["init"])) if "init" in v else float(paths.get_path(base, k))
+        init = float(number(f"params.{k}.init", v["init"])) if "init" in v else float(paths.get_path(base, k))
         if gap:  # tuned as ds - d0, d0 at its start value
             d0_init = raw.get("comp.d0", {}).get("init", float(base.comp.d0))
             init -= float(d0_init)
@@ -251,11 +270,15 @@ def parse_tune_spec(d, text="") -> TuneSpec:
         if g not in ("ad", "fd"):
             raise SpecError(f"params.{k}.grad must be 'ad' or 'fd', got {g!r}")
         params.append(TunedParam(k, lo, hi, float(init), g, gap))
-    ob = _table(d, "objective")
+    return tuple(params)
+
+
+def _objective(ob):
+    """The [objective] table as an ``Objective``, checked (scales > 0, weights >= 0, fail beyond safe)."""
     fields = {f.name for f in dataclasses.fields(Objective)}
     _check_fields(ob, fields, "objective")
     for k, v in ob.items():
-        _num(f"objective.{k}", v)
+        number(f"objective.{k}", v)
         if (k.endswith("_scale") or k == "smooth") and not v > 0:
             raise SpecError(f"objective.{k} must be > 0, got {v!r}")
         if k.endswith("_weight") and v < 0:
@@ -267,21 +290,7 @@ def parse_tune_spec(d, text="") -> TuneSpec:
             raise SpecError(f"objective.{t}_fail ({fail:g}) must be > objective.{t}_safe ({safe:g})")
     if not objective.freeze_factor > 0:
         raise SpecError(f"objective.freeze_factor must be > 0, got {objective.freeze_factor:g}")
-    train = _axes(_table(d, "train"), "train")
-    heldout = _axes(_table(d, "heldout"), "heldout")
-    spec = TuneSpec(
-        name=tu.get("name", "tune"), description=tu.get("description", ""), dtype=dtype, dt=dt,
-        cycle_step=float(_num("tune.cycle_step", tu.get("cycle_step", 2), integer=True)), lead=lead, window=window,
-        chunk=chunk, optimizer=opt, learning_rate=_num("tune.learning_rate", tu.get("learning_rate", 0.1), positive=True),
-        iterations=int(_num("tune.iterations", tu.get("iterations", 40), positive=True, integer=True)),
-        clip_norm=_num("tune.clip_norm", tu.get("clip_norm", 1.0), positive=True),
-        clip_run=_num("tune.clip_run", tu.get("clip_run", 1.0), positive=True),
-        fd_step=_num("tune.fd_step", tu.get("fd_step", 0.25), positive=True),
-        defaults=defaults, params=tuple(params), objective=objective, train=train, heldout=heldout,
-        heldout_duration=_num("tune.heldout_duration", tu.get("heldout_duration", 6.4), positive=True), text=text)
-    if lead <= 0.5 * float(base.push.ramp):
-        raise SpecError(f"tune.lead {lead:g} s must exceed half the push's ramp ({0.5 * float(base.push.ramp):g} s)")
-    return spec
+    return objective
 
 
 def with_grad(spec: TuneSpec, grad):
@@ -376,7 +385,7 @@ def step_cost(ob: Objective, params, out):
     x = sp((e - safe) / scale), clamped smoothly at cap = (fail - safe) / scale by cap - sp(cap - x) (beyond
     the cap its gradient vanishes exponentially: a run deep in a fall adds its cost but no gradient)."""
 
-    weight = params.robot.total_mass * params.robot.gravity
+    weight = metrics.weight(params.robot)
     e_zmp = jnp.abs(out.cmd.d) * out.cmd.ss
     load = jnp.minimum(out.fz / weight, 1.0)
     e_tilt = jnp.sum(load * jnp.abs(out.sole_angle))

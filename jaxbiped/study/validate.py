@@ -5,6 +5,7 @@ resolved parameters, the push timing against the walk, and the size of a sweep. 
 ``check(params, dt)`` works on single or batched ``Params`` (numpy over any leading batch axes)."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -80,7 +81,9 @@ def contact_dt_bound(params, n_contacts=4):
     foot's mass (the lightest body on the ground). The damping is implicit and does not limit dt."""
     r, g = params.robot, params.ground
     m_seg = np.asarray(r.m_seg)
-    W = (np.asarray(r.m_base) + 2.0 * m_seg.sum(-1)) * np.asarray(r.gravity)
+    # Robot.total_mass works entry by entry over the per-run axis of m_seg, which must lead: runs last
+    per_run_last = dataclasses.replace(r, m_base=np.asarray(r.m_base), m_seg=np.moveaxis(m_seg, -1, 0))
+    W = per_run_last.total_mass * np.asarray(r.gravity)
     k, p = np.asarray(g.k_n), np.asarray(g.p)
     delta = (W / n_contacts / k) ** (1.0 / p)
     k_eff = p * k * delta ** (p - 1.0)

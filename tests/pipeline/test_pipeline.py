@@ -76,7 +76,7 @@ def test_float32_rollout_runs_and_agrees_with_float64():
 
 def test_float32_step_stays_float32_with_x64_enabled():
     """The tests run with x64 on: no value of a float32 step may be a (strongly typed) float64, which would
-    promote the run to float64 (the stacked stages of jaxbiped.soa once did that to weakly typed leaves)."""
+    promote the run to float64 (the stacked stages of jaxbiped.physics.algebra once did that to weakly typed leaves)."""
     p = pipeline.canonical(pipeline.default_params(), jnp.float32)
     cfg = pipeline.Config(n_steps=1, record_every=1)
     s0 = pipeline.canonical(pipeline.initial_state(cfg, p, pipeline.walk_initial_pose(p)), jnp.float32)

@@ -1,4 +1,4 @@
-"""Tuning the compensator's gains by gradients through the closed-loop walk (jaxbiped.tune).
+"""Tuning the compensator's gains by gradients through the closed-loop walk (jaxbiped.study.tune).
 
 One compile of the jitted tuning update (float64, conftest enables x64) serves the whole gradient test: a few
 optimizer iterations, then reverse-mode gradients against central finite differences of the same objective,
