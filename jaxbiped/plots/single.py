@@ -43,8 +43,13 @@ def plot_single(res, out_dir):
     ax[4].set_xlabel("t [s]")
     ax[4].legend(loc="upper left", fontsize=8)
     s = res["summary"]
-    fig.suptitle(f"jaxbiped: {s['walk_steps']} steps, push {s['push_force_N']:.1f} N; "
-                 f"min ZMP margin {100 * s['min_zmp_margin_m']:.1f} cm; fell={bool(s['fell'])}")
+    if s.get("t_fall_s") is not None:  # the run is frozen from its fall on
+        for a in ax:
+            a.axvline(s["t_fall_s"], color="k", ls="--", lw=1)
+        ax[0].text(s["t_fall_s"], ax[0].get_ylim()[1], " fell (frozen from here)", va="top", fontsize=8)
+    end = f"fell at t = {s['t_fall_s']:.2f} s" if s.get("t_fall_s") is not None else "did not fall"
+    fig.suptitle(f"jaxbiped: {s['walk_steps']:g} steps, push {s['push_force_N']:.1f} N; "
+                 f"min ZMP margin {100 * s['min_zmp_margin_m']:.1f} cm; {end}")
     fig.tight_layout()
     path = out_dir / "walk.png"
     fig.savefig(path, dpi=100)

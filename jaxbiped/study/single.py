@@ -18,7 +18,7 @@ from jaxbiped.study import paths, validate
 def _run(cfg, params):
     """(StepOut series, Metrics, support hull (heel, toe) series, feet (n, 2, 3), stick figure) of one run."""
     robot = params.robot
-    _, acc, out = pipeline.simulate(cfg, params, pipeline.initial_state(cfg, params), metrics.observer(freeze=False),
+    _, acc, out = pipeline.simulate(cfg, params, pipeline.initial_state(cfg, params), metrics.observer(),
                                     record=lambda s, o: o)
     hull = jax.vmap(metrics.support_hull, in_axes=(0, None))(out, robot)
     feet = jax.vmap(lambda q: kinematics.feet(robot, q, jnp.zeros_like(q)).x)(out.q)
@@ -36,7 +36,8 @@ def run_single(duration=None, push_force=15.0, push_start=1.8, push_duration=0.2
     compensator gains with ``"comp.kind" = 1``); the push arguments and walk_steps are set after them.
     Raises ``SpecError`` for inconsistent parameters (before compiling). float64 needs jax_enable_x64
     (``engine.require_x64``). The summary's fell, diverged and t_fall are ``jaxbiped.metrics``' (the same
-    definition as a sweep's), the margin is ``metrics.support_margin`` over the whole run."""
+    definition as a sweep's); the run is frozen at its fall or divergence (as in a sweep), and the summary's
+    margin (``metrics.support_margin``), tracking errors and pitch cover the samples up to it."""
     engine.require_x64("float64" if float64 else "float32")
     dtype = jnp.float64 if float64 else jnp.float32
     params = paths.apply_overrides(pipeline.default_params(), overrides or {})
@@ -59,15 +60,17 @@ def run_single(duration=None, push_force=15.0, push_start=1.8, push_duration=0.2
         jnp.asarray(out.q)))
     res = dict(t=out.t, q=out.q, zmp=out.zmp, fz=out.fz, f_push=out.f_push, feet=feet, heel=heel, toe=toe,
                base_ref=out.cmd.base_ref, support=out.cmd.support, stick=stick, push_point=push_point)
-    ok = np.isfinite(heel) & np.isfinite(toe)
+    # the run is frozen at its fall (metrics.observer): the summary covers the samples up to it
+    upto = out.t <= (float(m.t_fall) if np.isfinite(m.t_fall) else np.inf)
+    ok = np.isfinite(heel) & np.isfinite(toe) & upto
     margin = np.minimum(out.zmp - heel, toe - out.zmp)[ok]
+    err = lambda i: float(np.max(np.abs(out.q[upto, i] - out.cmd.base_ref[upto, i])))  # noqa: E731
     res["summary"] = dict(duration_s=duration, push_force_N=push_force, walk_steps=walk_steps,
                           fell=float(m.fell), diverged=float(m.diverged),
                           t_fall_s=float(m.t_fall) if np.isfinite(m.t_fall) else None,
                           min_zmp_margin_m=float(margin.min()) if margin.size else float("nan"),
-                          base_height_err_max_m=float(np.nanmax(np.abs(out.q[:, 1] - out.cmd.base_ref[:, 1]))),
-                          base_x_err_max_m=float(np.nanmax(np.abs(out.q[:, 0] - out.cmd.base_ref[:, 0]))),
-                          base_pitch_max_rad=float(np.nanmax(np.abs(out.q[:, 2]))))
+                          base_height_err_max_m=err(1), base_x_err_max_m=err(0),
+                          base_pitch_max_rad=float(np.max(np.abs(out.q[upto, 2]))))
     return res
 
 
