@@ -146,84 +146,90 @@ def _warm_state_file(path, quick):
     np.savez(path, *[np.asarray(x) for x in leaves])
 
 
-def _jaxbiped_session(spec):
-    """Set up in a fresh process (XLA_FLAGS and x64 are read when JAX starts). Returns (measure(batch) -> record,
-    extra() -> dict of HLO costs of one unbatched step)."""
-    dtype_name = spec["dtype"]
-    if dtype_name == "float64":  # this worker's own process: before any of its arrays exist
-        jax.config.update("jax_enable_x64", True)
-    dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
-    controller = spec.get("controller", "walk")
-    params = pipeline.default_params()
-    # A walk long enough for every call (batch 1 runs ~30 s of simulated time): no stop transition in the window.
-    params = pipeline.canonical(dataclasses.replace(params, walk_steps=jnp.asarray(WALK_STEPS)), dtype)
-    cfg0 = pipeline.Config(dt=DT, n_steps=1, record_every=1, n_contacts=N_CONTACTS, controller=controller)
-    template = jax.eval_shape(lambda p: pipeline.initial_state(cfg0, p, pipeline.walk_initial_pose(p)), params)
-    treedef = jax.tree_util.tree_structure(template)
-    with np.load(spec["state_file"]) as z:
-        leaves = [z[f"arr_{i}"] for i in range(len(z.files))]
-    s0 = pipeline.canonical(jax.tree_util.tree_unflatten(treedef, leaves), dtype)
-    t0 = float(s0.t)
+class _JaxbipedSession:
+    """The jaxbiped side of a worker, set up in its fresh process (XLA_FLAGS and x64 are read when JAX starts):
+    ``measure(batch)`` -> record, ``extra()`` -> HLO costs of one unbatched step."""
 
-    def one_step_cost():
-        # One unbatched step of evaluate's loop body, new state kept (evaluate with n_steps = 1 would let XLA
-        # drop the dynamics: the metrics of a step read only its input state). Parameters are runtime data.
+    def __init__(self, spec):
+        self.spec = spec
+        self.dtype_name = spec["dtype"]
+        if self.dtype_name == "float64":  # this worker's own process: before any of its arrays exist
+            jax.config.update("jax_enable_x64", True)
+        self.dtype = jnp.float64 if self.dtype_name == "float64" else jnp.float32
+        self.controller = spec.get("controller", "walk")
+        self.constant = spec.get("params", "batched") == "constant"
+        params = pipeline.default_params()
+        # A walk long enough for every call (batch 1 runs ~30 s of simulated time): no stop transition in the window.
+        self.params = pipeline.canonical(dataclasses.replace(params, walk_steps=jnp.asarray(WALK_STEPS)), self.dtype)
+        self.cfg0 = pipeline.Config(dt=DT, n_steps=1, record_every=1, n_contacts=N_CONTACTS, controller=self.controller)
+        template = jax.eval_shape(lambda p: pipeline.initial_state(self.cfg0, p), self.params)
+        with np.load(spec["state_file"]) as z:
+            leaves = [z[f"arr_{i}"] for i in range(len(z.files))]
+        self.s0 = pipeline.canonical(jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), leaves),
+                                     self.dtype)
+        self.t0 = float(self.s0.t)
+        self.cache = {}  # batch -> the compiled call, reused when a batch is measured again (interleaved rounds)
+
+    def one_step_cost(self):
+        """HLO costs of one unbatched step of the sweep's loop (the step, the metrics observer, its freeze) with
+        the new state kept (a loop of one step whose state is dropped would let XLA drop the dynamics)."""
+        cfg = self.cfg0
+        obs = metrics.observer()
+
         def one(p, s, acc):
-            s_new, out = pipeline.step(cfg0, p, s)
-            acc = metrics.update(acc, p, out, 1)  # not the first step
-            stop = acc.m.fell | acc.m.diverged
-            return jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), s, s_new), acc
+            s_new, out = pipeline.step(cfg, p, s)
+            acc = obs.update(acc, p, out, 1)  # not the first step
+            return jax.tree_util.tree_map(lambda a, b: jnp.where(obs.stop(acc), a, b), s, s_new), acc
 
-        return _cost(engine.jit(one).lower(params, s0, metrics.init(dtype)).compile(), 1)
+        return _cost(engine.jit(one).lower(self.params, self.s0, metrics.init(self.dtype)).compile(), 1)
 
-    def build(n_steps, n_dev):
-        cfg = dataclasses.replace(cfg0, n_steps=n_steps)
-        if spec.get("params", "batched") == "constant":
-            # the default parameters as compile-time constants (XLA folds the zero offsets, the flat ground...)
-            def run_c(force, angle, start, s):
-                push = dataclasses.replace(params.push, force=force, angle=angle, start=start,
-                                           duration=jnp.asarray(0.1, dtype))
-                return metrics.evaluate(cfg, dataclasses.replace(params, push=push), s)
+    def build(self, n_steps, n_dev):
+        """The program timed: the sweep's own evaluator (every parameter runtime data, one value per env,
+        sharded over the devices in blocks of engine.BLOCK), or with constant parameters a plain vmap."""
+        cfg = dataclasses.replace(self.cfg0, n_steps=n_steps)
+        if not self.constant:
+            return engine.evaluator(cfg, n_dev, warm=True)
+        params, dtype = self.params, self.dtype
 
-            return engine.jit(jax.vmap(run_c, (0, 0, 0, None)))
+        def run_c(force, angle, start, s):  # the default parameters as compile-time constants
+            push = dataclasses.replace(params.push, force=force, angle=angle, start=start,
+                                       duration=jnp.asarray(0.1, dtype))
+            return metrics.evaluate(cfg, dataclasses.replace(params, push=push), s)
 
-        # as a sweep runs it (the sweep's own evaluator): every parameter is runtime data, one value per env,
-        # the batch sharded over the devices and run in blocks of engine.BLOCK per device
-        return engine.evaluator(cfg, n_dev, warm=True)
+        return engine.jit(jax.vmap(run_c, (0, 0, 0, None)))
 
-    def inputs(batch, n_steps):
+    def inputs(self, batch, n_steps):
+        """A different push (0-30 N, from behind or in front, 0.1 s) for every env, from the mid-walk state."""
         rng = np.random.default_rng(batch)
-        span = n_steps * DT
         force = rng.uniform(0.0, PUSH_MAX_N, batch)
         angle = np.where(rng.random(batch) < 0.5, 0.0, np.pi) + rng.uniform(-0.3, 0.3, batch)
-        start = t0 + rng.uniform(0.0, 0.5 * span, batch)
-        push = tuple(jnp.asarray(a, dtype) for a in (force, angle, start))
-        if spec.get("params", "batched") == "constant":
-            return push + (s0,)
-        pb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), params)
+        start = self.t0 + rng.uniform(0.0, 0.5 * n_steps * DT, batch)
+        push = tuple(jnp.asarray(a, self.dtype) for a in (force, angle, start))
+        if self.constant:
+            return push + (self.s0,)
+        pb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), self.params)
         pb = dataclasses.replace(pb, push=dataclasses.replace(pb.push, force=push[0], angle=push[1], start=push[2],
-                                                               duration=jnp.full(batch, 0.1, dtype)))
-        sb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), s0)
-        return pb, sb
+                                                               duration=jnp.full(batch, 0.1, self.dtype)))
+        return pb, jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), self.s0)
 
-    def n_devices(batch):
-        # the batch sharded over the local devices (the CLI makes one CPU device per core), as sweeps do; a
-        # batch that does not divide runs on one device
-        if spec.get("params", "batched") == "constant":
+    def n_devices(self, batch):
+        """The batch sharded over the local devices (the CLI makes one CPU device per core), as sweeps do; a
+        batch that does not divide runs on one device."""
+        if self.constant:
             return 1
-        n = int(spec.get("n_devices") or len(jax.local_devices()))
+        n = int(self.spec.get("n_devices") or len(jax.local_devices()))
         return n if batch % n == 0 else 1
 
-    cache = {}  # batch -> the compiled call, reused when a batch is measured again (interleaved rounds)
-
-    def prepare(batch):
+    def prepare(self, batch):
+        """Compile the call for ``batch`` and size its step count so that a call takes about target_s."""
+        spec = self.spec
         fixed = spec.get("n_steps")
-        n_steps = fixed or _steps_for(_guess("jaxbiped", batch) * (0.6 if dtype_name == "float64" else 1.0),
+        n_steps = fixed or _steps_for(_guess("jaxbiped", batch) * (0.6 if self.dtype_name == "float64" else 1.0),
                                       batch, spec["target_s"])
         for attempt in range(2):
-            args = inputs(batch, n_steps)
+            args = self.inputs(batch, n_steps)
             tc = time.perf_counter()
-            compiled = build(n_steps, n_devices(batch)).lower(*args).compile()
+            compiled = self.build(n_steps, self.n_devices(batch)).lower(*args).compile()
             compile_s = time.perf_counter() - tc
             tf = time.perf_counter()
             m = jax.block_until_ready(compiled(*args))
@@ -231,47 +237,51 @@ def _jaxbiped_session(spec):
             if fixed or attempt or 0.4 * spec["target_s"] <= first_s <= 2.5 * spec["target_s"]:
                 break
             n_steps = _steps_for(batch * n_steps / first_s, batch, spec["target_s"])
-            _log(f"  jaxbiped {dtype_name} batch {batch}: first call {first_s:.2f} s, resizing to {n_steps} steps")
+            _log(f"  jaxbiped {self.dtype_name} batch {batch}: first call {first_s:.2f} s, resizing to {n_steps} steps")
         return compiled, args, n_steps, compile_s, first_s, m
 
-    def measure(batch):
-        if batch not in cache:
-            cache[batch] = prepare(batch)
-        compiled, args, n_steps, compile_s, first_s, m = cache[batch]
+    def measure(self, batch):
+        """One record: the median of ``repeats`` timed calls after the untimed first one."""
+        if batch not in self.cache:
+            self.cache[batch] = self.prepare(batch)
+        compiled, args, n_steps, compile_s, first_s, m = self.cache[batch]
         times = []
         cpu0 = _cpu_s()
-        for _ in range(spec["repeats"]):
+        for _ in range(self.spec["repeats"]):
             tr = time.perf_counter()
             jax.block_until_ready(compiled(*args))
             times.append(time.perf_counter() - tr)
         cpu = _cpu_s() - cpu0
         med = statistics.median(times)
-        rec = dict(engine="jaxbiped", dtype=dtype_name, batch=batch, env_steps_per_s=batch * n_steps / med,
+        n_dev = self.n_devices(batch)
+        rec = dict(engine="jaxbiped", dtype=self.dtype_name, batch=batch, env_steps_per_s=batch * n_steps / med,
                    compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps, first_call_s=first_s,
                    times_s=times, env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu / sum(times),
                    env_steps_per_cpu_s=batch * n_steps * len(times) / cpu, cpu_s=cpu,
-                   controller=controller, xla_flags=os.environ.get("XLA_FLAGS", ""), n_devices=n_devices(batch),
+                   controller=self.controller, xla_flags=os.environ.get("XLA_FLAGS", ""), n_devices=n_dev,
                    backend=jax.default_backend(), jax_version=jax.__version__,
                    fell_fraction=float(np.mean(np.asarray(m.fell))),
                    diverged_fraction=float(np.mean(np.asarray(m.diverged))),
-                   experiment=spec.get("experiment", "main"), loadavg_1m=_loadavg())
+                   experiment=self.spec.get("experiment", "main"), loadavg_1m=_loadavg())
         # XLA's cost analysis counts a while loop's body once (not times its trip count): per env-step = / batch.
         # The program is sharded (the analysis is per device) and runs a device's share in blocks of at most
         # engine.BLOCK runs (a loop whose body, one block, is also counted once): per env-step = / block rows.
-
-        local = batch // n_devices(batch)
-        blocked = spec.get("params", "batched") != "constant" and n_devices(batch) > 1  # as engine.evaluator
-        rows = engine.block_shape(local, engine.BLOCK if blocked else 1 << 62)[1]
+        blocked = not self.constant and n_dev > 1  # as engine.evaluator
+        rows = engine.block_shape(batch // n_dev, engine.BLOCK if blocked else 1 << 62)[1]
         loop = " while(" in compiled.as_text()
         rec.update({f"hlo_{k}_per_env_step": v for k, v in _cost(compiled, rows * (1 if loop else n_steps)).items()})
-        _log(f"  jaxbiped {dtype_name:7s} batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "
+        _log(f"  jaxbiped {self.dtype_name:7s} batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "
              f"(n_steps {n_steps}, compile {compile_s:.1f} s, times {', '.join(f'{t:.3f}' for t in times)} s)")
         return rec
 
-    def extra():
-        return {f"hlo_{k}_one_step": v for k, v in one_step_cost().items()}
+    def extra(self):
+        return {f"hlo_{k}_one_step": v for k, v in self.one_step_cost().items()}
 
-    return measure, extra
+
+def _jaxbiped_session(spec):
+    """(measure(batch) -> record, extra() -> dict of HLO costs of one unbatched step), see ``_JaxbipedSession``."""
+    session = _JaxbipedSession(spec)
+    return session.measure, session.extra
 
 
 def _cost(compiled, n_env_steps):

@@ -148,5 +148,13 @@ def _pid_alive(pid):
 
 
 def open_results(path):
-    """The labeled dataset of a finished sweep: ``xarray.open_zarr(path)``."""
-    return xr.open_zarr(str(path), consolidated=False)
+    """The labeled dataset of a finished sweep: ``xarray.open_zarr(path)``; SpecError (one line) if ``path`` is
+    not one."""
+    try:
+        ds = xr.open_zarr(str(path), consolidated=False)
+    except Exception as e:  # noqa: BLE001 - whatever zarr or xarray raise: it is not a finished sweep
+        raise SpecError(f"{str(path)!r} is not a finished jaxbiped sweep ({type(e).__name__}: {e})")
+    if "success" not in ds:
+        raise SpecError(f"{str(path)!r} is not a finished jaxbiped sweep (no 'success' results; an unfinished "
+                        f"sweep continues with --resume)")
+    return ds

@@ -25,3 +25,20 @@ def test_solve3_matches_numpy():
     A, b = rng.normal(size=(3, 3)) + 3 * np.eye(3), rng.normal(size=3)
     np.testing.assert_allclose(jnp.stack(alg.solve3(jnp.asarray(A), jnp.asarray(b))), np.linalg.solve(A, b),
                                rtol=1e-12)
+
+
+def test_gram_outer_and_sym_add_match_numpy():
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(2, 6))
+    w = np.array([0, 0, 1, 1, 1, 0])
+    m, inertia = 0.7, 0.02
+    rows = [list(map(jnp.asarray, r)) for r in J]
+    G = alg.gram(alg.scaled(m, rows), rows, alg.outer(list(w), list(w), inertia))  # m J^T J + I w w^T
+    np.testing.assert_allclose(np.array([[float(x) for x in r] for r in G]), m * J.T @ J + inertia * np.outer(w, w),
+                               rtol=1e-12)
+    M = alg.sym_add([[1.0] * 6 for _ in range(6)], G)
+    np.testing.assert_allclose(np.array([[float(x) for x in r] for r in M]), 1.0 + m * J.T @ J + inertia * np.outer(w, w),
+                               rtol=1e-12)
+    np.testing.assert_allclose([float(x) for x in alg.matvec_t(rows, [jnp.asarray(2.0), jnp.asarray(-1.0)])],
+                               J.T @ [2.0, -1.0], rtol=1e-12)
+    assert alg.outer([0, 1], [1, 1], inertia)[0][0] == 0.0  # structural zeros stay Python numbers (no flop)

@@ -147,3 +147,17 @@ def test_energy_helper_matches_lagrangian():
         T, V = integrator.energy(robot, q, qd)
         T2, V2 = _lagrangian_parts(robot, q, qd)
         np.testing.assert_allclose([T, V], [T2, V2], rtol=1e-12)
+
+
+def test_foot_velocities_are_the_derivative_of_the_foot_poses(robot, random_states):
+    """The hot path's foot velocities (``kinematics.feet_s``, J qd) against central differences of the foot
+    poses along qd, and its Jdot qd against the second difference, at random states (float64)."""
+    q, qd = random_states
+    h = 1e-5
+    pose = jax.jit(jax.vmap(lambda q: jnp.asarray(kinematics.feet_s(robot, q, jnp.zeros_like(q)).x)))
+    hot = jax.jit(jax.vmap(lambda q, qd: (jnp.asarray(kinematics.feet_s(robot, q, qd).xd),
+                                          jnp.asarray(kinematics.feet_s(robot, q, qd).Jdqd))))
+    xd, jdqd = hot(q, qd)
+    p_plus, p0, p_minus = pose(q + h * qd), pose(q), pose(q - h * qd)
+    np.testing.assert_allclose(xd, (p_plus - p_minus) / (2 * h), rtol=0, atol=1e-8)
+    np.testing.assert_allclose(jdqd, (p_plus - 2 * p0 + p_minus) / h**2, rtol=0, atol=2e-4)

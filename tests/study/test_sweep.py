@@ -319,3 +319,17 @@ def test_rerun_loads_compiled_programs_from_cache_with_identical_results(tmp_pat
     a, b = _arrays(store.open_results(tmp_path / "a.zarr")), _arrays(store.open_results(tmp_path / "b.zarr"))
     for m in runner.FIELDS:
         np.testing.assert_array_equal(a[m], b[m], err_msg=m)
+
+
+def test_tiny_spec_points_and_params(tiny_spec):
+    """The point table and the batched parameters of a sweep file, without simulating: C order of the axes,
+    the variant table's kind and order, SI values."""
+    spec = specs.load_spec(tiny_spec)
+    assert spec.shape == (2, 2, 1) and spec.n_runs == 4 and spec.chunk_size == 4
+    cols = specs.point_table(spec)
+    assert cols["push.force"].tolist() == [0.0, 0.0, 10.0, 10.0]
+    assert cols["comp.variant"].tolist() == ["none", "quintic", "none", "quintic"]
+    p = specs.build_params(spec, cols, slice(None))
+    assert np.asarray(p.push.force).tolist() == [0.0, 0.0, 10.0, 10.0]
+    assert np.asarray(p.comp.kind).tolist() == [0.0, 1.0, 0.0, 1.0] and np.asarray(p.comp.order).tolist() == [5.0] * 4
+    assert np.asarray(p.walk_steps).tolist() == [1.0] * 4 and np.allclose(np.asarray(p.push.start), 1.2)
