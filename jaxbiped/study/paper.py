@@ -304,8 +304,7 @@ def claims(res, rows):
 
 def _claim_safety_region(c):
     """Claim 1: Undisturbed, the ZMP stays inside the safety region (Fig. 4)."""
-    d0 = c.d0
-    nom = c.nom
+    d0, nom = c.d0, c.nom
     a = nom["walk_ss_abs_d_max_m"]
     return _claim("Undisturbed, the ZMP stays inside the safety region",
         "Fig. 4: \"Although the ZMP oscillates severely when a swinging leg contacts with ground, it still "
@@ -340,12 +339,7 @@ def _claim_near_toe(c):
 
 def _claim_margin(c):
     """Claim 3: With compensation the stability margin is larger (Fig. 5)."""
-    p = c.res["params"]
-    none = c.none
-    cub = c.cub
-    qui = c.qui
-    r9 = c.r9
-    res = c.res
+    p, none, cub, qui, r9, res = c.res["params"], c.none, c.cub, c.qui, c.r9, c.res
     mc, mq, mn = cub["min_margin_m"], qui["min_margin_m"], none["min_margin_m"]
     ok3 = None not in (mc, mq, mn) and mc > mn and mq > mn
     pe = _peak_effect(res, CASES.index("push_quintic"), CASES.index("push_none"))
@@ -368,8 +362,7 @@ def _claim_margin(c):
 
 def _claim_rise(c):
     """Claim 4: The base rises about 1.5 cm and returns smoothly (Fig. 8)."""
-    cub = c.cub
-    qui = c.qui
+    cub, qui = c.cub, c.qui
     rc, rq = cub["base_rise_max_m"], qui["base_rise_max_m"]
     ok_rise = {o: r is not None and 0.010 <= r <= 0.020 for o, r in (("cubic", rc), ("quintic", rq))}
     back = [x for x in (cub["base_dev_after_return_m"], qui["base_dev_after_return_m"]) if x is not None]
@@ -392,11 +385,7 @@ def _claim_rise(c):
 
 def _claim_settle(c):
     """Claim 5: The quintic's ZMP oscillation dies out faster than the cubic's (Fig. 5)."""
-    p = c.res["params"]
-    nom = c.nom
-    none = c.none
-    cub = c.cub
-    qui = c.qui
+    p, nom, none, cub, qui = c.res["params"], c.nom, c.none, c.cub, c.qui
     sc, sq = cub["zmp_settle_s"], qui["zmp_settle_s"]
     sc2, sq2 = cub["zmp_settle_2mm_s"], qui["zmp_settle_2mm_s"]
     if None in (sc, sq, sc2, sq2):
@@ -441,9 +430,7 @@ def _claim_settle(c):
 
 def _claim_accel_jump(c):
     """Claim 6: The cubic's desired acceleration jumps, the quintic's does not (Fig. 6)."""
-    cub = c.cub
-    qui = c.qui
-    res = c.res
+    cub, qui, res = c.cub, c.qui, c.res
     jc, jq = cub["zdd_desired_max_jump"], qui["zdd_desired_max_jump"]
     ok6 = None not in (jc, jq) and jc > 0.5 and jq < 0.1 * jc
     note6 = "criterion: cubic > 0.5 m/s^2 and quintic < 10 % of the cubic's"
@@ -462,8 +449,7 @@ def _claim_accel_jump(c):
 
 def _claim_height_order(c):
     """Claim 7: The quintic raises the base higher than the cubic (Fig. 7)."""
-    cub = c.cub
-    qui = c.qui
+    cub, qui = c.cub, c.qui
     rc, rq = cub["base_rise_max_m"], qui["base_rise_max_m"]
     hc, hq = cub["desired_height_offset_max_m"], qui["desired_height_offset_max_m"]
     note7 = "criterion: the quintic's desired offset peak > the cubic's"
