@@ -18,6 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from jaxbiped.study import stats  # noqa: E402
 from jaxbiped.study.store import open_results  # noqa: E402
 
 LABELS = {"push.force": "push force [N]", "push.phase": "push phase in the gait cycle",
@@ -171,8 +172,15 @@ def _survivable(m: _Map, succ):
 
 
 def summary(path):
-    """Per-facet numbers for the CLI: success fraction, mean min margin, diverged count."""
-    ds = open_results(path)
+    """The CLI's summary of a finished sweep (``summary_of`` its dataset)."""
+    return summary_of(open_results(path))
+
+
+def summary_of(ds, reference="none"):
+    """Per compensator variant: the success rate among the runs that did not diverge, with its n and Wilson
+    95 % interval, the survivors' mean minimum margin and the diverged count; and, where the sweep has the
+    ``reference`` variant, each other variant against it on the same pushes (paired): the difference of
+    success, the discordant pairs and the exact McNemar p-value (runs where either diverged left out)."""
     dims = [d for d in ds["success"].dims if d != "member"]
     facet = "comp.variant" if "comp.variant" in dims else None
     lines = [f"{int(np.prod(ds['success'].shape))} walks; axes: "
@@ -180,9 +188,25 @@ def summary(path):
     groups = list(ds[facet].values) if facet else [None]
     for g in groups:
         sub = ds.sel({facet: g}) if facet else ds
-        s = float(sub["success"].where(~sub["diverged"]).mean())
+        ok = ~np.asarray(sub["diverged"].values, bool)
+        succ = np.asarray(sub["success"].values) > 0.5
+        k, n = int(np.sum(succ & ok)), int(np.sum(ok))
+        _, lo, hi = stats.wilson(k, n)
         mm = float(sub["min_margin_m"].where(sub["success"] > 0).mean())
-        nd = int(sub["diverged"].sum())
-        lines.append(f"  {g if g is not None else 'all'}: success {100 * s:5.1f}%, mean min margin of survivors "
-                     f"{100 * mm:5.2f} cm, diverged {nd}")
+        lines.append(f"  {g if g is not None else 'all'}: success {100 * k / max(n, 1):5.1f}% "
+                     f"[{100 * float(lo):.1f}, {100 * float(hi):.1f}] (n = {n}), mean min margin of survivors "
+                     f"{100 * mm:5.2f} cm, diverged {int(np.sum(~ok))}")
+    if facet and reference in groups and len(groups) > 1:
+        ref = ds.sel({facet: reference})
+        for g in groups:
+            if g == reference:
+                continue
+            sub = ds.sel({facet: g})
+            both = ~(np.asarray(ref["diverged"].values, bool) | np.asarray(sub["diverged"].values, bool))
+            a = (np.asarray(ref["success"].values) > 0.5)[both]
+            b = (np.asarray(sub["success"].values) > 0.5)[both]
+            worse, better, p = stats.mcnemar(a, b)  # worse: the reference survives and g falls
+            lines.append(f"  {g} vs {reference} (paired, n = {a.size}): {100 * (b.mean() - a.mean()):+.1f} points; "
+                         f"{int(better)} pushes survived only with {g}, {int(worse)} only with {reference}; "
+                         f"exact McNemar p = {float(p):.3g}")
     return "\n".join(lines)

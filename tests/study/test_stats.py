@@ -55,3 +55,27 @@ def test_chi2_quantiles_and_mfpt():
     assert r["lower"] == pytest.approx(200 / stats.chi2_even_quantile(0.975, 4)) and r["lower"] < 50 < r["upper"]
     none = stats.mfpt([100] * 6, [False] * 6)
     assert none["mfpt"] == math.inf and none["lower"] == pytest.approx(600 / 3, rel=0.002)  # the rule of three
+
+
+def test_sweep_summary_has_intervals_and_paired_tests():
+    """The sweep summary (``plots.maps.summary_of``) on a synthetic result: rates with n and Wilson intervals,
+    each variant against ``none`` on the same pushes, diverged runs left out of both."""
+    import xarray as xr
+
+    from jaxbiped.plots import maps
+
+    none = np.array([1, 1, 0, 0, 1, 0, 1, 0], float)
+    quintic = np.array([1, 1, 1, 1, 1, 0, 1, 1], float)  # 3 pushes survive only with quintic (one of them diverges)
+    div = np.zeros((2, 8), bool)
+    div[1, 7] = True  # one diverged run: out of quintic's rate and out of the pair
+    ds = xr.Dataset({"success": (("comp.variant", "push.force"), np.stack([none, quintic])),
+                     "diverged": (("comp.variant", "push.force"), div),
+                     "min_margin_m": (("comp.variant", "push.force"), np.full((2, 8), 0.02))},
+                    coords={"comp.variant": ["none", "quintic"], "push.force": np.arange(8.0)})
+    text = maps.summary_of(ds)
+    _, lo, hi = stats.wilson(6, 7)
+    assert f"quintic: success  85.7% [{100 * float(lo):.1f}, {100 * float(hi):.1f}] (n = 7)" in text, text
+    assert "none: success  50.0%" in text and "(n = 8)" in text
+    p = stats.mcnemar(none[:7] > 0.5, quintic[:7] > 0.5)[2]
+    assert f"quintic vs none (paired, n = 7): +28.6 points; 2 pushes survived only with quintic, 0 only with none; " \
+           f"exact McNemar p = {float(p):.3g}" in text, text
