@@ -55,6 +55,12 @@ class Metrics(NamedTuple):
 
 
 FIELDS = Metrics._fields  # the per-run result names, in order (the sweep store's variables)
+BOOLEAN = ("fell", "diverged")  # the results that are flags; the others are floats
+
+
+def success(fell, diverged):
+    """A run's success: it neither fell nor diverged (bool arrays of any shape, jnp or numpy)."""
+    return ~fell & ~diverged
 
 
 class _Acc(NamedTuple):

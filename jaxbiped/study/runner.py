@@ -27,8 +27,8 @@ from jaxbiped.study.spec import Spec, build_params, point_table, resolved_defaul
 from jaxbiped.study.store import Store, open_results
 
 # The per-run results stored (bool or float) and what the labeled dataset derives from them.
-FIELDS = {m: (bool if m in ("fell", "diverged") else "f8") for m in metrics.FIELDS}
-DERIVED = {"success": lambda a: (~a["fell"] & ~a["diverged"]).astype("f8")}
+FIELDS = {m: (bool if m in metrics.BOOLEAN else "f8") for m in metrics.FIELDS}
+DERIVED = {"success": lambda a: metrics.success(a["fell"], a["diverged"]).astype("f8")}
 
 
 def config(spec: Spec) -> pipeline.Config:
