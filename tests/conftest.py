@@ -19,7 +19,11 @@ os.environ.setdefault("JAXBIPED_CACHE_DIR", os.path.join(tempfile.gettempdir(), 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
-from jaxbiped import cli, pipeline  # noqa: E402
+from jaxbiped import cli, engine, pipeline  # noqa: E402
+
+# In-process tests share the same cache: a program compiled by one test (or xdist worker) is loaded by the
+# next that builds it (most of the suite's time is XLA compiling the walk's step).
+engine.enable_compilation_cache(engine.compilation_cache_dir())
 from jaxbiped.params import default_robot  # noqa: E402
 
 

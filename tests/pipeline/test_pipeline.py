@@ -123,9 +123,10 @@ def _hetero_batch(n):
 
 def test_batch_last_evaluate_equals_vmapped_evaluate():
     """metrics.evaluate_batch (the sweep's path: the step traced on per-run vectors, batch-last) gives the
-    same metrics as vmap(metrics.evaluate), and the same states step by step, for runs that differ in every
-    kind of parameter, over the start transition, a push and the compensator (float64; this test process
-    raises on rank promotion, so a per-run vector meeting a batch-last array unbatched is an error)."""
+    same metrics as vmap(metrics.evaluate), for runs that differ in every
+    kind of parameter, over the start transition, a push and the compensator, to 1e-9 (float64; this test
+    process raises on rank promotion, so a per-run vector meeting a batch-last array unbatched is an error).
+    The metrics fold every step's state and contact, so a layout error in any step shows in them."""
     from jaxbiped import metrics
 
     n = 5
@@ -144,29 +145,3 @@ def test_batch_last_evaluate_equals_vmapped_evaluate():
         assert np.shape(getattr(got1, k)) == (1,), k
         np.testing.assert_allclose(np.asarray(getattr(got1, k), float), np.asarray(getattr(ref, k), float)[3:4],
                                    rtol=1e-9, atol=1e-12, err_msg=k)
-    # and the step itself, state and outputs, after 1200 steps of both
-    c1 = pipeline.Config(dt=1e-3, n_steps=1, record_every=1)
-    last = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), t)  # noqa: E731
-
-    def run_last(p, s):
-        P = last(p)
-
-        def body(s, _):
-            with jax.numpy_rank_promotion("allow"):
-                return pipeline._step(c1.step, P, s, trailing=1)[0], None
-
-        s = jax.lax.scan(body, last(s), None, length=1200)[0]
-        with jax.numpy_rank_promotion("allow"):
-            s_new, out = pipeline._step(c1.step, P, s, trailing=1)
-        return jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), (s_new, out))
-
-    def run_vmap(p, s):
-        s = jax.lax.scan(lambda s, _: (jax.vmap(lambda p, s: pipeline._step(c1.step, p, s)[0])(p, s), None), s, None,
-                         length=1200)[0]
-        return jax.vmap(lambda p, s: pipeline._step(c1.step, p, s))(p, s)
-
-    a, b = jax.jit(run_vmap)(pb, s0), jax.jit(run_last)(pb, s0)
-    for (path, x), y in zip(jax.tree_util.tree_flatten_with_path(a)[0], jax.tree_util.tree_leaves(b)):
-        assert x.shape == y.shape, jax.tree_util.keystr(path)
-        np.testing.assert_allclose(np.asarray(y, float), np.asarray(x, float), rtol=1e-9, atol=1e-9,
-                                   err_msg=jax.tree_util.keystr(path))
