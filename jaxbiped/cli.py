@@ -141,6 +141,60 @@ def cmd_plot(args):
         print(f"wrote {f}")
 
 
+def cmd_compare(args):
+    from jaxbiped.plots import compare as plots
+    from jaxbiped.plots import maps
+    from jaxbiped.study import compare
+    from jaxbiped.study.store import open_results
+
+    if not Path(args.path).exists():
+        raise UsageError(f"STORE: no sweep results at {args.path!r}")
+    if not 0.0 < args.alpha < 1.0:
+        raise UsageError(f"--alpha must be in (0, 1), got {args.alpha}")
+    ds = open_results(args.path)
+    keep = None
+    if args.x or args.y:
+        dims = [d for d in ds["success"].dims if d not in ("member", args.axis)]
+        keep = [d for d in (args.y, args.x) if d]
+        bad = [d for d in keep if d not in dims]
+        if bad:
+            raise UsageError(f"--x/--y {bad[0]!r} is not an axis of the sweep other than --axis "
+                             f"(axes: {', '.join(dims)})")
+    c = compare.compare(ds, args.axis, args.a, args.b, keep=keep, alpha=args.alpha)
+    print(compare.table(c, all_cells=args.all_cells))
+    out = _out_dir(args.out) if args.out else Path(args.path).parent
+    (out / "compare.json").write_text(json.dumps(compare.to_json(c), indent=1) + "\n")
+    print(f"wrote {out / 'compare.json'}")
+    try:
+        print(f"wrote {plots.plot_difference(c, out, ts_ratio=maps.TS_RATIO)}")
+    except ValueError as e:
+        print(f"no difference map: {e}", file=sys.stderr)
+
+
+def cmd_boundary(args):
+    t0 = time.time()
+    from jaxbiped.study import spec as specs
+
+    spec = specs.load_spec(args.spec)
+    if spec.boundary is None:
+        raise UsageError(f"{args.spec}: no [boundary] table (name, range, tolerance); see sweeps/boundary.toml")
+    if args.params:
+        spec.defaults = {**_params_file(args.params), **spec.defaults}
+    _x64(spec.dtype)
+    out = _out_dir(args.out)
+    from jaxbiped.plots import boundary as plots
+    from jaxbiped.study import boundary
+
+    recs, meta = boundary.run_boundary(spec, out, progress=not args.quiet)
+    print(boundary.summary(recs, meta))
+    print(f"wrote {out / 'boundary.json'}")
+    try:
+        print(f"wrote {plots.plot_boundary(recs, meta, out)}")
+    except ValueError as e:
+        print(f"no boundary figure: {e}", file=sys.stderr)
+    print(f"done in {time.time() - t0:.1f} s", file=sys.stderr)
+
+
 def cmd_reproduce(args):
     out = _out_dir(args.out)
     _x64("float64" if args.float64 else "float32")
@@ -279,6 +333,35 @@ def _add_plot(sub):
     s.set_defaults(func=cmd_plot)
 
 
+def _add_compare(sub):
+    s = sub.add_parser("compare", help="paired comparison of two values of one axis of a finished sweep",
+                       description="Per cell and overall: the paired difference of success (b - a) on the same "
+                                   "pushes, the discordant pairs, the exact McNemar p-value, Holm's correction "
+                                   "across cells; a table on stdout, compare.json and a difference map.")
+    s.add_argument("path", metavar="STORE", help="sweep result store (the --out of `jaxbiped sweep`)")
+    s.add_argument("--axis", default="comp.variant", help="the axis compared along (default comp.variant)")
+    s.add_argument("--a", required=True, help="the reference value, e.g. none")
+    s.add_argument("--b", required=True, help="the value compared with it, e.g. quintic")
+    s.add_argument("--x", default=None, help="cell axis on the map's horizontal (default: every other axis)")
+    s.add_argument("--y", default=None, help="cell axis on the map's vertical; axes not kept are pooled")
+    s.add_argument("--alpha", type=_positive("--alpha"), default=0.05, help="family-wise level (default 0.05)")
+    s.add_argument("--all-cells", action="store_true", help="list every cell, also those without a discordant pair")
+    s.add_argument("--out", default=None, help="folder for compare.json and the map (default: next to STORE)")
+    s.set_defaults(func=cmd_compare)
+
+
+def _add_boundary(sub):
+    s = sub.add_parser("boundary", help="critical push (50 % success) per phase and variant, by batched bisection",
+                       description="For each point of the spec's axes, the value of [boundary] name (push.force) at "
+                                   "which the ensemble's success crosses 50 %, by bisection of all points at once "
+                                   "(one compiled batch per iteration); writes DIR/boundary.json and boundary.png.")
+    s.add_argument("spec", help="boundary spec (a sweep file with a [boundary] table), e.g. sweeps/boundary.toml")
+    s.add_argument("--out", required=True, help="output folder, e.g. out/boundary")
+    s.add_argument("--params", default=None, help="parameter file applied under the spec's [defaults]")
+    s.add_argument("--quiet", action="store_true", help="no progress lines")
+    s.set_defaults(func=cmd_boundary)
+
+
 def _add_reproduce(sub):
     s = sub.add_parser("reproduce", help="the paper's simulation study (Figs. 4-8): metrics.json, report.md, figures",
                        description="Simulate the paper's Sec. 5 cases (nominal walk; a 15 N push with no "
@@ -335,6 +418,8 @@ def build_parser():
     _add_simulate(sub)
     _add_sweep(sub)
     _add_plot(sub)
+    _add_compare(sub)
+    _add_boundary(sub)
     _add_reproduce(sub)
     _add_bench(sub)
     _add_tune(sub)

@@ -7,6 +7,13 @@ import os
 import tempfile
 import textwrap
 
+from jaxbiped.engine import XLA_OPTIONS  # noqa: E402  (imports JAX, creates no backend)
+
+# The package compiles its programs with XLA_OPTIONS (engine.jit); the tests' own jax.jit programs get the
+# same options as flags (a third less compile time than XLA's defaults; set before JAX creates its backend).
+os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", "")] + [f"--{k}={str(v).lower()}"
+                                                                       for k, v in XLA_OPTIONS.items()]).strip()
+
 import jax
 import jax.numpy as jnp
 import numpy as np

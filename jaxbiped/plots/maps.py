@@ -1,8 +1,10 @@
 """Stability maps from saved sweep results (reads the Zarr store only; never simulates).
 
-* ``success`` heatmap over two axes (mean over the ensemble and any other axes), with the 50% contour, small
-  multiples over a third axis (e.g. compensator variant), single/double-support bands shaded when an axis is
-  ``push.phase``; diverged runs drawn as hatched cells, never as survivors or falls;
+* ``success`` heatmap over two axes: per cell the success rate of the ensemble's members (and of any other
+  axes), with the 50 % contour of the rate and a dot on every cell whose Wilson 95 % interval contains 50 %
+  (the data cannot tell survival from fall there), small multiples over a third axis (e.g. compensator
+  variant), single/double-support bands shaded when an axis is ``push.phase``; diverged runs drawn as hatched
+  cells, never as survivors or falls;
 * the same for the minimum ZMP margin;
 * "largest survivable push vs phase": per variant, the largest push force at which the success fraction is
   still >= 50 %, at each phase.
@@ -18,9 +20,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxbiped.study import stats  # noqa: E402
+from jaxbiped.errors import SpecError  # noqa: E402
+from jaxbiped.study import compare, stats  # noqa: E402
 from jaxbiped.study.store import open_results  # noqa: E402
 
+TS_RATIO = 0.8  # Ts / T of the default gait (params.default_gait; tested): the support bands of the figures
 LABELS = {"push.force": "push force [N]", "push.phase": "push phase in the gait cycle",
           "push.start": "push start [s]", "push.duration": "push duration [s]", "comp.variant": "compensator",
           "comp.d0": "d0 [m]", "comp.amax": "amax [m/s^2]"}
@@ -78,6 +82,8 @@ class _Map(NamedTuple):
     xs: np.ndarray
     ys: np.ndarray
     div: object  # diverged fraction per cell (xarray)
+    ambiguous: object  # per cell: its success rate's Wilson 95 % interval contains 0.5 (xarray)
+    n_cell: tuple  # (fewest, most) valid runs in a cell
     n_runs: int
     ts_ratio: float
     out_dir: Path
@@ -86,7 +92,7 @@ class _Map(NamedTuple):
         return var.sel({self.facet: f}).values if self.facet else var.values
 
 
-def plot_maps(path, out_dir=None, x=None, y=None, facet=None, ts_ratio=0.8):
+def plot_maps(path, out_dir=None, x=None, y=None, facet=None, ts_ratio=TS_RATIO):
     """Write ``stability_map.{png,pdf}``, ``margin_map.png`` and ``survivable_push.png`` next to the store
     (or in ``out_dir``). ts_ratio: Ts/T of the gait, for the support bands. Returns the written paths."""
     ds = open_results(path)
@@ -94,13 +100,22 @@ def plot_maps(path, out_dir=None, x=None, y=None, facet=None, ts_ratio=0.8):
     out_dir = Path(out_dir) if out_dir is not None else Path(path).parent
     out_dir.mkdir(parents=True, exist_ok=True)
     keep = (facet, y, x) if facet else (y, x)
-    div = ds["diverged"].astype(float).mean([d for d in ds["diverged"].dims if d not in keep]).transpose(*keep)
+    other = [d for d in ds["diverged"].dims if d not in keep]
+    div = ds["diverged"].astype(float).mean(other).transpose(*keep)
+    valid = ~ds["diverged"].astype(bool)
+    k = ((ds["success"] > 0.5) & valid).sum(other).transpose(*keep)
+    n = valid.sum(other).transpose(*keep)
+    _, lo, hi = stats.wilson(k.values, n.values)
+    ambiguous = k.copy(data=(lo <= 0.5) & (0.5 <= hi) & (n.values > 0))
     m = _Map(x, y, facet, list(ds[facet].values) if facet else [None], ds[x].values.astype(float),
-             ds[y].values.astype(float), div, int(np.prod(ds["success"].shape)), ts_ratio, out_dir)
+             ds[y].values.astype(float), div, ambiguous, (int(n.values.min()), int(n.values.max())),
+             int(np.prod(ds["success"].shape)), ts_ratio, out_dir)
     succ = reduce(ds, "success", keep)
     marg = reduce(ds, "min_margin_m", keep)
-    written = _heatmap(m, succ, "stability_map", "success fraction (black: 50% contour)", "RdYlGn", 0.0, 1.0,
-                       "success fraction", contour50=True, pdf=True)
+    n_txt = f"n = {m.n_cell[0]}" if m.n_cell[0] == m.n_cell[1] else f"n = {m.n_cell[0]}-{m.n_cell[1]}"
+    written = _heatmap(m, succ, "stability_map", f"success rate per cell ({n_txt}; black: 50% contour; dot: 95% "
+                       "Wilson interval contains 50%)", "RdYlGn", 0.0, 1.0, "success rate", contour50=True,
+                       pdf=True, dots=True)
     v = marg.values
     lim = float(np.nanmax(np.abs(v[np.isfinite(v)]))) if np.isfinite(v).any() else 0.1
     written += _heatmap(m, marg * 100.0, "margin_map", "min ZMP margin in single support [cm]", "RdBu", -lim * 100,
@@ -109,8 +124,9 @@ def plot_maps(path, out_dir=None, x=None, y=None, facet=None, ts_ratio=0.8):
     return written
 
 
-def _heatmap(m: _Map, var, fname, title, cmap, vmin, vmax, cbar, contour50=False, pdf=False):
-    """One map per facet of ``var`` (y, x), diverged cells hatched, double support shaded."""
+def _heatmap(m: _Map, var, fname, title, cmap, vmin, vmax, cbar, contour50=False, pdf=False, dots=False):
+    """One map per facet of ``var`` (y, x), diverged cells hatched, double support shaded; ``dots``: a dot on
+    every cell whose success interval contains 50 %."""
     fig, axs = plt.subplots(1, len(m.facets), figsize=(3.6 * len(m.facets) + 1.2, 3.8), sharey=True,
                             squeeze=False, constrained_layout=True)
     im = None
@@ -122,6 +138,9 @@ def _heatmap(m: _Map, var, fname, title, cmap, vmin, vmax, cbar, contour50=False
             ax.contour(m.xs, m.ys, v, levels=[0.5], colors="k", linewidths=1.5)
         if (dv > 0).any():
             ax.contourf(m.xs, m.ys, dv > 0, levels=[0.5, 1.5], hatches=["xxx"], colors="none")
+        if dots:
+            iy, ix = np.nonzero(m.cell(m.ambiguous, f))
+            ax.plot(m.xs[ix], m.ys[iy], ls="none", marker="o", ms=1.8, color="k", alpha=0.6)
         if m.x == "push.phase":
             phase_bands(ax, m.ts_ratio, True)
         if m.y == "push.phase":
@@ -197,16 +216,16 @@ def summary_of(ds, reference="none"):
                      f"[{100 * float(lo):.1f}, {100 * float(hi):.1f}] (n = {n}), mean min margin of survivors "
                      f"{100 * mm:5.2f} cm, diverged {int(np.sum(~ok))}")
     if facet and reference in groups and len(groups) > 1:
-        ref = ds.sel({facet: reference})
+        try:
+            compare.check_paired(ds, facet)
+        except SpecError as e:
+            lines.append(f"  (no paired comparison: {e})")
+            return "\n".join(lines)
         for g in groups:
             if g == reference:
                 continue
-            sub = ds.sel({facet: g})
-            both = ~(np.asarray(ref["diverged"].values, bool) | np.asarray(sub["diverged"].values, bool))
-            a = (np.asarray(ref["success"].values) > 0.5)[both]
-            b = (np.asarray(sub["success"].values) > 0.5)[both]
-            worse, better, p = stats.mcnemar(a, b)  # worse: the reference survives and g falls
-            lines.append(f"  {g} vs {reference} (paired, n = {a.size}): {100 * (b.mean() - a.mean()):+.1f} points; "
-                         f"{int(better)} pushes survived only with {g}, {int(worse)} only with {reference}; "
-                         f"exact McNemar p = {float(p):.3g}")
+            o = compare.compare(ds, facet, reference, g, keep=()).overall
+            lines.append(f"  {g} vs {reference} (paired, n = {o['n_pairs']}): {100 * o['diff']:+.1f} points; "
+                         f"{o['b_only']} pushes survived only with {g}, {o['a_only']} only with {reference}; "
+                         f"exact McNemar p = {o['p']:.3g}")
     return "\n".join(lines)

@@ -58,7 +58,7 @@ def plot_compare(ds_a, ds_b, path, labels=("default gains", "tuned gains"), trai
     axs[2].set_title("tuned - default")
     fig.colorbar(dm, ax=axs[2], label="success difference")
     for ax in axs:
-        maps.phase_bands(ax, 0.8, True)
+        maps.phase_bands(ax, maps.TS_RATIO, True)
         ax.set_xlim(*maps.cell_edges(x))
         ax.set_ylim(*maps.cell_edges(y))
         ax.set_xlabel(maps.label("push.phase"))

@@ -125,15 +125,15 @@ def _store_finished(out, spec, resume):
         return False  # reported when the store is opened
 
 
-def _run_chunks(spec, store, todo, compiled, inputs, progress):
-    """Run and store the chunks ``todo``; returns the number of runs simulated."""
+def _run_chunks(spec, store, todo, evaluate, progress):
+    """Run and store the chunks ``todo`` (``evaluate(slice)`` -> {metric: (runs,)}); returns the number of
+    runs simulated."""
     t_start, n_runs = time.time(), 0
     for k, i in enumerate(todo):
         sl = slice(i * spec.chunk_size, min((i + 1) * spec.chunk_size, spec.n_runs))
         t0 = time.time()
-        m = jax.block_until_ready(compiled(*inputs(sl)))
+        store.write_chunk(i, evaluate(sl))
         n = sl.stop - sl.start
-        store.write_chunk(i, {name: np.asarray(getattr(m, name))[:n] for name in FIELDS})
         n_runs += n
         if progress:
             rate = n_runs / (time.time() - t_start)
@@ -145,6 +145,49 @@ def _run_chunks(spec, store, todo, compiled, inputs, progress):
         print(f"\nsimulated {n_runs} walks in {el:.1f} s ({n_runs / el:.1f} walks/s, "
               f"{n_runs * int(round(spec.duration / spec.dt)) / el / 1e6:.3f} M env-steps/s)", file=sys.stderr)
     return n_runs
+
+
+class Evaluator:
+    """The compiled evaluator of a spec's chunks and the inputs of any slice of runs: what the sweep runs,
+    and what the boundary search runs with other values of the searched parameter in ``cols``.
+
+    The evaluator is compiled (from the chunks' shapes alone) in a thread while the warm-start walk compiles
+    and runs: XLA compiles outside the GIL, and the two compilations are most of a small sweep's time."""
+
+    def __init__(self, spec: Spec, cols, all_p, n_devices=None, compile_now=True, progress=True):
+        self.spec, self.progress = spec, progress
+        self.n_dev = len(jax.local_devices()) if n_devices is None else n_devices
+        self.pad_to = engine.padded_batch(spec.chunk_size, self.n_dev)  # device count x aligned blocks
+        self.warm = spec.warm_start > 0
+        cfg = config(spec)
+        fn = engine.evaluator(cfg, self.n_dev, self.warm)
+        self._compiling = None
+        if compile_now:
+            pool = concurrent.futures.ThreadPoolExecutor(1)
+            self._compiling = pool.submit(_compile_evaluator, fn, spec, cols, self.pad_to, cfg, self.warm)
+            pool.shutdown(wait=False)
+        self.prefix = _warm_prefix(spec, all_p, progress) if self.warm else None
+        self._compiled, self.compile_s = None, 0.0
+
+    def compiled(self):
+        """The compiled program (waits for the compile)."""
+        if self._compiled is None and self._compiling is not None:
+            self._compiled, self.compile_s = self._compiling.result()
+        return self._compiled
+
+    def inputs(self, cols, sl):
+        """The padded arguments of runs ``sl`` (a slice) of the point table ``cols``."""
+        params = build_params(self.spec, cols, sl)
+        if not self.warm:
+            return (engine.pad_rows(params, self.pad_to),)
+        return (engine.pad_rows(params, self.pad_to),
+                engine.pad_rows(_warm_states(self.spec, params, self.prefix), self.pad_to))
+
+    def __call__(self, cols, sl):
+        """{metric: (runs,) numpy} of runs ``sl`` of ``cols``."""
+        m = jax.block_until_ready(self.compiled()(*self.inputs(cols, sl)))
+        n = sl.stop - sl.start
+        return {name: np.asarray(getattr(m, name))[:n] for name in FIELDS}
 
 
 def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, process_index=0, process_count=1,
@@ -159,43 +202,30 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
         engine.require_x64(spec.dtype)
     except ValueError as e:
         raise SpecError(f"sweep.dtype = 'float64': {e}")
+    if spec.boundary is not None:
+        raise SpecError("the file has a [boundary] table: it is a boundary search (jaxbiped boundary), not a sweep")
     cols = point_table(spec)
     all_p = check(spec, cols)
     if process_index == 0 and not resume and Path(out).exists():  # before the compile starts: fail at once
         raise SpecError(f"output {str(out)!r} exists; pass --resume to continue it or choose another path")
-    n_dev = len(jax.local_devices()) if n_devices is None else n_devices
-    pad_to = engine.padded_batch(spec.chunk_size, n_dev)  # a multiple of the device count, in aligned blocks
-    warm = spec.warm_start > 0
-    cfg = config(spec)
-    fn = engine.evaluator(cfg, n_dev, warm)
-    # Compile the evaluator (from the chunks' shapes alone) in a thread while the warm-start walk compiles and
-    # runs: XLA compiles outside the GIL, and the two compilations are most of a small sweep's time.
-    compiling = None
-    if not _store_finished(out, spec, resume):
-        pool = concurrent.futures.ThreadPoolExecutor(1)
-        compiling = pool.submit(_compile_evaluator, fn, spec, cols, pad_to, cfg, warm)
-        pool.shutdown(wait=False)
-    prefix = _warm_prefix(spec, all_p, progress) if warm else None
+    ev = Evaluator(spec, cols, all_p, n_devices, compile_now=not _store_finished(out, spec, resume),
+                   progress=progress)
     store = _open_store(out, spec, resume, process_index, process_count)
     try:
-        def inputs(sl):
-            params = build_params(spec, cols, sl)
-            if not warm:
-                return (engine.pad_rows(params, pad_to),)
-            return engine.pad_rows(params, pad_to), engine.pad_rows(_warm_states(spec, params, prefix), pad_to)
-
         done = store.done()
         todo = [i for i in range(store.n_chunks) if not done[i] and i % process_count == process_index]
         if progress:
             print(f"sweep {spec.name!r}: {spec.n_runs} walks of {spec.duration:g} s in {store.n_chunks} chunks of "
-                  f"{spec.chunk_size} ({spec.dtype}, {n_dev} device(s)) -> {out}; {int(done.sum())} chunks done "
-                  f"before, {len(todo)} to run here", file=sys.stderr)
+                  f"{spec.chunk_size} ({spec.dtype}, {ev.n_dev} device(s)) -> {out}; {int(done.sum())} chunks "
+                  f"done before, {len(todo)} to run here", file=sys.stderr)
         todo = todo if max_chunks is None else todo[:max_chunks]
         # compiled ahead of the first chunk, so that compile time and simulation speed are reported apart
-        compiled, compile_s = compiling.result() if compiling is not None else (None, 0.0)
-        if todo and progress:
-            print(f"compiled in {compile_s:.1f} s" + (" (alongside the warm start)" if warm else ""), file=sys.stderr)
-        _run_chunks(spec, store, todo, compiled, inputs, progress)
+        if todo:
+            ev.compiled()
+            if progress:
+                print(f"compiled in {ev.compile_s:.1f} s" + (" (alongside the warm start)" if ev.warm else ""),
+                      file=sys.stderr)
+        _run_chunks(spec, store, todo, lambda sl: ev(cols, sl), progress)
         if process_count > 1:  # every process has written its chunks before process 0 assembles the dataset
             multihost_utils.sync_global_devices("jaxbiped-sweep-chunks-done")
         if process_index == 0 and store.done().all():

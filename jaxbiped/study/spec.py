@@ -10,8 +10,13 @@ Spec::
     [defaults]  "dotted.path" = value        parameter overrides for every run
     [[axis]]    name = "dotted.path", and one of: values = [...], linspace = [start, stop, num],
                 range = [lo, hi] (random mode only)
-    [ensemble]  n = repeats of every point; [ensemble.perturb] "dotted.path" = {normal = sigma} or
-                {uniform = [lo, hi]} (added to the point's value, seeded)
+    [ensemble]  n = members of every point (each with its own seeded draws); paired = the axes across which
+                the members' draws are the same (default: every comp.* axis, so compensator variants meet the
+                same pushes); [ensemble.perturb] "dotted.path" = {normal = sigma}, {uniform = [lo, hi]}
+                (added to the point's value) or {cell = w} (uniform over w times the axis's step, centred on
+                the point: jitter within the grid cell; the path must be an evenly spaced axis)
+    [boundary]  (``jaxbiped boundary`` only) name = "push.force" (the searched parameter, not an axis),
+                range = [lo, hi] (the bracket), tolerance (default 0.25, in the name's unit)
 
 Paths and units: ``jaxbiped.study.paths``; every check: ``jaxbiped.study.validate``.
 """
@@ -31,7 +36,7 @@ from jaxbiped.study.paths import (DERIVED, apply_overrides, check_path, get_path
                                   set_path, split_unit, value_to_si)
 from jaxbiped.study.validate import number, validate_values
 
-SECTIONS = ("sweep", "defaults", "axis", "ensemble")
+SECTIONS = ("sweep", "defaults", "axis", "ensemble", "boundary")
 SWEEP_FIELDS = ("name", "description", "dtype", "seed", "chunk_size", "dt", "duration", "cycle_step", "mode",
                 "samples", "warm_start")
 
@@ -44,6 +49,17 @@ class Axis:
     path: str  # without suffix
     values: list  # as written (numbers or strings), for coordinates
     si: np.ndarray | None  # numeric SI values (None for string axes)
+
+
+@dataclasses.dataclass
+class Boundary:
+    """The [boundary] table: the parameter searched for its 50 % success crossing, and its bracket (SI)."""
+
+    name: str  # as written (with unit suffix)
+    path: str
+    lo: float
+    hi: float
+    tolerance: float
 
 
 @dataclasses.dataclass
@@ -63,9 +79,11 @@ class Spec:
     defaults: dict
     axes: list
     ensemble_n: int
-    perturb: dict
+    perturb: dict  # {path: (kind, arg)}: ("normal", sigma) or ("uniform", [lo, hi]), SI (a cell is a uniform)
     text: str  # the file's text (metadata)
     warm_start: float = 0.0  # [s] lead before each push of the warm start (0 = every run from standing)
+    paired: tuple = ()  # axis paths across which the ensemble's draws are shared (paired comparisons)
+    boundary: Boundary | None = None  # the [boundary] table (jaxbiped boundary), else None
 
     @property
     def shape(self):
@@ -103,9 +121,10 @@ def parse_spec(d, text, params) -> Spec:
                         "(see sweeps/default.toml)")
     defaults = parse_overrides(d.get("defaults", {}), params, "defaults")
     axes = _axes(raw_axes, params, sw["mode"])
-    n_ens, perturb = _ensemble(d.get("ensemble", {}), params)
+    n_ens, perturb, paired = _ensemble(d.get("ensemble", {}), params, axes, sw["mode"])
     spec = Spec(sw["name"], sw["description"], sw["dtype"], sw["seed"], sw["chunk_size"], sw["dt"], sw["duration"],
-                sw["cycle_step"], sw["mode"], sw["samples"], defaults, axes, n_ens, perturb, text, sw["warm_start"])
+                sw["cycle_step"], sw["mode"], sw["samples"], defaults, axes, n_ens, perturb, text, sw["warm_start"],
+                paired, _boundary(d.get("boundary"), params, axes, perturb))
     validate.check_size(spec.shape, n_columns=len(axes) + len(perturb))
     if spec.warm_start > 0:
         varying = [a.path for a in axes] + list(perturb)
@@ -144,6 +163,35 @@ def _sweep_table(sw):
         cycle_step=float(number("sweep.cycle_step", sw.get("cycle_step", 2), integer=True)),
         samples=int(number("sweep.samples", sw.get("samples", 1), positive=True, integer=True)),
         warm_start=warm_start)
+
+
+def _boundary(b, params, axes, perturb):
+    """The [boundary] table as a ``Boundary`` (None if absent), checked."""
+    if b is None:
+        return None
+    if not isinstance(b, dict):
+        raise SpecError("boundary must be a table ([boundary])")
+    for k in b:
+        if k not in ("name", "range", "tolerance"):
+            raise SpecError(f"unknown field boundary.{k} (allowed: name, range, tolerance)")
+    name = b.get("name", "push.force")
+    if not isinstance(name, str):
+        raise SpecError(f"boundary.name must be a dotted parameter path, got {name!r}")
+    p, scale = split_unit(name)
+    check_path(params, p)
+    if p in DERIVED:
+        raise SpecError(f"boundary.name: {p} cannot be searched (use a numeric parameter such as push.force)")
+    if p in {a.path for a in axes} or p in perturb:
+        raise SpecError(f"boundary.name {p!r} is also an axis or perturbed; the search sets it")
+    r = b.get("range")
+    if not (isinstance(r, list) and len(r) == 2):
+        raise SpecError(f"boundary.range must be [lo, hi], got {r!r}")
+    lo, hi = (value_to_si(p, number(f"boundary.range[{i}]", x), scale, "boundary.range") for i, x in enumerate(r))
+    if not hi > lo:
+        raise SpecError(f"boundary.range is empty or reversed: hi {r[1]!r} must be > lo {r[0]!r}")
+    validate_values({p: [lo, hi]}, "boundary.range")
+    tol = number("boundary.tolerance", b.get("tolerance", 0.25), positive=True) * scale
+    return Boundary(name, p, float(lo), float(hi), float(tol))
 
 
 def _axes(raw_axes, params, mode):
@@ -203,24 +251,35 @@ def _axis_values(a, field, mode):
     return [lo, hi]
 
 
-def _ensemble(ens, params):
-    """(members per point, {path: (kind, arg)} of seeded perturbations) from the [ensemble] table."""
+def _ensemble(ens, params, axes, mode):
+    """(members per point, {path: (kind, arg)} of seeded perturbations, paired axis paths) from the [ensemble]
+    table; a {cell = w} perturbation becomes uniform over w times its axis's step."""
     if not isinstance(ens, dict):
         raise SpecError("ensemble must be a table ([ensemble])")
+    for k in ens:
+        if k not in ("n", "perturb", "paired"):
+            raise SpecError(f"unknown field ensemble.{k} (allowed: n, paired, perturb)")
     n_ens = int(number("ensemble.n", ens.get("n", 1), positive=True, integer=True))
+    by_path = {a.path: a for a in axes}
     perturb = {}
-    for k, v in ens.get("perturb", {}).items():
+    raw = ens.get("perturb", {})
+    if not isinstance(raw, dict):
+        raise SpecError("ensemble.perturb must be a table ([ensemble.perturb])")
+    for k, v in raw.items():
         p, scale = split_unit(k)
         check_path(params, p)
         if p in DERIVED and p != "push.phase":
             raise SpecError(f"ensemble.perturb.{k}: {p} cannot be perturbed")
-        if not isinstance(v, dict) or len(v) != 1 or next(iter(v)) not in ("normal", "uniform"):
-            raise SpecError(f"ensemble.perturb.{k} must be {{normal = sigma}} or {{uniform = [lo, hi]}}, got {v!r}")
+        if not isinstance(v, dict) or len(v) != 1 or next(iter(v)) not in ("normal", "uniform", "cell"):
+            raise SpecError(f"ensemble.perturb.{k} must be {{normal = sigma}}, {{uniform = [lo, hi]}} or "
+                            f"{{cell = width}}, got {v!r}")
         kind, arg = next(iter(v.items()))
         if kind == "normal":
             arg = number(f"ensemble.perturb.{k}.normal", arg) * scale
             if arg < 0:
                 raise SpecError(f"ensemble.perturb.{k}.normal must be >= 0, got {arg!r}")
+        elif kind == "cell":
+            kind, arg = "uniform", _cell_range(k, p, arg, by_path.get(p), mode)
         else:
             if not (isinstance(arg, list) and len(arg) == 2):
                 raise SpecError(f"ensemble.perturb.{k}.uniform must be [lo, hi], got {arg!r}")
@@ -228,7 +287,34 @@ def _ensemble(ens, params):
             if not arg[1] >= arg[0]:
                 raise SpecError(f"ensemble.perturb.{k}.uniform is reversed: {arg!r}")
         perturb[p] = (kind, arg)
-    return n_ens, perturb
+    if "paired" in ens:
+        paired = ens["paired"]
+        if not isinstance(paired, list) or not all(isinstance(x, str) for x in paired):
+            raise SpecError(f"ensemble.paired must be a list of axis names, got {paired!r}")
+        paired = [split_unit(x)[0] for x in paired]
+        for x in paired:
+            if x not in by_path:
+                raise SpecError(f"ensemble.paired: {x!r} is not an axis (axes: {', '.join(by_path) or 'none'})")
+            if x in perturb:
+                raise SpecError(f"ensemble.paired: {x!r} is also perturbed; its draws cannot be shared across it")
+    else:
+        paired = [a.path for a in axes if a.path.startswith("comp.") and a.path not in perturb and mode == "grid"]
+    if mode == "random" and paired:
+        raise SpecError("ensemble.paired needs sweep.mode = 'grid' (a random sweep's samples share no draws)")
+    return n_ens, perturb, tuple(paired)
+
+
+def _cell_range(k, p, w, axis, mode):
+    """[lo, hi] (SI) of a {cell = w} jitter: +-w/2 times the step of the evenly spaced axis ``p``."""
+    w = number(f"ensemble.perturb.{k}.cell", w)
+    if not 0.0 <= w <= 1.0:
+        raise SpecError(f"ensemble.perturb.{k}.cell must be in [0, 1] (a fraction of the axis's step), got {w!r}")
+    if mode != "grid" or axis is None or axis.si is None or len(axis.si) < 2:
+        raise SpecError(f"ensemble.perturb.{k}: cell jitter needs {p!r} to be a numeric grid axis with >= 2 values")
+    step = np.diff(axis.si)
+    if not np.allclose(step, step[0], rtol=1e-6, atol=0.0):
+        raise SpecError(f"ensemble.perturb.{k}: cell jitter needs the axis {p!r} to be evenly spaced")
+    return [-0.5 * w * float(step[0]), 0.5 * w * float(step[0])]
 
 
 def resolved_defaults(spec: Spec):
@@ -237,7 +323,10 @@ def resolved_defaults(spec: Spec):
 
 
 def point_table(spec: Spec):
-    """{path: (n_runs,) SI values or names} for every axis and perturbed path, in C order of spec.shape."""
+    """{path: (n_runs,) SI values or names} for every axis, in C order of spec.shape, and under
+    "__perturb__" {path: (n_runs,) draws}. The draws are seeded (spec.seed, one stream per perturbed path in
+    the file's order) and drawn once per point of the non-paired axes and member, then shared across the
+    paired axes: every compensator variant meets the same pushes."""
     rng = np.random.default_rng(spec.seed)
     cols = {}
     if spec.mode == "random":
@@ -250,10 +339,11 @@ def point_table(spec: Spec):
         for a, g in zip(spec.axes, grids):
             flat = g.ravel()
             cols[a.path] = (np.asarray(a.values, object)[flat] if a.si is None else a.si[flat])
-    n = spec.n_runs
+    draw_shape = (tuple(1 if a.path in spec.paired else len(a.values) for a in spec.axes) + (spec.ensemble_n,)
+                  if spec.mode == "grid" else spec.shape)
     for p, (kind, arg) in spec.perturb.items():
-        noise = rng.normal(0.0, arg, n) if kind == "normal" else rng.uniform(arg[0], arg[1], n)
-        cols.setdefault("__perturb__", {})[p] = noise
+        noise = rng.normal(0.0, arg, draw_shape) if kind == "normal" else rng.uniform(arg[0], arg[1], draw_shape)
+        cols.setdefault("__perturb__", {})[p] = np.broadcast_to(noise, spec.shape).ravel()
     return cols
 
 

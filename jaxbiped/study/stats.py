@@ -27,6 +27,13 @@ def wilson(k, n, z=Z95):
             np.where(empty, 1.0, np.minimum(centre + half, 1.0)))
 
 
+def cell_counts(success, diverged, axis=-1):
+    """Per cell: (successes k, runs n that did not diverge) over ``axis`` (the ensemble's members) of the
+    per-run bool arrays; a diverged run is neither a success nor a failure, so it leaves n."""
+    valid = ~np.asarray(diverged, bool)
+    return np.sum(np.asarray(success, bool) & valid, axis=axis), np.sum(valid, axis=axis)
+
+
 def _binom_cdf_half(k, n):
     """P(X <= k) for X ~ Binomial(n, 1/2), exact (integers; k, n >= 0)."""
     return math.fsum(math.comb(n, i) for i in range(k + 1)) / 2.0**n if n < 1000 else \

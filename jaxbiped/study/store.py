@@ -3,7 +3,10 @@
 While a sweep runs, per-run results go to flat arrays (group ``runs``), one Zarr chunk per sweep chunk, each
 followed by its ``done`` flag, so a killed process loses at most the chunk in flight and ``--resume``
 continues. At the end the labeled N-D dataset (dims = axes + ``member``, coordinates = axis values, attrs =
-metadata) is written at the store's root: ``open_results(path)`` (``xarray.open_zarr``).
+metadata) is written at the store's root, with its metadata consolidated: ``open_results(path)``
+(``xarray.open_zarr``). Beside the per-run results it holds each ensemble draw (``jitter_<path>``, per run, SI)
+and, per cell (every dim but ``member``), the success count ``n_success`` of the ``n_valid`` runs that did not
+diverge, the rate and its Wilson 95 % interval (``success_rate``, ``success_ci_low``, ``success_ci_high``).
 """
 from __future__ import annotations
 
@@ -18,6 +21,7 @@ import xarray as xr
 import zarr
 
 from jaxbiped.errors import SpecError
+from jaxbiped.study import stats
 
 
 def _version(dist):
@@ -90,13 +94,22 @@ class Store:
         self.g["runs/done"][i] = True  # after the data: a chunk killed mid-write is redone on resume
 
     def finalize(self, cols):
-        """Write the labeled N-D dataset at the store root (xarray)."""
+        """Write the labeled N-D dataset at the store root (xarray) and consolidate its metadata."""
         spec = self.spec
         shape = spec.shape
-        data = {m: (self._dims(), np.asarray(self.g[f"runs/{m}"][:]).reshape(shape)) for m in sorted(self.fields)}
+        dims = self._dims()
+        data = {m: (dims, np.asarray(self.g[f"runs/{m}"][:]).reshape(shape)) for m in sorted(self.fields)}
         arrays = {k: v[1] for k, v in data.items()}
         for name, fn in self.derived.items():
-            data[name] = (self._dims(), np.asarray(fn(arrays)))
+            data[name] = (dims, np.asarray(fn(arrays)))
+        for p, noise in cols.get("__perturb__", {}).items():
+            data[f"jitter_{p}"] = (dims, np.asarray(noise, float).reshape(shape))
+        if "success" in data and "diverged" in data:
+            k, n = stats.cell_counts(data["success"][1] > 0.5, data["diverged"][1], axis=-1)
+            centre, lo, hi = stats.wilson(k, n)
+            data.update(n_success=(dims[:-1], k.astype("i8")), n_valid=(dims[:-1], n.astype("i8")),
+                        success_rate=(dims[:-1], np.where(n > 0, k / np.maximum(n, 1), np.nan)),
+                        success_ci_low=(dims[:-1], lo), success_ci_high=(dims[:-1], hi))
         coords = {}
         if spec.mode == "random":
             for a in spec.axes:
@@ -109,9 +122,12 @@ class Store:
         ds.attrs["jaxbiped_meta"] = self.g.attrs["jaxbiped_meta"]
         ds.attrs["description"] = spec.description
         ds.attrs["units"] = "SI: m, s, N, rad, m/s^2; success = not fell and not diverged"
+        ds.attrs["paired_axes"] = json.dumps(list(spec.paired))
+        ds.attrs["ensemble_n"] = int(spec.ensemble_n)
         with warnings.catch_warnings():  # fixed-length unicode coordinates have no Zarr v3 spec yet
             warnings.simplefilter("ignore")
             ds.to_zarr(str(self.path), mode="a", consolidated=False)
+            zarr.consolidate_metadata(str(self.path))
 
     def acquire(self):
         """Take the store's lock file (this process's pid in it), or SpecError if a live process holds it; a
@@ -151,7 +167,9 @@ def open_results(path):
     """The labeled dataset of a finished sweep: ``xarray.open_zarr(path)``; SpecError (one line) if ``path`` is
     not one."""
     try:
-        ds = xr.open_zarr(str(path), consolidated=False)
+        with warnings.catch_warnings():  # a store finalized by an older version has no consolidated metadata
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ds = xr.open_zarr(str(path), consolidated=None)
     except Exception as e:  # noqa: BLE001 - whatever zarr or xarray raise: it is not a finished sweep
         raise SpecError(f"{str(path)!r} is not a finished jaxbiped sweep ({type(e).__name__}: {e})")
     if "success" not in ds:

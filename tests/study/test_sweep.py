@@ -65,7 +65,8 @@ def test_spec_points_and_units(tmp_path):
     np.testing.assert_array_equal(np.asarray(params.push.force), [0, 0, 40, 40] * 2)
     start = np.asarray(params.push.start)
     assert np.all((start >= 1.2) & (start <= 1.2 + 2 * 0.05))  # phase 0 + jitter of the cycle from step 0
-    assert len(np.unique(start)) == 8  # seeded jitter, different per run
+    assert len(np.unique(start)) == 4  # seeded jitter: one draw per force and member ...
+    np.testing.assert_array_equal(start[:4], start[4:])  # ... shared by both variants (paired)
 
 
 def test_sweep_equals_python_loop_and_chunking(tmp_path):

@@ -1,0 +1,136 @@
+"""The critical-push search (jaxbiped.study.boundary): bisection on a synthetic evaluator with known
+thresholds, its interval, and on the simulator against a fine force grid through the same compiled
+evaluator (which compiles once)."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from jaxbiped import cli
+from jaxbiped.errors import SpecError
+from jaxbiped.study import boundary, runner, spec as specs
+
+SYNTH = """
+[[axis]]
+name = "push.phase"
+linspace = [0.1, 0.7, 4]
+[ensemble]
+n = {n}
+[boundary]
+name = "push.force"
+range = [5.0, 45.0]
+tolerance = 0.25
+"""
+
+
+def _spec(tmp_path, text):
+    f = tmp_path / "b.toml"
+    f.write_text(text)
+    return specs.load_spec(f)
+
+
+def test_bisection_finds_known_thresholds_to_the_tolerance(tmp_path):
+    spec = _spec(tmp_path, SYNTH.format(n=40))
+    true = np.array([12.3, 20.0, 31.7, 44.0])
+    calls = []
+
+    def probe(v):  # each member survives below its own threshold, true +- 1 N: the 50 % crossing is `true`
+        calls.append(v.copy())
+        thr = true[:, None] + np.linspace(-1.0, 1.0, 40)[None, :]
+        k = (v[:, None] < thr).sum(-1)
+        return k.astype(float), np.full(4, 40.0)
+
+    res = boundary.search(spec, probe, progress=False)
+    n_it = boundary.n_iterations(5.0, 45.0, 0.25)
+    assert n_it == 8 and len(calls) == 2 + n_it  # 40 / 2^8 = 0.156 <= 0.25
+    assert np.all(np.abs(res["force_50"] - true) <= 0.25 / 2 + 1e-9), res["force_50"]
+    assert res["bracket"].tolist() == ["ok"] * 4 and res["monotone"].all()
+    assert np.all(res["n_runs"] == 40 * (2 + n_it))
+    # the interval holds the true crossing and F50, and its ends are probes (confident ones)
+    assert np.all(res["ci_low"] <= true) and np.all(true <= res["ci_high"])
+    assert np.all(res["ci_low"] <= res["force_50"]) and np.all(res["force_50"] <= res["ci_high"])
+    for i in range(4):
+        assert res["ci_low"][i] in res["probes"][i, :, 0] and res["ci_high"][i] in res["probes"][i, :, 0]
+    # outside the range: reported, not searched
+    thresholds = np.array([3.0, 20.0, 50.0, 20.0])
+    out = boundary.search(spec, lambda v: (np.where(v < thresholds, 40.0, 0.0), np.full(4, 40.0)), progress=False)
+    assert out["bracket"].tolist() == ["below", "ok", "above", "ok"]
+    assert out["force_50"][0] == 5.0 and out["ci_low"][0] == -math.inf
+    assert out["force_50"][2] == 45.0 and out["ci_high"][2] == math.inf
+
+
+def test_interval_and_monotonicity_flag():
+    v = np.array([[10.0, 20.0, 15.0, 12.5]])
+    lo, hi, mono = boundary.interval(v, np.array([[20, 0, 10, 19]]), np.full((1, 4), 20), 5.0, 40.0)
+    assert (float(lo[0]), float(hi[0]), bool(mono[0])) == (12.5, 20.0, True)  # 10/20 at 15 N is ambiguous
+    # a confident survival above a confident fall: not monotone (an isolated pocket)
+    _, _, mono = boundary.interval(np.array([[10.0, 20.0]]), np.array([[0, 20]]), np.full((1, 2), 20), 5.0, 40.0)
+    assert not bool(mono[0])
+    # one run per probe is never confident: the interval is the whole range
+    lo, hi, _ = boundary.interval(v, np.array([[1, 0, 1, 1]]), np.ones((1, 4)), 5.0, 40.0)
+    assert (float(lo[0]), float(hi[0])) == (5.0, 40.0)
+
+
+SIM = """
+[sweep]
+name = "tiny-boundary"
+dtype = "float64"
+cycle_step = 0
+warm_start = 0.05
+duration = 1.0
+[defaults]
+walk_steps = 2
+"push.duration" = 0.2
+[[axis]]
+name = "push.phase"
+values = [0.1, 0.25, 0.35]
+[boundary]
+name = "push.force"
+range = [6.0, 38.0]
+tolerance = 1.0
+"""
+
+
+def test_simulator_boundary_agrees_with_a_fine_grid_and_compiles_once(tmp_path, monkeypatch):
+    spec = _spec(tmp_path, SIM)
+    compiles = []
+    real = runner._compile_evaluator
+    monkeypatch.setattr(runner, "_compile_evaluator", lambda *a: compiles.append(1) or real(*a))
+    cols = specs.point_table(spec)
+    cols["push.force"] = np.full(spec.n_runs, 6.0)
+    ev = runner.Evaluator(spec, cols, runner.check(spec, cols), progress=False)
+    probe = boundary._evaluator_probe(spec, ev, cols)
+    res = boundary.search(spec, probe, progress=False)
+    grid = np.arange(6.0, 38.0 + 1e-9, 1.0)  # a grid at the tolerance, through the same compiled program
+    ok = np.stack([probe(np.full(3, f))[0] > 0.5 for f in grid], 1)  # (points, forces)
+    assert len(compiles) == 1
+    for i in range(3):
+        assert ok[i, 0] and not ok[i, -1], ok[i]
+        first_fall = grid[np.argmin(ok[i])]
+        grid_f50 = first_fall - 0.5  # the crossing lies in the last grid step, centred
+        assert abs(res["force_50"][i] - grid_f50) <= 1.0 + 0.5, (i, res["force_50"][i], ok[i])
+    # the CLI writes the records and the figure; a spec without [boundary] is a one-line error
+    out = tmp_path / "cli"
+    assert cli.main(["boundary", str(tmp_path / "b.toml"), "--out", str(out), "--quiet"]) == 0
+    recs = json.loads((out / "boundary.json").read_text())
+    assert [r["push.phase"] for r in recs] == [0.1, 0.25, 0.35]
+    for r, f in zip(recs, res["force_50"]):
+        assert set(r) >= {"force_50_N", "ci_low_N", "ci_high_N", "n_runs"} and r["force_50_N"] == pytest.approx(f)
+    assert (out / "boundary.png").stat().st_size > 10_000
+
+
+def test_boundary_spec_errors(tmp_path, capsys):
+    for text, msg in [(SYNTH.format(n=2).replace("range = [5.0, 45.0]", "range = [45.0, 5.0]"), "reversed"),
+                      (SYNTH.format(n=2).replace('name = "push.force"', 'name = "push.phase"'), "cannot be searched"),
+                      (SYNTH.format(n=2).replace("tolerance = 0.25", "tolerance = -1"), "tolerance"),
+                      (SYNTH.format(n=2).replace("tolerance = 0.25", "step = 1"), "unknown field boundary.step")]:
+        with pytest.raises(SpecError, match=msg):
+            _spec(tmp_path, text)
+    f = tmp_path / "s.toml"
+    f.write_text(SYNTH.format(n=2).split("[boundary]")[0])
+    assert cli.main(["boundary", str(f), "--out", str(tmp_path / "o")]) == 2
+    assert "no [boundary] table" in capsys.readouterr().err
+    f.write_text(SYNTH.format(n=2))
+    assert cli.main(["sweep", str(f), "--out", str(tmp_path / "o.zarr")]) == 2
+    assert "jaxbiped boundary" in capsys.readouterr().err

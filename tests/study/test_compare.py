@@ -1,0 +1,135 @@
+"""The paired comparison (jaxbiped.study.compare, `jaxbiped compare`) on synthetic results with known counts,
+and the paired design of the ensembles (the same draws for every compensator variant)."""
+import json
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from jaxbiped import cli
+from jaxbiped.errors import SpecError
+from jaxbiped.study import compare, spec as specs, stats
+
+
+def _synthetic(paired=True):
+    """comp.variant (none, quintic) x push.force (3) x push.phase (2) x member (10): cell (f, ph) of none
+    survives the first 5 - f members, quintic the first 5 - f + 2 f (f = force index)."""
+    nf, nph, m = 3, 2, 10
+    s = np.zeros((2, nf, nph, m))
+    for f in range(nf):
+        s[0, f, :, : 5 - f] = 1
+        s[1, f, :, : 5 + f] = 1
+    div = np.zeros(s.shape, bool)
+    div[1, 2, 1, 9] = True  # one diverged run, out of its pair
+    dims = ("comp.variant", "push.force", "push.phase", "member")
+    ds = xr.Dataset({"success": (dims, s), "diverged": (dims, div), "min_margin_m": (dims, np.zeros(s.shape)),
+                     "jitter_push.phase": (dims, np.zeros(s.shape))},
+                    coords={"comp.variant": ["none", "quintic"], "push.force": [10.0, 15.0, 20.0],
+                            "push.phase": [0.1, 0.6], "member": np.arange(m)})
+    ds.attrs["paired_axes"] = json.dumps(["comp.variant"] if paired else [])
+    return ds
+
+
+def test_paired_difference_mcnemar_and_holm_per_cell():
+    ds = _synthetic()
+    c = compare.compare(ds, "comp.variant", "none", "quintic")
+    assert c.cells == ("push.force", "push.phase")
+    np.testing.assert_array_equal(c.b_only, [[0, 0], [2, 2], [4, 4]])  # quintic's extra survivors
+    np.testing.assert_array_equal(c.a_only, np.zeros((3, 2)))
+    np.testing.assert_array_equal(c.n_pairs, [[10, 10], [10, 10], [10, 9]])
+    np.testing.assert_allclose(c.diff, [[0, 0], [0.2, 0.2], [0.4, 4 / 9]])
+    p4 = 2 * 0.5**4  # 4 discordant pairs, all one way
+    np.testing.assert_allclose(c.p[2], [p4, p4])
+    # Holm over the 4 cells with a discordant pair: 4 x 0.125 ... capped at 1
+    adj = stats.holm(c.p[1:].ravel())[0].reshape(2, 2)
+    np.testing.assert_allclose(c.p_holm[1:], adj)
+    assert np.isnan(c.p_holm[0]).all()  # no discordant pair: not a test
+    assert not c.significant.any()  # 4 pairs cannot reach 0.05 after Holm
+    o = c.overall
+    assert o["n_pairs"] == 59 and o["b_only"] == 12 and o["a_only"] == 0
+    assert o["p"] == pytest.approx(2 * 0.5**12)
+    text = compare.table(c)
+    assert "overall (n = 59 pairs)" in text and "+20.3 points" in text
+    assert "(2 of 6 cells have no discordant pair and are not listed)" in text
+    # pooled over push.phase: the cells are the forces
+    c1 = compare.compare(ds, "comp.variant", "none", "quintic", keep=["push.force"])
+    np.testing.assert_array_equal(c1.b_only, [0, 4, 8])
+    assert c1.significant.tolist() == [False, False, True]  # 8 one-way pairs: p = 0.0078, x 2 = 0.016
+
+
+def test_unpaired_axis_and_bad_values_are_one_line_errors():
+    with pytest.raises(SpecError, match="not paired"):
+        compare.compare(_synthetic(paired=False), "comp.variant", "none", "quintic")
+    with pytest.raises(SpecError, match="not a value"):
+        compare.compare(_synthetic(), "comp.variant", "none", "cubic")
+    with pytest.raises(SpecError, match="not an axis"):
+        compare.compare(_synthetic(), "comp.order", "3", "5")
+    with pytest.raises(SpecError, match="same value"):
+        compare.compare(_synthetic(), "comp.variant", "none", "none")
+    # numeric axes are compared by value (but here the draws differ along push.force: not paired)
+    with pytest.raises(SpecError, match="not paired"):
+        compare.compare(_synthetic(), "push.force", "10", "15")
+
+
+def test_compare_cli_table_json_and_map(tmp_path, capsys):
+    path = tmp_path / "s.zarr"
+    _synthetic().to_zarr(str(path), consolidated=True)
+    assert cli.main(["compare", str(path), "--a", "none", "--b", "quintic", "--x", "push.phase", "--y",
+                     "push.force", "--out", str(tmp_path / "c")]) == 0
+    out = capsys.readouterr().out
+    assert "overall (n = 59 pairs)" in out
+    rec = json.loads((tmp_path / "c" / "compare.json").read_text())
+    assert rec["overall"]["b_only"] == 12 and len(rec["cells"]) == 6
+    png = tmp_path / "c" / "compare_comp.variant_quintic_vs_none.png"
+    assert png.stat().st_size > 10_000
+    assert cli.main(["compare", str(path), "--a", "none", "--b", "nope"]) == 2
+    assert "is not a value of comp.variant" in capsys.readouterr().err
+    assert cli.main(["compare", str(tmp_path / "missing.zarr"), "--a", "none", "--b", "quintic"]) == 2
+
+
+TINY_PAIRED = """
+[sweep]
+seed = 5
+[[axis]]
+name = "comp.variant"
+values = ["none", "cubic", "quintic"]
+[[axis]]
+name = "push.force"
+linspace = [10.0, 20.0, 3]
+[[axis]]
+name = "push.phase"
+linspace = [0.0, 0.5, 6]
+[ensemble]
+n = 4
+[ensemble.perturb]
+"push.phase" = {cell = 1.0}
+"push.force" = {cell = 0.5}
+"robot.m_base" = {normal = 0.1}
+"""
+
+
+def test_ensemble_draws_are_paired_across_variants_and_within_cells(tmp_path):
+    f = tmp_path / "p.toml"
+    f.write_text(TINY_PAIRED)
+    spec = specs.load_spec(f)
+    assert spec.paired == ("comp.variant",)
+    cols = specs.point_table(spec)
+    shape = spec.shape  # (3, 3, 6, 4)
+    for p in ("push.phase", "push.force", "robot.m_base"):
+        d = cols["__perturb__"][p].reshape(shape)
+        assert np.all(d == d[:1])  # every variant meets the same draws
+        assert len(np.unique(d[0])) == d[0].size  # and they differ between cells and members
+    ph = cols["__perturb__"]["push.phase"]
+    assert np.abs(ph).max() <= 0.05 + 1e-12 and np.abs(ph).max() > 0.04  # +-half the phase step 0.1
+    fo = cols["__perturb__"]["push.force"]
+    assert np.abs(fo).max() <= 1.25 + 1e-12  # +-a quarter of the force step 5 N
+    # not every comp axis needs to be paired; a perturbed axis cannot be
+    f.write_text(TINY_PAIRED.replace("n = 4", 'n = 4\npaired = ["push.force"]'))
+    with pytest.raises(SpecError, match="also perturbed"):
+        specs.load_spec(f)
+    f.write_text(TINY_PAIRED.replace("n = 4", 'n = 4\npaired = ["comp.d0"]'))
+    with pytest.raises(SpecError, match="is not an axis"):
+        specs.load_spec(f)
+    f.write_text(TINY_PAIRED.replace('"robot.m_base" = {normal = 0.1}', '"robot.m_base" = {cell = 1.0}'))
+    with pytest.raises(SpecError, match="numeric grid axis"):
+        specs.load_spec(f)
