@@ -17,58 +17,84 @@ from jaxbiped.plots.maps import TS_RATIO, label, phase_bands  # noqa: E402
 RESULT_KEYS = ("force_50_N", "ci_low_N", "ci_high_N", "n_runs", "bracket", "monotone", "probes")
 
 
-def plot_boundary(recs, meta, out_dir):
-    """Write ``out_dir/boundary.png`` from the records and metadata of ``study.boundary.run_boundary``."""
-    axes = [k for k in recs[0] if k not in RESULT_KEYS]
-    num = [a for a in axes if isinstance(recs[0][a], float)]
-    if not num:
-        raise ValueError("boundary.png needs a numeric axis (e.g. push.phase) to draw F50 against")
-    x = "push.phase" if "push.phase" in num else num[0]
+def _group(recs, x, axes):
     groups = {}
     for r in recs:
-        key = tuple((a, r[a]) for a in axes if a != x)
-        groups.setdefault(key, []).append(r)
-    fig, ax = plt.subplots(figsize=(7.5, 4.2), constrained_layout=True)
-    lo_all, hi_all = [], []
+        groups.setdefault(tuple((a, r[a]) for a in axes if a != x), []).append(r)
+    return groups
+
+
+def _curves(ax, groups, x, meta, legend):
+    """F50 with its band per group on ``ax``; returns (lowest, highest) value drawn."""
+    nan = lambda v: np.nan if v is None else v  # noqa: E731
+    vals = []
     for k, (key, rs) in enumerate(groups.items()):
         rs = sorted(rs, key=lambda r: r[x])
         xs = np.array([r[x] for r in rs])
-        nan = lambda v: np.nan if v is None else v  # noqa: E731
         f = np.array([nan(r["force_50_N"]) for r in rs])
-        lo = np.array([nan(r["ci_low_N"]) for r in rs])
-        hi = np.array([nan(r["ci_high_N"]) for r in rs])
+        lo = np.nan_to_num(np.array([nan(r["ci_low_N"]) for r in rs], float), nan=meta["range"][0],
+                           neginf=meta["range"][0])
+        hi = np.nan_to_num(np.array([nan(r["ci_high_N"]) for r in rs], float), nan=meta["range"][1],
+                           posinf=meta["range"][1])
         name = ", ".join(f"{v}" for _, v in key) or "F50"
-        line, = ax.plot(xs, f, marker="os^vD*"[k % 6], ms=4, lw=1.5, ls=["-", "--", ":", "-."][k % 4], label=name)
-        ax.fill_between(xs, np.nan_to_num(lo, nan=meta["range"][0]), np.nan_to_num(hi, nan=meta["range"][1]),
-                        color=line.get_color(), alpha=0.15, lw=0)
-        lo_all += list(lo[np.isfinite(lo)])
-        hi_all += list(hi[np.isfinite(hi)])
+        line, = ax.plot(xs, f, marker="os^vD*"[k % 6], ms=4, lw=1.5, ls=["-", "--", ":", "-."][k % 4],
+                        label=name if legend else None)
+        ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.15, lw=0)
+        vals += list(lo) + list(hi)
         out = [r for r in rs if r["bracket"] != "ok"]
         if out:
             ax.plot([r[x] for r in out], [nan(r["force_50_N"]) for r in out], ls="none", marker="x",
                     color=line.get_color())
     if x == "push.phase":
         phase_bands(ax, meta.get("ts_ratio", TS_RATIO), True)
+    return min(vals), max(vals)
+
+
+def plot_boundary(recs, meta, out_dir):
+    """Write ``out_dir/boundary.png`` from the records and metadata of ``study.boundary.run_boundary``: F50
+    and its band per group against the first numeric axis (push.phase), zoomed on the data; for a force
+    search, above it a full-scale strip with the LIP ankle-only bound, and the normalized impulse
+    J / (m w l) on the right axis."""
+    axes = [k for k in recs[0] if k not in RESULT_KEYS]
+    num = [a for a in axes if isinstance(recs[0][a], float)]
+    if not num:
+        raise ValueError("boundary.png needs a numeric axis (e.g. push.phase) to draw F50 against")
+    x = "push.phase" if "push.phase" in num else num[0]
+    groups = _group(recs, x, axes)
     force = meta["searched"] == "push.force"
-    top = max(hi_all, default=meta["range"][1])
     if force:
-        lip = meta["lip_bound_N"]
-        ax.axhline(lip, color="k", ls=":", lw=1)
-        ax.text(ax.get_xlim()[0], lip, f"  LIP ankle-only bound from standing, {meta['push_duration_s']:g} s push: "
-                f"{lip:.1f} N", va="bottom", fontsize=8)
-        top = max(top, lip)
-        scale = meta["impulse_scale_Ns"] / meta["push_duration_s"]  # N per unit of J / (m w l)
-        sec = ax.secondary_yaxis("right", functions=(lambda F: F / scale, lambda J: J * scale))
-        sec.set_ylabel("impulse J / (m \u03c9 \u2113)")
-    ax.set_ylim(0.0, top * 1.08)
+        fig, (top, ax) = plt.subplots(2, 1, figsize=(7.5, 6.0), sharex=True, constrained_layout=True,
+                                      gridspec_kw=dict(height_ratios=[1, 2.4]))
+    else:
+        fig, ax = plt.subplots(figsize=(7.5, 4.2), constrained_layout=True)
+    lo, hi = _curves(ax, groups, x, meta, legend=True)
+    pad = 0.05 * max(hi - lo, 1e-6)
+    ax.set_ylim(lo - pad, hi + pad)
     ax.set_xlabel(label(x))
     ax.set_ylabel(f"critical {label(meta['searched'])} (50 % success)")
     title = (f"critical push by bisection ({meta['members']} members per probe, tolerance {meta['tolerance']:g}; "
              f"band: 95 % interval)\n{meta['walks']} walks; a grid of the same resolution: "
              f"{meta['grid_walks_same_resolution']}; shaded: double support; x: outside the range")
-    ax.set_title(title, fontsize=9)
+    if force:
+        _curves(top, groups, x, meta, legend=False)
+        lip = meta["lip_bound_N"]
+        top.axhline(lip, color="k", ls=":", lw=1)
+        top.text(0.01, lip, f"LIP ankle-only bound from standing, {meta['push_duration_s']:g} s push: {lip:.1f} N",
+                 transform=top.get_yaxis_transform(), va="bottom", fontsize=8)
+        top.set_ylim(0.0, 1.15 * max(lip, hi))
+        top.set_ylabel("full scale [N]", fontsize=8)
+        top.set_title(title, fontsize=9)
+        scale = meta["impulse_scale_Ns"] / meta["push_duration_s"]  # N per unit of J / (m w l)
+        for a in (top, ax):
+            sec = a.secondary_yaxis("right", functions=(lambda F: F / scale, lambda J: J * scale))
+            sec.set_ylabel("J / (m \u03c9 \u2113)", fontsize=8)
+    else:
+        ax.set_title(title, fontsize=9)
     if len(groups) > 1:
-        ax.legend(fontsize=8, title=", ".join(a for a in axes if a != x))
+        handles, labels = ax.get_legend_handles_labels()
+        (top if force else ax).legend(handles, labels, fontsize=8, ncol=min(len(groups), 4),
+                                      loc="center right" if force else "best",
+                                      title=", ".join(a for a in axes if a != x), title_fontsize=8)
     path = Path(out_dir) / "boundary.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -27,7 +27,9 @@ def plot_difference(c, out_dir, ts_ratio=TS_RATIO):
     path = out_dir / f"compare_{_safe(c.axis)}_{_safe(c.b)}_vs_{_safe(c.a)}.png"
     o = c.overall
     title = (f"{label(c.axis)}: {c.b} - {c.a}, paired (n = {o['n_pairs']}): {100 * o['diff']:+.1f} points, "
-             f"McNemar p = {o['p']:.2g}\nfaded: not significant after Holm at {c.alpha:g}")
+             f"McNemar p = {o['p']:.2g}\n{'faded' if len(c.cells) > 1 else 'open circles'}: not significant after "
+             f"Holm at {c.alpha:g}"
+             + ("; grey bands: double support" if "push.phase" in c.cells else ""))
     diff = 100.0 * c.diff
     lim = max(float(np.nanmax(np.abs(diff))) if np.isfinite(diff).any() else 0.0, 1.0)
     if len(c.cells) == 0:

@@ -140,7 +140,7 @@ def _heatmap(m: _Map, var, fname, title, cmap, vmin, vmax, cbar, contour50=False
             ax.contourf(m.xs, m.ys, dv > 0, levels=[0.5, 1.5], hatches=["xxx"], colors="none")
         if dots:
             iy, ix = np.nonzero(m.cell(m.ambiguous, f))
-            ax.plot(m.xs[ix], m.ys[iy], ls="none", marker="o", ms=1.8, color="k", alpha=0.6)
+            ax.plot(m.xs[ix], m.ys[iy], ls="none", marker="o", ms=2.6, color="k", mec="w", mew=0.4)
         if m.x == "push.phase":
             phase_bands(ax, m.ts_ratio, True)
         if m.y == "push.phase":

@@ -128,7 +128,7 @@ def table(c: Comparison, all_cells=False):
     for idx in np.ndindex(c.n_pairs.shape):
         if not all_cells and c.a_only[idx] + c.b_only[idx] == 0:
             continue
-        rows.append([f"{c.coords[d][i]:.4g}" if np.asarray(c.coords[d]).dtype.kind in "fi" else str(c.coords[d][i])
+        rows.append([f"{c.coords[d][i]:.3g}" if np.asarray(c.coords[d]).dtype.kind in "fi" else str(c.coords[d][i])
                      for d, i in zip(c.cells, idx)]
                     + [str(int(c.n_pairs[idx])), f"{100 * c.rate_a[idx]:.1f}", f"{100 * c.rate_b[idx]:.1f}",
                        f"{100 * c.diff[idx]:+.1f}", str(int(c.a_only[idx])), str(int(c.b_only[idx])),
