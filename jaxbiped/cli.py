@@ -195,6 +195,22 @@ def cmd_boundary(args):
     print(f"done in {time.time() - t0:.1f} s", file=sys.stderr)
 
 
+def cmd_mfpt(args):
+    from jaxbiped.study import mfpt
+
+    ms = mfpt.load_mfpt(args.spec)
+    if args.params:
+        ms.spec.defaults = {**_params_file(args.params), **ms.spec.defaults}
+    _x64(ms.spec.dtype)
+    out = _out_dir(args.out)
+    from jaxbiped.plots import mfpt as plots
+
+    res = mfpt.run_mfpt(ms, out, progress=not args.quiet)
+    print(mfpt.summary(res))
+    print(f"wrote {out / 'mfpt.json'}")
+    print(f"wrote {plots.plot_survival(res, out)}")
+
+
 def cmd_reproduce(args):
     out = _out_dir(args.out)
     _x64("float64" if args.float64 else "float32")
@@ -362,6 +378,19 @@ def _add_boundary(sub):
     s.set_defaults(func=cmd_boundary)
 
 
+def _add_mfpt(sub):
+    s = sub.add_parser("mfpt", help="mean first-passage time: steps walked before a fall under random pushes",
+                       description="Long walks under random pushes (at most one per gait step, seeded, the same "
+                                   "sequences for every compensator setting); the mean number of steps before a "
+                                   "fall with its interval (survivors censored at the horizon), the paired "
+                                   "comparison of the settings, DIR/mfpt.json and DIR/survival.png.")
+    s.add_argument("spec", help="mfpt spec (a sweep file with an [mfpt] table), e.g. sweeps/mfpt.toml")
+    s.add_argument("--out", required=True, help="output folder, e.g. out/mfpt")
+    s.add_argument("--params", default=None, help="parameter file applied under the spec's [defaults]")
+    s.add_argument("--quiet", action="store_true", help="no progress line")
+    s.set_defaults(func=cmd_mfpt)
+
+
 def _add_reproduce(sub):
     s = sub.add_parser("reproduce", help="the paper's simulation study (Figs. 4-8): metrics.json, report.md, figures",
                        description="Simulate the paper's Sec. 5 cases (nominal walk; a 15 N push with no "
@@ -383,7 +412,7 @@ def _add_bench(sub):
                                    "float64 (each dtype in a fresh process), MuJoCo's multithreaded rollout of the "
                                    "exported robot alongside, and variants (XLA options, device count, constant parameters, PD controller) at batch 4096.")
     s.add_argument("--json", default=None, metavar="PATH", help="also write the records as a JSON list to PATH")
-    s.add_argument("--quick", action="store_true", help="batch 1 and 64, 20 steps per call (a smoke test, seconds)")
+    s.add_argument("--quick", action="store_true", help="batch 64, 20 steps per call (a smoke test of the harness)")
     s.add_argument("--batches", type=_int_list("--batches"), default=None,
                    help="comma-separated batch sizes (default 1,64,256,1024,4096,16384)")
     s.add_argument("--dtypes", type=_dtype_list, default=None, help="float32,float64 (default both)")
@@ -420,6 +449,7 @@ def build_parser():
     _add_plot(sub)
     _add_compare(sub)
     _add_boundary(sub)
+    _add_mfpt(sub)
     _add_reproduce(sub)
     _add_bench(sub)
     _add_tune(sub)

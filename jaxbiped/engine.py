@@ -131,21 +131,35 @@ def padded_batch(n, n_dev):
 
 def _evaluator(cfg, n_dev, warm=False):
     """Build the evaluator (see ``evaluator``)."""
-
-    block = _block_rows(n_dev)
     # The step runs batch-last (metrics.evaluate_batch: traced on per-run vectors, not through vmap).
     if warm:  # (params, start states) -> metrics
-        fn = block_map(lambda p, s: metrics.evaluate_batch(cfg, p, s), block, batched=True)
-    else:
-        fn = block_map(lambda p: metrics.evaluate_batch(cfg, p, jax.vmap(
-            lambda q: pipeline.initial_state(cfg, q))(p)), block, batched=True)
+        return _sharded(lambda p, s: metrics.evaluate_batch(cfg, p, s), n_dev)
+    return _sharded(lambda p: metrics.evaluate_batch(cfg, p, jax.vmap(lambda q: pipeline.initial_state(cfg, q))(p)),
+                    n_dev)
+
+
+def _sharded(fn, n_dev):
+    """The batch function ``fn`` (leading batch axes in and out) jitted, run in blocks, and with n_dev > 1
+    sharded over the local devices: one shard per device, each in blocks."""
+    block = _block_rows(n_dev)
+    fn = block_map(fn, block, batched=True)
     if n_dev <= 1:
         return jit(fn)
-
     # one shard of the batch per device (this process's devices only); each device runs its shard in blocks
     mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",))
     return Pieces(jit(jax.shard_map(fn, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"),
-                                             check_vma=False)), n_dev, block)
+                                    check_vma=False)), n_dev, block)
+
+
+def segment(cfg, n_dev=1):
+    """(params, states) -> (states after ``cfg.n_steps`` steps, metrics accumulator), batch-last, blocked and
+    sharded like the evaluator, each run frozen at its first fall: the walks of a study that runs in
+    segments with new parameters between them (``study.mfpt``). Cached per (Config, device count)."""
+    key = ("segment", cfg, n_dev)
+    if key not in _EVAL_CACHE:
+        _EVAL_CACHE[key] = _sharded(lambda p, s: pipeline.simulate(cfg, p, s, metrics.observer(),
+                                                                   batch_last=True)[:2], n_dev)
+    return _EVAL_CACHE[key]
 
 
 class Pieces:

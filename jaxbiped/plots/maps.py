@@ -195,11 +195,39 @@ def summary(path):
     return summary_of(open_results(path))
 
 
+def _setting_effects(ds, comp_dims):
+    """Per compensator-setting axis (comp.d0, comp.order, ...): each value's success rate pooled over every
+    other axis, with its n and Wilson interval, and each value against the axis's first value on the same
+    pushes (paired, exact McNemar; ``study.compare``)."""
+    lines = []
+    for d in comp_dims:
+        vals = [str(v) for v in ds[d].values]
+        paired = True
+        try:
+            compare.check_paired(ds, d)
+        except SpecError:
+            paired = False
+        lines.append(f"  by {d} (pooled over the other axes{'' if paired else '; not paired'}):")
+        for v in vals:
+            sub = ds.sel({d: ds[d].values[vals.index(v)]})
+            k, n = stats.cell_counts(np.asarray(sub["success"].values) > 0.5, sub["diverged"].values, axis=None)
+            _, lo, hi = stats.wilson(k, n)
+            line = f"    {d} = {v}: success {100 * k / max(n, 1):5.1f}% [{100 * float(lo):.1f}, {100 * float(hi):.1f}] (n = {n})"
+            if paired and v != vals[0]:
+                o = compare.compare(ds, d, vals[0], v, keep=()).overall
+                line += (f"; vs {vals[0]}: {100 * o['diff']:+.1f} points ({o['b_only']} / {o['a_only']} "
+                         f"discordant), p = {o['p']:.3g}")
+            lines.append(line)
+    return lines
+
+
 def summary_of(ds, reference="none"):
     """Per compensator variant: the success rate among the runs that did not diverge, with its n and Wilson
     95 % interval, the survivors' mean minimum margin and the diverged count; and, where the sweep has the
     ``reference`` variant, each other variant against it on the same pushes (paired): the difference of
-    success, the discordant pairs and the exact McNemar p-value (runs where either diverged left out)."""
+    success, the discordant pairs and the exact McNemar p-value (runs where either diverged left out).
+    Without a variant axis: per compensator-setting axis, each value's pooled rate and its paired comparison
+    with the axis's first value."""
     dims = [d for d in ds["success"].dims if d != "member"]
     facet = "comp.variant" if "comp.variant" in dims else None
     lines = [f"{int(np.prod(ds['success'].shape))} walks; axes: "
@@ -215,6 +243,8 @@ def summary_of(ds, reference="none"):
         lines.append(f"  {g if g is not None else 'all'}: success {100 * k / max(n, 1):5.1f}% "
                      f"[{100 * float(lo):.1f}, {100 * float(hi):.1f}] (n = {n}), mean min margin of survivors "
                      f"{100 * mm:5.2f} cm, diverged {int(np.sum(~ok))}")
+    if facet is None:
+        lines += _setting_effects(ds, [d for d in dims if d.startswith("comp.")])
     if facet and reference in groups and len(groups) > 1:
         try:
             compare.check_paired(ds, facet)

@@ -67,7 +67,7 @@ import numpy as np
 from jaxbiped import engine, metrics, mjcf, pipeline
 
 BATCHES = (1, 64, 256, 1024, 4096, 16384)
-QUICK_BATCHES = (1, 64)
+QUICK_BATCHES = (64,)  # one compile per dtype: the smoke test of the harness (batch 1 is tested in tests/pipeline)
 DTYPES = ("float32", "float64")
 QUICK_STEPS = 20
 TARGET_S = 1.0
@@ -460,7 +460,7 @@ def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, t
     """Run the benchmark; returns (records, errors): the list of records (see the module docstring and
     ``RECORD_FIELDS``) and a list of one-line messages of workers that failed (their records are missing).
 
-    quick: batches 1 and 64, ``QUICK_STEPS`` steps per call, from the initial pose, no variants.
+    quick: ``QUICK_BATCHES``, ``QUICK_STEPS`` steps per call, from the initial pose, no variants.
     flags: run the variants (``VARIANTS``) at batch ``FLAG_BATCH`` float32 (default: not quick)."""
     if batches is None:
         batches = QUICK_BATCHES if quick else BATCHES

@@ -74,14 +74,16 @@ def holm(p, alpha=0.05):
 
 
 def _chi2_even_cdf(x, dof):
-    """P(chi^2(dof) <= x) for even dof = 2D: P(Poisson(x / 2) >= D)."""
+    """P(chi^2(dof) <= x) for even dof = 2D: P(Poisson(x / 2) >= D), the Poisson terms summed in log space
+    (exact for any D: a direct sum underflows once x / 2 > ~700)."""
     D = dof // 2
     lam = 0.5 * x
-    term, total = math.exp(-lam), 0.0
-    for i in range(D):
-        total += term
-        term *= lam / (i + 1)
-    return 1.0 - total
+    if lam <= 0.0:
+        return 0.0
+    i = np.arange(D, dtype=float)
+    log_terms = -lam + i * math.log(lam) - np.array([math.lgamma(k + 1.0) for k in i])
+    below = float(np.exp(np.logaddexp.reduce(log_terms)))  # P(Poisson(lam) < D)
+    return max(0.0, 1.0 - below)
 
 
 def chi2_even_quantile(q, dof):
@@ -109,3 +111,25 @@ def mfpt(steps, fell, level=0.95):
     lam_lo = chi2_even_quantile(0.5 * a, 2 * D) / (2.0 * exposure)
     lam_hi = chi2_even_quantile(1.0 - 0.5 * a, 2 * D) / (2.0 * exposure)
     return dict(mfpt=exposure / D, lower=1.0 / lam_hi, upper=1.0 / lam_lo, falls=D, exposure=exposure)
+
+
+def kaplan_meier(times, fell):
+    """Kaplan-Meier survival curve of right-censored times: times (N,) until the fall or the censoring, fell
+    (N,) bool. Returns (t, S, lower, upper): the distinct fall times and the survival just after each (S(t) =
+    prod over fall times t_j <= t of 1 - d_j / n_j, n_j at risk), with Greenwood's 95 % band on the log-log
+    scale (inside [0, 1]); t starts at 0 with S = 1."""
+    times, fell = np.asarray(times, float), np.asarray(fell, bool)
+    t_f = np.unique(times[fell])
+    S, var_sum, out = 1.0, 0.0, [(0.0, 1.0, 1.0, 1.0)]
+    for t in t_f:
+        n = int(np.sum(times >= t))
+        d = int(np.sum((times == t) & fell))
+        S *= 1.0 - d / n
+        var_sum += d / (n * (n - d)) if n > d else math.inf
+        if 0.0 < S < 1.0 and math.isfinite(var_sum):
+            se = math.sqrt(var_sum) / abs(math.log(S))
+            lo, hi = S ** math.exp(Z95 * se), S ** math.exp(-Z95 * se)
+        else:
+            lo, hi = (0.0, 1.0) if S <= 0.0 else (S, S)
+        out.append((float(t), S, lo, hi))
+    return tuple(np.array(c) for c in zip(*out))

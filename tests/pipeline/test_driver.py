@@ -15,7 +15,7 @@ def _pushed(params, force):
 
 
 def test_observer_recording_and_freeze(params):
-    """Two runs, one pushed to a fall: (1) the metrics observed with and without freezing are identical;
+    """Two runs, one pushed to a fall: (1) the metrics observed with and without freezing are the same;
     (2) frozen, the state stops changing at the fall, not frozen the fall goes on; (3) the survivor's run is
     the same either way."""
     cfg = pipeline.Config(n_steps=1400, record_every=10)
@@ -32,11 +32,11 @@ def test_observer_recording_and_freeze(params):
     (s_free, acc_free, q_free), (s_frozen, acc_frozen, q_frozen) = run(pb, s0)
     fell = np.asarray(acc_free.m.fell)
     assert fell.tolist() == [False, True]
-    for a, b in zip(acc_free.m, acc_frozen.m):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a, b in zip(acc_free.m, acc_frozen.m):  # the same (two programs in one jit: round-off apart)
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-12, atol=1e-15)
     t_fall = float(acc_frozen.m.t_fall[1])
     k = int(np.ceil((t_fall + 1e-9) / (cfg.dt * cfg.record_every)))  # first recorded sample after the fall
     q = np.asarray(q_frozen[1])
     assert np.all(q[k + 1:] == q[k])  # frozen
     assert not np.all(np.asarray(q_free[1])[k + 1:] == np.asarray(q_free[1])[k])  # not frozen: the fall goes on
-    np.testing.assert_array_equal(np.asarray(s_frozen.q[0]), np.asarray(s_free.q[0]))  # the survivor: the same
+    np.testing.assert_allclose(np.asarray(s_frozen.q[0]), np.asarray(s_free.q[0]), rtol=1e-12, atol=1e-14)  # the survivor

@@ -79,3 +79,12 @@ def test_sweep_summary_has_intervals_and_paired_tests():
     p = stats.mcnemar(none[:7] > 0.5, quintic[:7] > 0.5)[2]
     assert f"quintic vs none (paired, n = 7): +28.6 points; 2 pushes survived only with quintic, 0 only with none; " \
            f"exact McNemar p = {float(p):.3g}" in text, text
+
+
+def test_chi2_quantiles_for_many_falls():
+    """Thousands of falls (a long MFPT study): the quantiles stay exact (the Poisson sum in log space); the
+    median of chi^2(k) is close to k (1 - 2/(9k))^3 (Wilson-Hilferty)."""
+    k = 6000
+    assert stats.chi2_even_quantile(0.5, k) == pytest.approx(k * (1 - 2 / (9 * k)) ** 3, abs=0.05)
+    r = stats.mfpt(np.full(3000, 10.0), np.ones(3000, bool))
+    assert r["lower"] < 10.0 < r["upper"] and r["upper"] / r["lower"] < 1.2
