@@ -9,9 +9,10 @@ push per step: the discrete-time version of the Poisson process, exact in the li
 force, duration and angle are drawn uniformly from the spec's ranges (a negative force pushes from the
 front). The draws are seeded and belong to the walk (the ensemble member): every compensator setting meets
 the same sequence. Between segments only the push parameters change; a walk that fell stays frozen
-(``metrics.observer``), and its steps to the fall are (t_fall - t0) / T. Walks that survive the horizon are
-right-censored: the MFPT comes from the exponential estimate with its chi-square interval
-(``stats.mfpt``), the survival curve from Kaplan-Meier (``stats.kaplan_meier``).
+(``metrics.observer``), and its steps walked are those it completed, floor((t_fall - t0) / T). Walks that
+survive the horizon are right-censored: the MFPT comes from the exponential estimate with its chi-square interval
+(``stats.mfpt``), the survival curve from Kaplan-Meier (``stats.kaplan_meier``); each setting is compared
+with the first on the same sequences by the exact sign test on the steps walked and McNemar on survival.
 
 Spec: a sweep file whose axes are compensator settings (``comp.*``), with an [mfpt] table::
 
@@ -177,7 +178,7 @@ def run_mfpt(ms: MfptSpec, out_dir, progress=True, n_devices=None):
             break
     if progress:
         print(file=sys.stderr)
-    steps = np.where(fell, (t_fall - t0) / T, float(ms.horizon_steps))
+    steps = np.where(fell, np.floor((t_fall - t0) / T), float(ms.horizon_steps))  # steps completed
     steps = np.where(diverged, np.nan, steps)
     res = summarize(ms, cols, steps, fell, diverged, dr["p_step"], T)
     res["meta"].update(wall_s=time.time() - t_start, dtype=spec.dtype, jax_version=jax.__version__)
@@ -209,8 +210,11 @@ def summarize(ms: MfptSpec, cols, steps, fell, diverged, p_step, T):
         else:
             both = ~diverged[sl] & ~diverged[first[1]]
             a_only, b_only, p = stats.mcnemar(~fell[first[1]][both], ~fell[sl][both])
+            sa, sb = steps[first[1]][both], steps[sl][both]
+            a_longer, b_longer, p_sign = stats.mcnemar(sa > sb, sb > sa)  # exact sign test on the pairs
             rec["vs_first"] = dict(n_pairs=int(both.sum()), survived_only_first=int(a_only),
-                                   survived_only_this=int(b_only), p=float(p))
+                                   survived_only_this=int(b_only), p=float(p), longer_first=int(a_longer),
+                                   longer_this=int(b_longer), p_sign=float(p_sign))
         settings.append(rec)
     meta = dict(name=spec.name, horizon_steps=ms.horizon_steps, rate_per_s=ms.rate, p_push_per_step=p_step,
                 step_s=T, force_N=list(ms.force), duration_s=list(ms.duration), angle_rad=list(ms.angle),
@@ -233,8 +237,10 @@ def summary(res):
                 f"; {r['falls']} of {r['walks']} walks fell")
         if "vs_first" in r:
             v = r["vs_first"]
-            line += (f"; vs the first setting (paired, same pushes): {v['survived_only_this']} walks survived only "
-                     f"with this one, {v['survived_only_first']} only with the first, exact McNemar p = {v['p']:.3g}")
+            line += (f"; vs the first (same pushes): walked longer in {v['longer_this']} sequences, shorter in "
+                     f"{v['longer_first']} (sign test p = {v['p_sign']:.3g}); survived the horizon only with this "
+                     f"one {v['survived_only_this']}, only with the first {v['survived_only_first']} "
+                     f"(McNemar p = {v['p']:.3g})")
         lines.append(line)
     lines.append(f"done in {mt['wall_s']:.1f} s")
     return "\n".join(lines)

@@ -133,3 +133,28 @@ def test_ensemble_draws_are_paired_across_variants_and_within_cells(tmp_path):
     f.write_text(TINY_PAIRED.replace('"robot.m_base" = {normal = 0.1}', '"robot.m_base" = {cell = 1.0}'))
     with pytest.raises(SpecError, match="numeric grid axis"):
         specs.load_spec(f)
+
+
+def test_shipped_specs_parse():
+    """Every sweep, boundary and mfpt file in sweeps/ parses (what the README runs)."""
+    from jaxbiped.study import mfpt
+
+    for name in ("default", "d0_order", "uncertainty", "boundary"):
+        spec = specs.load_spec(f"sweeps/{name}.toml")
+        assert (spec.boundary is not None) == (name == "boundary")
+        assert spec.paired == tuple(a.path for a in spec.axes if a.path.startswith("comp."))
+    assert specs.load_spec("sweeps/default.toml").n_runs == 3240
+    ms = mfpt.load_mfpt("sweeps/mfpt.toml")
+    assert ms.spec.ensemble_n == 64 and ms.horizon_steps == 100
+
+
+def test_summary_reports_each_setting_axis_paired():
+    """Without a variant axis the summary pools each compensator-setting axis (here comp.d0) and compares each
+    value with the first on the same pushes."""
+    from jaxbiped.plots import maps
+
+    ds = _synthetic().rename({"comp.variant": "comp.d0"}).assign_coords({"comp.d0": [0.03, 0.05]})
+    ds.attrs["paired_axes"] = json.dumps(["comp.d0"])
+    text = maps.summary_of(ds)
+    assert "by comp.d0 (pooled over the other axes):" in text
+    assert "comp.d0 = 0.05: success  61.0% " in text and "(n = 59); vs 0.03: +20.3 points (12 / 0 discordant)" in text

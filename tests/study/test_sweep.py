@@ -75,6 +75,10 @@ def test_sweep_equals_python_loop_and_chunking(tmp_path):
     spec3 = _spec(tmp_path, chunk=3, name="tiny3.toml")
     ds3 = runner.run_sweep(spec3, tmp_path / "b.zarr", progress=False)
     a4, a3 = _arrays(ds4), _arrays(ds3)
+    # the paired design, on the stored draws: both variants' members met the same phase jitter
+    j = ds4["jitter_push.phase"]
+    np.testing.assert_array_equal(j.sel({"comp.variant": "none"}).values, j.sel({"comp.variant": "quintic"}).values)
+    assert len(np.unique(j.values)) == 4 and json.loads(ds4.attrs["paired_axes"]) == ["comp.variant"]
     # The chunk size changes the compiled program's batch shape, so XLA may fuse and vectorize it differently
     # (a run's lane position decides whether it goes through the vectorized or the scalar remainder loop):
     # outcomes are the same and floats agree to round-off.
@@ -173,8 +177,16 @@ def test_cli_sweep_and_plot_end_to_end(tmp_path):
         assert (tmp_path / "res" / f).stat().st_size > 1000, f
     import xarray as xr
 
-    ds = xr.open_zarr(str(out), consolidated=False)  # the one line a scientist types
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # consolidated metadata: no "failed to open" warning
+        ds = xr.open_zarr(str(out))  # the one line a scientist types
     assert dict(ds["success"].sizes) == {"comp.variant": 2, "push.force": 2, "push.phase": 2, "member": 1}
+    # per cell: the counts and the rate's Wilson interval
+    assert dict(ds["n_valid"].sizes) == {"comp.variant": 2, "push.force": 2, "push.phase": 2}
+    assert np.all(ds["success_ci_low"].values <= ds["success_rate"].values)
+    assert np.all(ds["success_rate"].values <= ds["success_ci_high"].values)
     meta = json.loads(ds.attrs["jaxbiped_meta"])
     assert meta["dtype"] == "float32" and "push.phase" in meta["spec_text"]
     r = subprocess.run([sys.executable, "-m", "jaxbiped", "plot", str(out), "--out", str(tmp_path / "p")],
