@@ -10,9 +10,12 @@ import textwrap
 from jaxbiped.engine import XLA_OPTIONS  # noqa: E402  (imports JAX, creates no backend)
 
 # The package compiles its programs with XLA_OPTIONS (engine.jit); the tests' own jax.jit programs get the
-# same options as flags (a third less compile time than XLA's defaults; set before JAX creates its backend).
-os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", "")] + [f"--{k}={str(v).lower()}"
-                                                                       for k, v in XLA_OPTIONS.items()]).strip()
+# same options as flags (a third less compile time than XLA's defaults). The tests also skip LLVM's expensive
+# optimization passes (another ~25 % of compile time; the programs run ~20 % slower, and IEEE results do not
+# change: no fast-math reassociation either way). Most of the suite's time is XLA compiling; set before JAX
+# creates its backend, and inherited by the CLI processes the tests start.
+os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), "--xla_llvm_disable_expensive_passes=true"]
+                                   + [f"--{k}={str(v).lower()}" for k, v in XLA_OPTIONS.items()]).strip()
 
 import jax
 import jax.numpy as jnp

@@ -14,11 +14,10 @@ def _cli(*args, timeout=170):
                           timeout=timeout)
 
 
-@pytest.mark.parametrize("dtype", bench.DTYPES)
-def test_quick_bench_writes_valid_json(tmp_path, dtype):
-    """`--quick` for one dtype at a time (each compile takes ~6 s; the two dtypes run in parallel under xdist)."""
+def test_quick_bench_writes_valid_json(tmp_path):
+    """`--quick` for both dtypes (each in its own worker process, as the benchmark runs them)."""
     path = tmp_path / "bench.json"
-    p = _cli("--quick", "--dtypes", dtype, "--json", str(path))
+    p = _cli("--quick", "--json", str(path), timeout=480)
     assert p.returncode == 0, p.stderr[-3000:]
     records = json.loads(path.read_text())
     assert isinstance(records, list) and records
@@ -31,7 +30,7 @@ def test_quick_bench_writes_valid_json(tmp_path, dtype):
             assert isinstance(r[k], (int, float)) and math.isfinite(r[k]) and r[k] > 0, (k, r)
         assert isinstance(r["n_steps"], int) and r["n_steps"] == bench.QUICK_STEPS
     jb = {(r["dtype"], r["batch"]) for r in records if r["engine"] == "jaxbiped"}
-    assert jb == {(dtype, b) for b in bench.QUICK_BATCHES}
+    assert jb == {(dtype, b) for b in bench.QUICK_BATCHES for dtype in bench.DTYPES}
     if bench.mujoco_available():
         mj = [r for r in records if r["engine"] == "mujoco"]
         assert {r["batch"] for r in mj} == set(bench.QUICK_BATCHES)
