@@ -1,0 +1,106 @@
+"""The contact wrench a flat foot can get from the ground, and the nearest such wrench to a requested one
+(docs/controller.md section 8). Entry by entry (``jaxbiped.physics.algebra``): any batch layout.
+
+A wrench is w = (F_x, F_z, M_y) about the foot's reference point, on the sole below the ankle (the contact
+model's convention: M_y = sum (r_z f_x - r_x f_z) over the sole points, so the foot's centre of pressure lies
+at x_ref - M_y / F_z). A unilateral, frictional contact over the sole [x_ref - l_heel, x_ref + l_toe] gives it
+iff (the contact wrench cone, Caron, Pham and Nakamura, ICRA 2015, restricted to the sagittal plane)
+
+    F_z >= f_min,   |F_x| <= mu F_z,   -l_toe F_z <= M_y <= l_heel F_z,
+
+five half-spaces a_i . w <= b_i (``cone_rows``). ``project`` returns the nearest wrench of that set in the
+metric (w - w_d)^T diag(weights) (w - w_d): a quadratic program in 3 unknowns, solved exactly by enumerating
+its possible active sets (at most 3 of the 5 constraints, 24 sets), each an equality-constrained least-squares
+problem in closed form, and keeping the feasible candidate of lowest cost (each feasible candidate costs at
+least the optimum, and the optimum is the candidate of its own active set). No data-dependent control flow;
+differentiable wherever the active set does not change.
+"""
+from __future__ import annotations
+
+import functools
+import itertools
+
+import jax.numpy as jnp
+
+from jaxbiped.physics import algebra as alg
+
+
+def cone_rows(mu, l_heel, l_toe, f_min):
+    """The five half-spaces a . w <= b of the feasible wrenches: a list of ((a_Fx, a_Fz, a_My), b), scalars.
+    mu: friction coefficient the controller allows; l_heel, l_toe: sole extent behind and ahead of the
+    reference point [m]; f_min: smallest normal force [N]."""
+    return [((0.0, -1.0, 0.0), -f_min),  # F_z >= f_min
+            ((1.0, -mu, 0.0), 0.0),  # F_x <= mu F_z
+            ((-1.0, -mu, 0.0), 0.0),  # -F_x <= mu F_z
+            ((0.0, -l_heel, 1.0), 0.0),  # M_y <= l_heel F_z (centre of pressure behind the reference <= l_heel)
+            ((0.0, -l_toe, -1.0), 0.0)]  # -M_y <= l_toe F_z (ahead <= l_toe)
+
+
+def violation(w, rows):
+    """The largest a . w - b over the rows (<= 0: feasible) [N or N m]."""
+    return functools.reduce(jnp.maximum, [alg.dot(a, w) - b for a, b in rows])
+
+
+# Every set of at most 3 of the 5 rows that can be active together, except the two that are singular for any
+# parameters: {F_z, both friction rows} and {F_z, both centre-of-pressure rows} (none of their rows has an
+# M_y, resp. an F_x, component). 24 sets.
+ACTIVE_SETS = [s for k in range(4) for s in itertools.combinations(range(5), k) if s not in ((0, 1, 2), (0, 3, 4))]
+
+
+def _solve_small(M, r):
+    """M x = r for a symmetric positive definite 1 x 1, 2 x 2 or 3 x 3 M (lists of scalars), in closed form;
+    a singular M (dependent constraints, e.g. mu = 0) gives a huge, finite x, which the feasibility test then
+    rejects (no inf or NaN, whose gradients would leak through the selection)."""
+    n = len(r)
+    if n == 1:
+        return [r[0] / _nz(M[0][0])]
+    if n == 2:
+        det = _nz(M[0][0] * M[1][1] - M[0][1] * M[1][0])
+        return [(M[1][1] * r[0] - M[0][1] * r[1]) / det, (M[0][0] * r[1] - M[1][0] * r[0]) / det]
+    c00 = M[1][1] * M[2][2] - M[1][2] * M[2][1]
+    c01 = M[1][2] * M[2][0] - M[1][0] * M[2][2]
+    c02 = M[1][0] * M[2][1] - M[1][1] * M[2][0]
+    det = _nz(M[0][0] * c00 + M[0][1] * c01 + M[0][2] * c02)
+    c10 = M[0][2] * M[2][1] - M[0][1] * M[2][2]
+    c11 = M[0][0] * M[2][2] - M[0][2] * M[2][0]
+    c12 = M[0][1] * M[2][0] - M[0][0] * M[2][1]
+    c20 = M[0][1] * M[1][2] - M[0][2] * M[1][1]
+    c21 = M[0][2] * M[1][0] - M[0][0] * M[1][2]
+    c22 = M[0][0] * M[1][1] - M[0][1] * M[1][0]
+    return [(c00 * r[0] + c10 * r[1] + c20 * r[2]) / det, (c01 * r[0] + c11 * r[1] + c21 * r[2]) / det,
+            (c02 * r[0] + c12 * r[1] + c22 * r[2]) / det]
+
+
+def _nz(x, eps=1e-12):
+    return jnp.where(jnp.abs(x) < eps, eps, x)
+
+
+def project(w_d, rows, weights=(1.0, 1.0, 1.0), tol=1e-9):
+    """The wrench of the set {a . w <= b} nearest to w_d = (F_x, F_z, M_y) in the metric sum_k
+    weights_k (w_k - w_d,k)^2 (weights > 0: how much each component may give way; e.g. weighting M_y by 1 /
+    l^2 measures a moment in the force it takes at the sole's end). Returns (w, active) with w the projection
+    (3 scalars; w_d itself when feasible) and active the number of constraints active at it (0: w_d was
+    feasible). Exact: every candidate active set is solved (``ACTIVE_SETS``) and the feasible one of least cost
+    kept; tol [N] is the slack a candidate may violate a constraint by (round-off)."""
+    inv = [1.0 / c for c in weights]
+    best_w, best_cost, best_k = list(w_d), None, None
+    for S in ACTIVE_SETS:
+        if not S:
+            w = list(w_d)
+        else:
+            A = [rows[i][0] for i in S]
+            # minimize (w - w_d)^T W (w - w_d) s.t. A w = b: w = w_d - W^-1 A^T lam, (A W^-1 A^T) lam = A w_d - b
+            M = [[sum(A[i][k] * inv[k] * A[j][k] for k in range(3)) for j in range(len(S))] for i in range(len(S))]
+            lam = _solve_small(M, [alg.dot(A[i], w_d) - rows[S[i]][1] for i in range(len(S))])
+            w = [w_d[k] - inv[k] * sum(A[i][k] * lam[i] for i in range(len(S))) for k in range(3)]
+        ok = violation(w, rows) <= tol
+        cost = sum(weights[k] * (w[k] - w_d[k]) ** 2 for k in range(3))
+        cost = jnp.where(ok, cost, jnp.inf)
+        if best_cost is None:  # the empty set: w_d itself
+            best_cost, best_w, best_k = cost, w, 0.0
+            continue
+        better = cost < best_cost
+        best_w = [jnp.where(better, w[k], best_w[k]) for k in range(3)]
+        best_cost = jnp.where(better, cost, best_cost)
+        best_k = jnp.where(better, float(len(S)), best_k)
+    return best_w, best_k

@@ -1,0 +1,93 @@
+"""The contact wrench cone and the projection onto it (jaxbiped.physics.wrench): the cone holds every wrench
+the contact model's sole points can produce, a feasible wrench is returned as it is, an infeasible one goes to
+the nearest point of the cone (against a brute-force grid), and its gradient matches central differences."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxbiped.physics import contact, wrench
+
+MU, L_HEEL, L_TOE, F_MIN = 0.6, 0.10, 0.10, 5.0
+ROWS = wrench.cone_rows(MU, L_HEEL, L_TOE, F_MIN)
+
+
+def _project(w, weights=(1.0, 1.0, 100.0)):
+    p, k = wrench.project([jnp.asarray(x) for x in w], ROWS, weights)
+    return np.array([float(x) for x in p]), float(k)
+
+
+def test_cone_holds_every_wrench_of_the_sole_points():
+    """Point forces on the sole (unilateral, inside friction) summed by the contact model's own wrench
+    function (about the reference point on the sole below the ankle) always satisfy the five rows, and the
+    centre of pressure x_ref - M_y / F_z is the contact model's ZMP."""
+    rng = np.random.default_rng(0)
+    xs = np.linspace(-L_HEEL, L_TOE, 4)
+    rows0 = wrench.cone_rows(MU, L_HEEL, L_TOE, 0.0)
+    for _ in range(200):
+        fz = rng.uniform(0.0, 50.0, 4) * (rng.random(4) < 0.7)
+        fx = rng.uniform(-MU, MU, 4) * fz
+        R = [[(x, 0.0) for x in xs]] * 2
+        f = [[(a, b) for a, b in zip(fx, fz)]] * 2
+        Fx, Fz, My = contact.foot_wrench_offsets_s(R, f)[0]
+        assert float(wrench.violation([Fx, Fz, My], rows0)) <= 1e-9
+        if Fz > 1e-6:  # the reference point at x = 0: the centre of pressure is the contact model's ZMP
+            pts = contact.ContactPoints(p=[[(x, 0.0) for x in xs]] * 2, v=None, J=None)
+            _, x_feet, _, _ = contact.zmp(pts, f)
+            assert -float(My) / float(Fz) == pytest.approx(float(x_feet[0]), abs=1e-12)
+
+
+def test_feasible_wrench_is_returned_unchanged():
+    for w in ([0.0, 100.0, 0.0], [50.0, 100.0, -9.0], [-59.0, 100.0, 9.9], [0.0, F_MIN, 0.0]):
+        p, k = _project(w)
+        np.testing.assert_array_equal(p, w)
+        assert k == 0.0
+
+
+@pytest.mark.parametrize("w", [[0.0, -20.0, 0.0], [80.0, 100.0, 0.0], [0.0, 100.0, -19.0], [-30.0, 10.0, 8.0],
+                               [5.0, -4.0, -19.0], [100.0, 50.0, 20.0]])
+def test_infeasible_wrench_goes_to_the_nearest_point_of_the_cone(w):
+    weights = np.array([1.0, 1.0, 100.0])
+    p, k = _project(w, tuple(weights))
+    assert float(wrench.violation(list(p), ROWS)) <= 1e-7 and k >= 1
+    cost = float(np.sum(weights * (p - w) ** 2))
+    # brute force: every feasible point of a fine grid around w costs at least as much
+    g = np.stack(np.meshgrid(np.linspace(-100, 100, 161), np.linspace(0, 150, 151), np.linspace(-20, 20, 161),
+                             indexing="ij"), -1).reshape(-1, 3)
+    feas = np.ones(len(g), bool)
+    for a, b in ROWS:
+        feas &= g @ np.array(a) <= b + 1e-12
+    gc = np.sum(weights * (g[feas] - w) ** 2, -1)
+    assert cost <= gc.min() + 1e-9
+    # and no feasible point of a fine grid next to it is nearer (convex: local optimality is global)
+    d = np.stack(np.meshgrid(*[np.linspace(-r, r, 41) for r in (2.0, 2.0, 0.2)], indexing="ij"), -1).reshape(-1, 3)
+    loc = p + d
+    ok = np.ones(len(loc), bool)
+    for a, b in ROWS:
+        ok &= loc @ np.array(a) <= b + 1e-12
+    assert ok.sum() > 100 and cost <= np.sum(weights * (loc[ok] - w) ** 2, -1).min() + 1e-9
+
+
+def test_projection_gradient_matches_central_differences():
+    weights = (1.0, 1.0, 100.0)
+
+    def f(w):
+        p, _ = wrench.project([w[0], w[1], w[2]], ROWS, weights)
+        return jnp.stack(p)
+
+    for w0 in (jnp.array([80.0, 100.0, 3.0]), jnp.array([10.0, 60.0, -9.0]), jnp.array([20.0, 40.0, 6.0])):  # one active constraint each
+        J = np.asarray(jax.jacfwd(f)(w0))
+        Jr = np.asarray(jax.jacrev(f)(w0))
+        h = 1e-5
+        fd = np.stack([(np.asarray(f(w0 + h * e)) - np.asarray(f(w0 - h * e))) / (2 * h) for e in np.eye(3)], 1)
+        np.testing.assert_allclose(J, fd, atol=1e-6)
+        np.testing.assert_allclose(Jr, fd, atol=1e-6)
+        assert np.all(np.isfinite(J))
+
+
+def test_batched_and_jitted():
+    ws = jnp.array([[0.0, -20.0, 0.0], [80.0, 100.0, 0.0], [0.0, 100.0, 0.0]])
+    p, k = jax.jit(lambda w: wrench.project([w[:, 0], w[:, 1], w[:, 2]], ROWS, (1.0, 1.0, 100.0)))(ws)
+    for i in range(3):
+        np.testing.assert_allclose([float(x[i]) for x in p], _project(np.asarray(ws[i]))[0], rtol=1e-12, atol=1e-12)
+    assert [float(x) for x in k] == [1.0, 1.0, 0.0]
