@@ -100,14 +100,3 @@ def run_cli(capsys):
 
     return run
 
-
-# The tests that take a minute or more on 2 cores (most of it XLA compiling), started first so that the two
-# xdist workers finish together instead of one running the longest test alone at the end.
-LONG = ("test_tuning_compiles_once", "test_two_processes", "test_sigkill", "test_cli_sweep_and_plot",
-        "test_quick_bench", "test_batch_last_evaluate", "test_warm_start_equals", "test_rerun_loads",
-        "test_sweep_equals_python_loop", "test_float32_float64_agree", "test_short_study_on_the_simulator",
-        "test_fd_gradients_compile_once")
-
-
-def pytest_collection_modifyitems(config, items):
-    items.sort(key=lambda item: not item.name.startswith(LONG))  # stable: the rest keep their order

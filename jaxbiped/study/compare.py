@@ -66,8 +66,10 @@ def check_paired(ds, axis):
     jitter = [v for v in ds.data_vars if str(v).startswith("jitter_")]
     paired = json.loads(ds.attrs.get("paired_axes", "[]"))
     if jitter and axis not in paired:
+        why = ("its own values are jittered" if f"jitter_{axis}" in ds.data_vars else
+               "add it to [ensemble] paired to share them")
         raise SpecError(f"--axis {axis!r}: the ensemble's draws differ along it (paired axes: "
-                        f"{', '.join(paired) or 'none'}), so its runs are not paired; add it to [ensemble] paired")
+                        f"{', '.join(paired) or 'none'}), so its runs are not paired ({why})")
 
 
 def compare(ds, axis, a, b, keep=None, alpha=0.05):
