@@ -174,14 +174,19 @@ def vadd(*vs):
     return out
 
 
-def solve3(A, b):
+def solve3(A, b, det_floor=None):
     """Solve the general 3x3 system A x = b by Cramer's rule (cofactors shared; A well conditioned away
-    from singular poses). A: rows of scalars (lists or an array); b: 3 scalars. Returns 3 scalars."""
+    from singular poses). A: rows of scalars (lists or an array); b: 3 scalars. Returns 3 scalars.
+    det_floor: if given, a determinant smaller than it in magnitude is replaced by it (a singular A then
+    gives a huge, finite x instead of inf or NaN)."""
     a = [[A[i][j] for j in range(3)] for i in range(3)]
     c00 = a[1][1] * a[2][2] - a[1][2] * a[2][1]
     c01 = a[1][2] * a[2][0] - a[1][0] * a[2][2]
     c02 = a[1][0] * a[2][1] - a[1][1] * a[2][0]
-    inv_det = 1.0 / (a[0][0] * c00 + a[0][1] * c01 + a[0][2] * c02)
+    det = a[0][0] * c00 + a[0][1] * c01 + a[0][2] * c02
+    if det_floor is not None:
+        det = jnp.where(jnp.abs(det) < det_floor, det_floor, det)
+    inv_det = 1.0 / det
     c10 = a[0][2] * a[2][1] - a[0][1] * a[2][2]
     c11 = a[0][0] * a[2][2] - a[0][2] * a[2][0]
     c12 = a[0][1] * a[2][0] - a[0][0] * a[2][1]
