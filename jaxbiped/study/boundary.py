@@ -17,7 +17,8 @@ members, so the search compiles once per static configuration, like a sweep.
   false``: bisection then finds one of several crossings (an isolated pocket).
 
 The search assumes one crossing per point; the walk counts against a grid of the same resolution are in the
-run's summary.
+run's summary. Each probe's result is journaled as it finishes (``Journal``): an interrupted search, run
+again on the same folder, replays the finished probes and simulates only the rest.
 """
 from __future__ import annotations
 
@@ -115,6 +116,44 @@ def _evaluator_probe(spec, ev, cols):
     return probe
 
 
+class Journal:
+    """The probes of a search, kept in ``path`` (npz: the spec's text and every probe's values, k, n) as each
+    finishes, so that an interrupted search loses at most the probe in flight: run again on the same folder,
+    the search replays the journal's probes (bisection is deterministic given them) and simulates only the
+    rest. A journal of another spec is set aside (renamed ``*.old.npz``)."""
+
+    def __init__(self, path, text, probe, progress=True):
+        self.path, self.text, self.probe = Path(path), text, probe
+        self.done = []
+        if self.path.exists():
+            try:
+                z = np.load(self.path, allow_pickle=False)
+                same = str(z["text"]) == text
+                entries = [tuple(np.asarray(z[f"p{i}_{k}"]) for k in "vkn") for i in range(int(z["count"]))]
+            except (OSError, KeyError, ValueError):
+                same, entries = False, []
+            if same:
+                self.done = entries
+                if progress and entries:
+                    print(f"resuming: {len(entries)} probes from {self.path}", file=sys.stderr)
+            else:
+                self.path.replace(self.path.with_suffix(".old.npz"))
+        self.i = 0
+
+    def __call__(self, values):
+        i, self.i = self.i, self.i + 1
+        if i < len(self.done) and np.array_equal(self.done[i][0], values):
+            return self.done[i][1], self.done[i][2]
+        self.done = self.done[:i]
+        k, n = self.probe(values)
+        self.done.append((np.asarray(values, float), np.asarray(k, float), np.asarray(n, float)))
+        arrays = {f"p{j}_{key}": a for j, e in enumerate(self.done) for key, a in zip("vkn", e)}
+        tmp = self.path.with_suffix(".tmp.npz")
+        np.savez(tmp, text=np.asarray(self.text), count=np.asarray(len(self.done)), **arrays)
+        tmp.replace(self.path)  # atomic: a kill mid-write leaves the previous journal
+        return k, n
+
+
 def lip_bound(params, duration):
     """The linear-inverted-pendulum estimate of the largest push [N] of ``duration`` [s] that the ankle alone
     absorbs, from standing with the divergent component of motion over the sole centre (docs/metrics.md
@@ -165,7 +204,10 @@ def run_boundary(spec: Spec, out_dir, progress=True, n_devices=None):
         cols[b.path] = np.full(spec.n_runs, v)
         all_p = check(spec, cols)
     ev = Evaluator(spec, cols, all_p, n_devices, progress=progress)
-    res = search(spec, _evaluator_probe(spec, ev, cols), progress)
+    out = Path(out_dir)
+    journal = Journal(out / "boundary_probes.npz", spec.text + repr(sorted(spec.defaults.items())),
+                      _evaluator_probe(spec, ev, cols), progress)
+    res = search(spec, journal, progress)
     wall = time.time() - t0
     recs = _records(spec, res)
     base = resolved_defaults(spec)
@@ -178,7 +220,6 @@ def run_boundary(spec: Spec, out_dir, progress=True, n_devices=None):
                 grid_walks_same_resolution=int(n_grid_values * spec.n_runs), wall_s=wall,
                 compile_s=ev.compile_s, push_duration_s=duration, lip_bound_N=lip, impulse_scale_Ns=imp,
                 ts_ratio=float(base.gait.Ts) / float(base.gait.T), dtype=spec.dtype, jax_version=jax.__version__)
-    out = Path(out_dir)
     (out / "boundary.json").write_text(json.dumps(recs, indent=1) + "\n")
     (out / "boundary_meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     return recs, meta

@@ -134,3 +134,34 @@ def test_boundary_spec_errors(tmp_path, capsys):
     f.write_text(SYNTH.format(n=2))
     assert cli.main(["sweep", str(f), "--out", str(tmp_path / "o.zarr")]) == 2
     assert "jaxbiped boundary" in capsys.readouterr().err
+
+
+def test_interrupted_search_resumes_from_its_journal(tmp_path):
+    """A search killed after 4 probes, run again on the same folder, simulates only the probes it had not
+    finished and gives the same result as an uninterrupted search; another spec's journal is set aside."""
+    spec = _spec(tmp_path, SYNTH.format(n=10))
+    true = np.array([12.3, 20.0, 31.7, 44.0])
+    calls = []
+
+    def probe(v, stop_at=None):
+        if stop_at is not None and len(calls) == stop_at:
+            raise KeyboardInterrupt
+        calls.append(v.copy())
+        return (v[:, None] < true[:, None] + np.linspace(-1, 1, 10)).sum(-1).astype(float), np.full(4, 10.0)
+
+    ref = boundary.search(spec, probe, progress=False)
+    n_total = len(calls)
+    calls.clear()
+    path = tmp_path / "j" / "boundary_probes.npz"
+    path.parent.mkdir()
+    with pytest.raises(KeyboardInterrupt):
+        boundary.search(spec, boundary.Journal(path, "spec A", lambda v: probe(v, stop_at=4), False), False)
+    assert len(calls) == 4
+    calls.clear()
+    res = boundary.search(spec, boundary.Journal(path, "spec A", probe, False), progress=False)
+    assert len(calls) == n_total - 4  # only the unfinished probes are simulated
+    for k in ("force_50", "ci_low", "ci_high", "n_runs"):
+        np.testing.assert_array_equal(res[k], ref[k])
+    calls.clear()
+    boundary.search(spec, boundary.Journal(path, "spec B", probe, False), progress=False)
+    assert len(calls) == n_total and (path.parent / "boundary_probes.old.npz").exists()
