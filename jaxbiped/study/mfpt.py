@@ -13,6 +13,7 @@ the same sequence. Between segments only the push parameters change; a walk that
 survive the horizon are right-censored: the MFPT comes from the exponential estimate with its chi-square interval
 (``stats.mfpt``), the survival curve from Kaplan-Meier (``stats.kaplan_meier``); each setting is compared
 with the first on the same sequences by the exact sign test on the steps walked and McNemar on survival.
+The study checkpoints every few steps (``_Checkpoint``): killed and run again on the same folder, it goes on.
 
 Spec: a sweep file whose axes are compensator settings (``comp.*``), with an [mfpt] table::
 
@@ -156,10 +157,17 @@ def run_mfpt(ms: MfptSpec, out_dir, progress=True, n_devices=None):
         s, acc = engine.segment(cfg, n_dev)(p, s)
         return s, acc.m
 
-    quiet = lambda p: set_path(p, "push.force", np.zeros(pad_to))  # noqa: E731
-    state, m = run(lead, pipeline.canonical(quiet(params), dtype), state)  # standing up to the first step
+    ckpt = _Checkpoint(Path(out_dir) / "mfpt_state.npz", spec.text + repr(sorted(spec.defaults.items())))
+    first, saved = ckpt.load(state)
+    if saved is None:
+        quiet = lambda p: set_path(p, "push.force", np.zeros(pad_to))  # noqa: E731
+        state, m = run(lead, pipeline.canonical(quiet(params), dtype), state)  # standing up to the first step
+    else:
+        state, fell, diverged, t_fall = saved
+        if progress:
+            print(f"resuming at step {first} of {ms.horizon_steps} from {ckpt.path}", file=sys.stderr)
     t_sim = time.time()
-    for k in range(ms.horizon_steps):
+    for k in range(first, ms.horizon_steps):
         rows = lambda a: np.asarray(engine.pad_rows(a[member, k], pad_to))  # noqa: E731
         p = set_path(params, "push.force", rows(np.where(dr["occurs"], dr["force"], 0.0)))
         p = set_path(p, "push.start", t0 + k * T + rows(dr["offset"]))
@@ -171,6 +179,8 @@ def run_mfpt(ms: MfptSpec, out_dir, progress=True, n_devices=None):
         t_fall = np.where(new_fell | new_div, np.asarray(m.t_fall)[: spec.n_runs], t_fall)
         fell |= new_fell
         diverged |= new_div
+        if (k + 1) % CHECKPOINT_EVERY == 0:
+            ckpt.save(k + 1, state, fell, diverged, t_fall)
         if progress and (k + 1) % 10 == 0:
             print(f"\rstep {k + 1}/{ms.horizon_steps}: {int(fell.sum())} of {spec.n_runs} walks fell "
                   f"({time.time() - t_sim:.0f} s)", end="", file=sys.stderr, flush=True)
@@ -184,6 +194,43 @@ def run_mfpt(ms: MfptSpec, out_dir, progress=True, n_devices=None):
     res["meta"].update(wall_s=time.time() - t_start, dtype=spec.dtype, jax_version=jax.__version__)
     Path(out_dir, "mfpt.json").write_text(json.dumps(res, indent=1) + "\n")
     return res
+
+
+CHECKPOINT_EVERY = 5  # steps between checkpoints
+
+
+class _Checkpoint:
+    """The study's state after a whole number of steps (every walk's state, falls, fall times), in ``path``
+    (npz, with the spec's text), written atomically every ``CHECKPOINT_EVERY`` steps: a killed study, run again
+    on the same folder, goes on from the last checkpoint (the push draws are seeded, so the result is the
+    same). A checkpoint of another spec is ignored and replaced."""
+
+    def __init__(self, path, text):
+        self.path, self.text = Path(path), text
+
+    def load(self, like_state):
+        """(first step, (state, fell, diverged, t_fall)) from the checkpoint, or (0, None)."""
+        if not self.path.exists():
+            return 0, None
+        try:
+            z = np.load(self.path, allow_pickle=False)
+            if str(z["text"]) != self.text:
+                return 0, None
+            leaves, tree = jax.tree_util.tree_flatten(like_state)
+            new = [jnp.asarray(z[f"s{i}"], dtype=leaf.dtype) for i, leaf in enumerate(leaves)]
+            if any(a.shape != leaf.shape for a, leaf in zip(new, leaves)):
+                return 0, None
+            return int(z["step"]), (jax.tree_util.tree_unflatten(tree, new), z["fell"].copy(),
+                                    z["diverged"].copy(), z["t_fall"].copy())
+        except (OSError, KeyError, ValueError):
+            return 0, None
+
+    def save(self, step, state, fell, diverged, t_fall):
+        leaves = {f"s{i}": np.asarray(x) for i, x in enumerate(jax.tree_util.tree_leaves(state))}
+        tmp = self.path.with_suffix(".tmp.npz")
+        np.savez(tmp, text=np.asarray(self.text), step=np.asarray(step), fell=fell, diverged=diverged,
+                 t_fall=t_fall, **leaves)
+        tmp.replace(self.path)  # atomic: a kill mid-write leaves the previous checkpoint
 
 
 def summarize(ms: MfptSpec, cols, steps, fell, diverged, p_step, T):

@@ -77,9 +77,10 @@ def test_push_sequences_are_seeded_one_per_step_and_inside_it():
             _parse(text)
 
 
-def test_short_study_on_the_simulator(tmp_path):
+def test_short_study_on_the_simulator(tmp_path, monkeypatch, capsys):
     """3 walks x 3 steps per variant with a strong push almost every step: walks fall, each fall is counted
-    once, at its step, and both variants met the same pushes (their records pair member by member)."""
+    once, at its step, and both variants met the same pushes (their records pair member by member). Killed
+    after its second step's checkpoint and run again, the study goes on from there to the same result."""
     f = tmp_path / "m.toml"
     f.write_text(SPEC)
     assert cli.main(["mfpt", str(f), "--out", str(tmp_path / "o"), "--quiet"]) == 0
@@ -92,3 +93,24 @@ def test_short_study_on_the_simulator(tmp_path):
         assert all(0 <= s < 3 for s in fell_steps)
     assert "vs_first" in res["settings"][1]
     assert (tmp_path / "o" / "survival.png").stat().st_size > 10_000
+
+    # interrupted after the checkpoint of step 2, then run again on the same folder: the same walks
+    monkeypatch.setattr(mfpt, "CHECKPOINT_EVERY", 1)
+    real_save = mfpt._Checkpoint.save
+
+    def save_then_die(self, step, *a):
+        real_save(self, step, *a)
+        if step == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(mfpt._Checkpoint, "save", save_then_die)
+    ms = mfpt.load_mfpt(f)
+    with pytest.raises(KeyboardInterrupt):
+        mfpt.run_mfpt(ms, tmp_path, progress=False)
+    assert int(np.load(tmp_path / "mfpt_state.npz")["step"]) == 2
+    monkeypatch.setattr(mfpt._Checkpoint, "save", real_save)
+    capsys.readouterr()
+    again = mfpt.run_mfpt(mfpt.load_mfpt(f), tmp_path, progress=True)
+    assert "resuming at step 2 of 3" in capsys.readouterr().err
+    for a, b in zip(res["settings"], again["settings"]):
+        assert a["steps_walked"] == b["steps_walked"] and a["falls"] == b["falls"]
