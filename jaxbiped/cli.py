@@ -367,7 +367,7 @@ def _add_compare(sub):
 
 
 def _add_boundary(sub):
-    s = sub.add_parser("boundary", help="critical push (50 % success) per phase and variant, by batched bisection",
+    s = sub.add_parser("boundary", help="critical push (50 %% success) per phase and variant, by batched bisection",
                        description="For each point of the spec's axes, the value of [boundary] name (push.force) at "
                                    "which the ensemble's success crosses 50 %, by bisection of all points at once "
                                    "(one compiled batch per iteration); writes DIR/boundary.json and boundary.png.")

@@ -158,3 +158,16 @@ def test_summary_reports_each_setting_axis_paired():
     text = maps.summary_of(ds)
     assert "by comp.d0 (pooled over the other axes):" in text
     assert "comp.d0 = 0.05: success  61.0% " in text and "(n = 59); vs 0.03: +20.3 points (12 / 0 discordant)" in text
+
+
+def test_every_command_has_a_clean_help(capsys):
+    """`jaxbiped --help` and each command's --help print and exit 0 (a bare % in a help text breaks argparse's
+    formatting silently)."""
+    for argv in (["--help"], ["simulate", "--help"], ["sweep", "--help"], ["plot", "--help"], ["compare", "--help"],
+                 ["boundary", "--help"], ["mfpt", "--help"], ["reproduce", "--help"], ["bench", "--help"],
+                 ["tune", "--help"]):
+        with pytest.raises(SystemExit) as e:
+            cli.main(argv)
+        assert e.value.code == 0
+        out = capsys.readouterr().out
+        assert "option_strings" not in out and "usage: jaxbiped" in out, argv
