@@ -94,6 +94,10 @@ def parse_mfpt(d, text, params) -> MfptSpec:
         raise SpecError(f"an mfpt study's axes are compensator settings (comp.*); {bad[0]!r} is not")
     if spec.mode != "grid":
         raise SpecError("an mfpt study needs sweep.mode = 'grid'")
+    ignored = [k for k in ("warm_start", "duration", "cycle_step", "chunk_size") if k in d.get("sweep", {})]
+    if ignored:
+        raise SpecError(f"sweep.{ignored[0]} does not apply to an mfpt study (it walks from standing for "
+                        f"mfpt.horizon_steps steps, all walks in one batch)")
     ms = MfptSpec(spec, horizon, float(rate), _range("force", m.get("force")),
                   _range("duration", m.get("duration"), positive=True), _range("angle", m.get("angle"), (0.0, 0.0)))
     T = float(params.gait.T)

@@ -72,7 +72,8 @@ def test_push_sequences_are_seeded_one_per_step_and_inside_it():
                        "compensator settings"),
                       (SPEC.replace("duration = [0.15, 0.2]", "duration = [0.5, 0.99]"), "20 ms"),
                       (SPEC.replace("walks = 3", "walks = 3\nspeed = 1"), "unknown field mfpt.speed"),
-                      (SPEC.split("[mfpt]")[0], "no \\[mfpt\\] table")]:
+                      (SPEC.split("[mfpt]")[0], "no \\[mfpt\\] table"),
+                      (SPEC.replace('seed = 4', 'seed = 4\nwarm_start = 0.05'), "does not apply")]:
         with pytest.raises(SpecError, match=msg):
             _parse(text)
 
