@@ -366,29 +366,31 @@ def _add_compare(sub):
     s.set_defaults(func=cmd_compare)
 
 
-def _add_boundary(sub):
-    s = sub.add_parser("boundary", help="critical push (50 %% success) per phase and variant, by batched bisection",
-                       description="For each point of the spec's axes, the value of [boundary] name (push.force) at "
-                                   "which the ensemble's success crosses 50 %, by bisection of all points at once "
-                                   "(one compiled batch per iteration); writes DIR/boundary.json and boundary.png.")
-    s.add_argument("spec", help="boundary spec (a sweep file with a [boundary] table), e.g. sweeps/boundary.toml")
-    s.add_argument("--out", required=True, help="output folder, e.g. out/boundary")
+def _add_study(sub, name, table, func, help, description):
+    """A study command over a sweep file with a ``[table]`` section: SPEC, --out DIR, --params, --quiet."""
+    s = sub.add_parser(name, help=help, description=description)
+    s.add_argument("spec", help=f"{name} spec (a sweep file with a [{table}] table), e.g. sweeps/{name}.toml")
+    s.add_argument("--out", required=True, help=f"output folder, e.g. out/{name}")
     s.add_argument("--params", default=None, help="parameter file applied under the spec's [defaults]")
     s.add_argument("--quiet", action="store_true", help="no progress lines")
-    s.set_defaults(func=cmd_boundary)
+    s.set_defaults(func=func)
+
+
+def _add_boundary(sub):
+    _add_study(sub, "boundary", "boundary", cmd_boundary,
+               help="critical push (50 %% success) per phase and variant, by batched bisection",
+               description="For each point of the spec's axes, the value of [boundary] name (push.force) at which "
+                           "the ensemble's success crosses 50 %, by bisection of all points at once (one compiled "
+                           "batch per iteration); writes DIR/boundary.json and boundary.png.")
 
 
 def _add_mfpt(sub):
-    s = sub.add_parser("mfpt", help="mean first-passage time: steps walked before a fall under random pushes",
-                       description="Long walks under random pushes (at most one per gait step, seeded, the same "
-                                   "sequences for every compensator setting); the mean number of steps before a "
-                                   "fall with its interval (survivors censored at the horizon), the paired "
-                                   "comparison of the settings, DIR/mfpt.json and DIR/survival.png.")
-    s.add_argument("spec", help="mfpt spec (a sweep file with an [mfpt] table), e.g. sweeps/mfpt.toml")
-    s.add_argument("--out", required=True, help="output folder, e.g. out/mfpt")
-    s.add_argument("--params", default=None, help="parameter file applied under the spec's [defaults]")
-    s.add_argument("--quiet", action="store_true", help="no progress line")
-    s.set_defaults(func=cmd_mfpt)
+    _add_study(sub, "mfpt", "mfpt", cmd_mfpt,
+               help="mean first-passage time: steps walked before a fall under random pushes",
+               description="Long walks under random pushes (at most one per gait step, seeded, the same sequences "
+                           "for every compensator setting); the mean number of steps before a fall with its "
+                           "interval (survivors censored at the horizon), the paired comparison of the settings, "
+                           "DIR/mfpt.json and DIR/survival.png.")
 
 
 def _add_reproduce(sub):

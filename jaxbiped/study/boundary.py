@@ -167,9 +167,9 @@ def lip_bound(params, duration):
     return m * g * half / zc * c / (c - 1.0), m * w * half
 
 
-def _records(spec, res):
-    """The boundary.json records: every axis value under its dotted name, then the result."""
-    cols = point_table(spec)
+def _records(spec, cols, res):
+    """The boundary.json records: every axis value under its dotted name (from the point table ``cols``), then
+    the result."""
     m = spec.ensemble_n
     recs = []
     for i in range(spec.n_runs // m):
@@ -209,7 +209,7 @@ def run_boundary(spec: Spec, out_dir, progress=True, n_devices=None):
                       _evaluator_probe(spec, ev, cols), progress)
     res = search(spec, journal, progress)
     wall = time.time() - t0
-    recs = _records(spec, res)
+    recs = _records(spec, cols, res)
     base = resolved_defaults(spec)
     duration = float(base.push.duration)
     lip, imp = lip_bound(base, duration)
