@@ -211,6 +211,26 @@ def cmd_mfpt(args):
     print(f"wrote {plots.plot_survival(res, out)}")
 
 
+def cmd_transfer(args):
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # MuJoCo's precision, both engines
+    from jaxbiped.study import transfer
+    from jaxbiped.plots import transfer as plots
+
+    out = _out_dir(args.out)
+    engines = ("jaxbiped", args.engine) if args.engine == "mujoco" else ("jaxbiped",)
+    cases = None if args.cases is None else [c for c in args.cases.split(",") if c]
+    doc, series = transfer.run_transfer(out, engines=engines, cases=cases, forces=args.forces, phases=args.phases,
+                                        solref=(args.solref_timeconst, args.dampratio), friction=args.friction,
+                                        t_end=args.t_end, progress=not args.quiet)
+    print(transfer.table(doc))
+    print(f"wrote {out / 'transfer.json'}")
+    if doc["meta"]["mode"] == "cases":
+        robot = transfer.pipeline.default_params().robot
+        print(f"wrote {plots.plot_transfer(series, robot, out)}")
+
+
 def cmd_reproduce(args):
     out = _out_dir(args.out)
     _x64("float64" if args.float64 else "float32")
@@ -393,6 +413,45 @@ def _add_mfpt(sub):
                            "DIR/mfpt.json and DIR/survival.png.")
 
 
+def _float_list(name):
+    def conv(s):
+        try:
+            v = [float(x) for x in s.split(",") if x.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be comma-separated numbers, got {s!r}")
+        if not v or not all(math.isfinite(x) for x in v):
+            raise argparse.ArgumentTypeError(f"{name} must be comma-separated finite numbers, got {s!r}")
+        return v
+
+    return conv
+
+
+def _add_transfer(sub):
+    s = sub.add_parser("transfer", help="the same walking controller on the package's physics and on MuJoCo's",
+                       description="Walk the paper's study cases (or a small push map with --forces and --phases) "
+                                   "with the package's controller on its own physics and, with --engine mujoco, "
+                                   "closing the loop on MuJoCo's physics of the exported robot; writes "
+                                   "DIR/transfer.json (fall, steps, sole tilt, slide, ZMP on the sole edge, peak "
+                                   "normal force per walk and engine) and DIR/transfer.png.")
+    s.add_argument("--engine", choices=("jaxbiped", "mujoco"), default="mujoco",
+                   help="mujoco (default): both engines; jaxbiped: the package's only")
+    s.add_argument("--out", required=True, help="output folder, e.g. out/transfer")
+    s.add_argument("--cases", default=None, help="comma-separated study cases (default: all of the paper's)")
+    s.add_argument("--forces", type=_float_list("--forces"), default=None, help="grid mode: push forces [N]")
+    s.add_argument("--phases", type=_float_list("--phases"), default=None,
+                   help="grid mode: push phases in the gait cycle, 0..1")
+    s.add_argument("--solref-timeconst", type=_positive("--solref-timeconst"), default=0.02,
+                   help="MuJoCo contact solref time constant [s] (default 0.02)")
+    s.add_argument("--dampratio", type=_positive("--dampratio"), default=1.0,
+                   help="MuJoCo contact solref damping ratio (default 1)")
+    s.add_argument("--friction", type=_positive("--friction"), default=None,
+                   help="MuJoCo friction coefficient (default: the package's ground, 0.8)")
+    s.add_argument("--t-end", type=_positive("--t-end"), default=None,
+                   help="walk length [s] (default: 5.2 for the cases, 1 s after the last push for a grid)")
+    s.add_argument("--quiet", action="store_true", help="no progress lines")
+    s.set_defaults(func=cmd_transfer)
+
+
 def _add_reproduce(sub):
     s = sub.add_parser("reproduce", help="the paper's simulation study (Figs. 4-8): metrics.json, report.md, figures",
                        description="Simulate the paper's Sec. 5 cases (nominal walk; a 15 N push with no "
@@ -452,6 +511,7 @@ def build_parser():
     _add_compare(sub)
     _add_boundary(sub)
     _add_mfpt(sub)
+    _add_transfer(sub)
     _add_reproduce(sub)
     _add_bench(sub)
     _add_tune(sub)

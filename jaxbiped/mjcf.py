@@ -64,6 +64,7 @@ def to_mjcf(
     kv=10.0,
     contact_radius: float = CONTACT_RADIUS,
     model_name: str = "jaxbiped",
+    solref=None,
 ) -> str:
     """The robot as an MJCF string (see the module docstring for the conventions).
 
@@ -76,6 +77,8 @@ def to_mjcf(
       - kv qd, clamped to +-robot.torque_limit (forcerange); ctrl = target angle [rad], unbounded.
     kp [N m/rad], kv [N m s/rad]: servo gains, scalar or one per leg joint (ignored for "motor").
     contact_radius: sphere radius [m]; each centre sits ``contact_radius`` above its sole point (foot frame).
+    solref: None (MuJoCo's default, timeconst 0.02 s, dampratio 1) or (timeconst [s], dampratio) of the sole
+      and floor geoms' contact.
     """
     if actuators not in ("motor", "position"):
         raise ValueError(f"actuators must be 'motor' or 'position', got {actuators!r}")
@@ -99,6 +102,12 @@ def to_mjcf(
     g = float(robot.gravity)
     soles = np.asarray(kinematics.sole_points_local(robot, n_contacts), dtype=float)  # (n, 2)
     mu = 1.0 if ground is None else float(ground.mu)
+    if solref is not None:
+        tc, dr = (float(x) for x in solref)
+        if not (tc > 0 and dr > 0):
+            raise ValueError("solref timeconst and dampratio must be positive")
+    sr = "" if solref is None else f' solref="{_vec(tc, dr)}"'
+
     slope = 0.0 if ground is None else float(ground.slope)
 
     # Visual sizes (do not affect dynamics).
@@ -123,14 +132,14 @@ def to_mjcf(
     w("    </default>")
     w('    <default class="contact">')
     w(f'      <geom type="sphere" size="{_num(r_c)}" contype="1" conaffinity="2" condim="3" group="3"'
-      f' mass="0" density="0" friction="{_vec(mu, 0.005, 0.0001)}" rgba="1 0.2 0.2 1"/>')
+      f' mass="0" density="0" friction="{_vec(mu, 0.005, 0.0001)}"{sr} rgba="1 0.2 0.2 1"/>')
     w("    </default>")
     w("  </default>")
     w("  <worldbody>")
     w('    <light name="sun" pos="0 -2 4" dir="0 0.5 -1" directional="true"/>')
     # A slope s (uphill in +x): the plane's +x axis turned toward +z, i.e. rotated by -s about +y.
     w(f'    <geom name="floor" type="plane" size="0 0 0.05" material="grid" contype="2" conaffinity="1"'
-      f' condim="3" friction="{_vec(mu, 0.005, 0.0001)}"'
+      f' condim="3" friction="{_vec(mu, 0.005, 0.0001)}"{sr}'
       f' quat="{_vec(np.cos(-slope / 2), 0.0, np.sin(-slope / 2), 0.0)}"/>')
     w('    <body name="base" pos="0 0 0">')
     w('      <camera name="track" mode="trackcom" pos="0 -2.5 0.3" xyaxes="1 0 0 0 0 1"/>')

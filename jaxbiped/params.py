@@ -250,6 +250,11 @@ class Impedance:
     tau_filter: () time constant of a first-order low-pass filter on the measured foot wrenches [s]; 0 (the
     default) passes them through (docs/controller.md section 4).
     foot_damping: (3,) [1/s] the support foot's commanded task acceleration is -foot_damping * its velocity.
+    f_transfer, transfer_window, t_release: the walk's load transfer (docs/controller.md section 5).
+    mu_c: () friction the controller may use (below the ground's mu); f_min: () least normal force it asks of
+    the support foot [N]; cop_margin: () how far inside each sole end the support foot's centre of pressure
+    must stay [m]; give_way: (3,) weights of the base's x, z, pitch accelerations when they give way to keep
+    the support wrench feasible [kg, kg, kg m^2] (docs/controller.md section 9).
     """
 
     M0: jax.Array
@@ -266,6 +271,10 @@ class Impedance:
     f_transfer: jax.Array
     transfer_window: jax.Array
     t_release: jax.Array
+    mu_c: jax.Array
+    f_min: jax.Array
+    cop_margin: jax.Array
+    give_way: jax.Array
 
 
 def default_impedance() -> Impedance:
@@ -288,6 +297,10 @@ def default_impedance() -> Impedance:
         f_transfer=as_float(0.9),
         transfer_window=as_float(0.3),
         t_release=as_float(0.001),
+        mu_c=as_float(0.6),
+        f_min=as_float(10.0),
+        cop_margin=as_float(0.01),
+        give_way=as_float([14.0, 14.0, 0.5]),
     )
 
 
@@ -487,6 +500,9 @@ class WalkCommand(NamedTuple):
     comp_mode: jax.Array  # () 0 idle, 1 acting, 2 returning
     d: jax.Array  # () ZMP of the support foot minus its sole centre [m] (what the compensator reads)
     ss: jax.Array  # () 1.0 in single support after the load transfer (where the compensator may act), else 0
+    h_free: jax.Array  # (3,) wrench (F_x, F_z, M_y) the rigid-foot law asks of the support foot [N, N m]
+    h_req: jax.Array  # (3,) wrench the controller asks of it: h_free moved into the contact wrench cone
+    n_active: jax.Array  # () cone constraints active at h_req (0: h_free was feasible, the base kept its command)
 
 
 class StepOut(NamedTuple):

@@ -51,10 +51,19 @@ def walk_initial_pose(params: Params):
 
 
 def initial_state(cfg: Config | StepConfig, params: Params, q0=None, qd0=None) -> State:
-    """State at t = 0 (at rest at the walk's initial pose unless q0 (9,) is given) with the anchors at the sole
+    """State at t = 0 (at rest at the walk's initial pose, sunk by the static sinkage, unless q0 (9,) is given)
+    with the anchors at the sole
     points (no initial tangential spring force), in the dtype of the parameters (so a float32 run stays float32
     when x64 is enabled)."""
-    q0 = walk_initial_pose(params) if q0 is None else q0
+    if q0 is None:
+        q0 = walk_initial_pose(params)
+        # Sunk into the ground by the static sinkage of an even share of the weight per sole point, so that
+        # every point starts loaded: at zero penetration the contact's stick/slip switch (and its implicit
+        # tangential damper) flips on round-off, and the first step then amplified a 1e-16 difference to
+        # ~1e-4 (docs/design-notes.md section 9).
+        g, r = params.ground, params.robot
+        share = r.total_mass * r.gravity / (2.0 * cfg.n_contacts)
+        q0 = q0.at[1].add(-(share / g.k_n) ** (1.0 / g.p))
     q0 = jnp.asarray(q0, dtype=jnp.result_type(params.robot.m_base))
     qd0 = jnp.zeros_like(q0) if qd0 is None else jnp.asarray(qd0, q0.dtype)
     pts = contact.sole_points(params.robot, q0, qd0, None, cfg.n_contacts)
@@ -87,27 +96,61 @@ def _step(cfg: StepConfig, params: Params, state: State, trailing=0):
     1: batch-last). The hot path works on nested lists of scalars, staged where many consumers share them
     (``jaxbiped.physics.algebra``); arrays are formed only for the state and the outputs."""
     p, s, robot = params, state, params.robot
-    with jax.named_scope("kinematics"):  # bodies, feet, mass matrix and bias: computed once, shared
-        legs = stage(kinematics.leg_scalars(robot, s.q, s.qd))
-        blk = stage(dynamics.blocks_s(robot, s.q, s.qd, legs))
-        feet = stage(kinematics.feet_s(robot, s.q, s.qd, legs))
+    legs, blk, feet = _bodies(robot, s)
     with jax.named_scope("contact"):  # 1. ground forces, the measured foot wrenches, the ZMP
         ground = contact.measure(p.ground, robot, s.q, legs, feet, s.anchor, cfg.n_contacts)
-    with jax.named_scope("compensator"):  # 2. the gait at t, and the ZMP compensator's base-height offset
-        ref = stage(gait.walk_reference(p.gait, s.t, p.walk_steps))
-        x0 = s.q[0] + alg.rot(*legs[0]["cs"][0], robot.c_base[0], robot.c_base[1])[0]  # base CoM x
-        cs, d, ss = compensator.update(p.comp, s.comp, s.t, cfg.dt, s.support, ground, ref.phase, x0, robot.m_base)
-    with jax.named_scope("controller"):  # 3. the impedance controller's torques (Sec. 3)
-        ctl = controller.control(cfg.controller, cfg.dt, p, s, feet, blk, ground.wrench, cs, ref, d, ss, trailing)
+    cs, ctl = _control(cfg, p, s, legs, blk, feet, ground, trailing)  # 2.-3.
     with jax.named_scope("push"):  # 4. the disturbance
         Q_push, f_push = push.push_force(p.push, s.q, s.t, legs[0]["cs"][0])
     with jax.named_scope("dynamics"):  # 5. dynamics and integration
         q, qd = integrator.advance(robot, s.q, s.qd, Q_push, ground.Q, ctl.tau, ctl.kd,
                                    contact.damping(feet, ground), cfg.dt, blk)
-    out = StepOut(s.t, s.q, s.qd, ctl.tau, ground.wrench, ground.zmp, ground.zmp_feet, ground.fz, jnp.stack(f_push),
-                  ground.sole_x, ground.sole_angle, ctl.cmd)
+    out = _out(s, ctl, ground, f_push)
     new = State(s.t + cfg.dt, q, qd, alg.stack(ground.forces.anchor, s.q[0]), ctl.support, ctl.h_filt, cs)
     return new, out
+
+
+def _bodies(robot, s):
+    with jax.named_scope("kinematics"):  # bodies, feet, mass matrix and bias: computed once, shared
+        legs = stage(kinematics.leg_scalars(robot, s.q, s.qd))
+        blk = stage(dynamics.blocks_s(robot, s.q, s.qd, legs))
+        feet = stage(kinematics.feet_s(robot, s.q, s.qd, legs))
+    return legs, blk, feet
+
+
+def _control(cfg, p, s, legs, blk, feet, ground, trailing):
+    """Steps 2-3 of the step, from the contact's readings: (new CompState, ``controller.Control``)."""
+    with jax.named_scope("compensator"):  # 2. the gait at t, and the ZMP compensator's base-height offset
+        ref = stage(gait.walk_reference(p.gait, s.t, p.walk_steps))
+        x0 = s.q[0] + alg.rot(*legs[0]["cs"][0], p.robot.c_base[0], p.robot.c_base[1])[0]  # base CoM x
+        cs, d, ss = compensator.update(p.comp, s.comp, s.t, cfg.dt, s.support, ground, ref.phase, x0,
+                                       p.robot.m_base)
+    with jax.named_scope("controller"):  # 3. the impedance controller's torques (Sec. 3)
+        ctl = controller.control(cfg.controller, cfg.dt, p, s, feet, blk, ground.wrench, cs, ref, d, ss, trailing)
+    return cs, ctl
+
+
+def _out(s, ctl, ground, f_push):
+    return StepOut(s.t, s.q, s.qd, ctl.tau, ground.wrench, ground.zmp, ground.zmp_feet, ground.fz,
+                   jnp.stack(f_push), ground.sole_x, ground.sole_angle, ctl.cmd)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def control_from_forces(cfg: StepConfig, params: Params, state: State, f):
+    """The controller half of ``step`` (steps 1-4 without the package's ground and dynamics) on the state of
+    another engine: f (2, n_contacts, 2) the point forces (f_x, f_z) in W [N] that engine's ground applies at
+    the sole points (``contact.readings``). Returns (State with the controller's parts advanced, t + dt and
+    q, qd, anchor unchanged; StepOut of this step, its f_push the push to apply). One run, jitted per
+    ``StepConfig``."""
+    p, s, robot = params, state, params.robot
+    legs, blk, feet = _bodies(robot, s)
+    pts, R = stage(contact.sole_frame_s(robot, s.q, legs, feet, cfg.n_contacts))
+    ground = contact.readings(s.q, pts, R, [[(f[leg, i, 0], f[leg, i, 1]) for i in range(cfg.n_contacts)]
+                                            for leg in range(2)])
+    cs, ctl = _control(cfg, p, s, legs, blk, feet, ground, 0)
+    _, f_push = push.push_force(p.push, s.q, s.t, legs[0]["cs"][0])
+    new = State(s.t + cfg.dt, s.q, s.qd, s.anchor, ctl.support, ctl.h_filt, cs)
+    return new, _out(s, ctl, ground, f_push)
 
 
 # --------------------------------------------------------------------------------------------------- the loop

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1] / "jaxbiped"
-LOCAL_IMPORTS_ALLOWED = {"cli.py", "__init__.py", "mjcf.py", "bench.py"}  # CLI start-up, lazy exports, mujoco
+LOCAL_IMPORTS_ALLOWED = {"cli.py", "__init__.py", "mjcf.py", "bench.py", "transfer.py"}  # CLI start-up, lazy exports, mujoco
 
 
 def _modules():

@@ -321,14 +321,24 @@ def measure(ground: Ground, robot: Robot, q, legs, feet, anchor, n: int) -> Cont
     lists [m]. Staged where many consumers share a value (``jaxbiped.physics.algebra.stage``)."""
     pts, R = alg.stage(sole_frame_s(robot, q, legs, feet, n))
     cf = alg.stage(forces_s(ground, pts, anchor))
-    W = alg.stage(foot_wrench_offsets_s(R, cf.f))
-    Q = wrench_generalized_forces_s(feet.J, W)
+    m = readings(q, pts, R, cf.f)
+    return m._replace(forces=cf, Q=wrench_generalized_forces_s(feet.J, m.W))
+
+
+def readings(q, pts: ContactPoints, R, f) -> ContactMeasurement:
+    """What the robot's sensors read from given point forces f [leg][i] = (f_x, f_z) in W [N] at the sole
+    points ``pts`` (offsets R from the feet's reference points, ``sole_frame_s``): the foot wrenches, the ZMP,
+    the vertical forces and the soles' poses. ``measure`` uses it on the package's own contact forces; an
+    external engine's forces at the same points give the same readings (``jaxbiped.study.transfer``). The
+    returned measurement has forces = Q = None."""
+    n = len(pts.p[0])
+    W = alg.stage(foot_wrench_offsets_s(R, f))
     wrench = alg.stack(W, q[0])
-    x_zmp, x_feet, fz_tot, fz = zmp(pts, cf.f)
+    x_zmp, x_feet, fz_tot, fz = zmp(pts, f)
     sole_x = jnp.stack([sum(pts.p[leg][i][0] for i in range(n)) / n for leg in range(2)])  # evenly spaced points
     heel, toe = [pts.p[leg][0] for leg in range(2)], [pts.p[leg][-1] for leg in range(2)]
     sole_angle = jnp.stack([jnp.arctan2(toe[leg][1] - heel[leg][1], toe[leg][0] - heel[leg][0]) for leg in range(2)])
-    return ContactMeasurement(pts, R, cf, W, Q, wrench, x_zmp, x_feet, fz_tot, fz, sole_x, sole_angle)
+    return ContactMeasurement(pts, R, None, W, None, wrench, x_zmp, x_feet, fz_tot, fz, sole_x, sole_angle)
 
 
 def damping(feet, m: ContactMeasurement):

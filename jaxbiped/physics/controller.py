@@ -41,7 +41,17 @@ import jax.numpy as jnp
 from jaxbiped.params import CompState, Impedance, Params, State, WalkCommand
 from jaxbiped.physics import algebra as alg
 from jaxbiped.physics import dynamics, gait
+from jaxbiped.physics import wrench as wrench_
 from jaxbiped.physics import kinematics as kin_
+
+
+class Support(NamedTuple):
+    """What the controller asked of the support foot: h_free (3,) the rigid-foot law's wrench, h_req (3,) the
+    feasible wrench it asks instead (= h_free when feasible), active () the cone constraints active at h_req."""
+
+    h_free: jax.Array
+    h_req: jax.Array
+    active: jax.Array
 
 
 def base_acceleration_command(imp: Impedance, q, qd, x0_ref, xd0_ref, xdd0_ref):
@@ -91,6 +101,51 @@ def support_torque(part: dynamics.Partition, a0, qdd_u, J_c, Jdqd_c, h_u, xdd_c=
     return tau_c, h_c
 
 
+def support_wrench_map(part: dynamics.Partition, J_c, J_u):
+    """Lam (3 x 3 scalars): how the wrench the support foot must get changes with the base acceleration,
+    h_c(a0 + da) = h_c(a0) + Lam da, with both feet's task accelerations held (the constrained foot's, and the
+    unconstrained foot's impedance-law one). From ``support_torque``'s chain, linear in a0:
+    Lam = -P_c^-1 (R - Q_c Jl_c^-1 Jb_c - Q_u Jl_u^-1 Jb_u) (docs/controller.md section 9)."""
+    def leg_solve(J):  # Jl^-1 Jb, column by column
+        Jb = [[J[i][j] for j in range(3)] for i in range(3)]
+        Jl = [[J[i][3 + j] for j in range(3)] for i in range(3)]
+        cols = [alg.solve3(Jl, [Jb[i][k] for i in range(3)]) for k in range(3)]
+        return [[cols[k][i] for k in range(3)] for i in range(3)]
+
+    X_c, X_u = alg.stage((leg_solve(J_c), leg_solve(J_u)))
+    QXc = [alg.matvec(part.Q_c, [X_c[i][k] for i in range(3)]) for k in range(3)]  # columns
+    QXu = [alg.matvec(part.Q_u, [X_u[i][k] for i in range(3)]) for k in range(3)]
+    cols = [alg.solve3(part.P_c, [-(part.R[i][k] - QXc[k][i] - QXu[k][i]) for i in range(3)]) for k in range(3)]
+    return [[cols[k][i] for k in range(3)] for i in range(3)]
+
+
+def sole_cone(imp: Impedance, robot):
+    """The contact wrench cone the controller asks the support foot to stay in (``wrench.cone_rows``): the
+    controller's friction ``imp.mu_c``, the sole's extent about the ankle less ``imp.cop_margin`` at each end,
+    normal force at least ``imp.f_min``."""
+    l_heel = 0.5 * robot.sole_length + robot.ankle_x - imp.cop_margin
+    l_toe = 0.5 * robot.sole_length - robot.ankle_x - imp.cop_margin
+    return wrench_.cone_rows(imp.mu_c, l_heel, l_toe, imp.f_min)
+
+
+def feasible_base_acceleration(imp: Impedance, rows, Lam, a0, h_c):
+    """The base acceleration nearest to the commanded a0 whose support wrench the ground can give.
+
+    h_c (3 scalars) is the wrench the support foot must get for a0 (``support_torque``). If it is in the cone
+    ``rows``, a0 is returned unchanged; otherwise the base acceleration gives way, a0 + da with
+    Lam da = h* - h_c, where h* is the wrench of the cone nearest to h_c in the metric of the base
+    acceleration's change, da^T diag(imp.give_way) da, i.e. the wrench metric with inverse
+    Lam diag(1/give_way) Lam^T (``wrench.project``). Priority: the contact first, then the unconstrained foot's
+    task (kept exactly), then the base (docs/controller.md section 9). Returns (a0*, h*, active), 3 + 3 scalars
+    and the number of active cone constraints (0: nothing gave way)."""
+    gi = [1.0 / imp.give_way[i] for i in range(3)]
+    Mi = [[sum(Lam[i][k] * gi[k] * Lam[j][k] for k in range(3)) for j in range(3)] for i in range(3)]
+    h, active = wrench_.project(list(h_c), rows, metric_inv=alg.stage(Mi))
+    h = alg.stage(h)
+    da = alg.solve3(Lam, [h[i] - h_c[i] for i in range(3)])
+    return [a0[i] + da[i] for i in range(3)], h, active
+
+
 def lever_share(total_weight, x_c, x_u, p):
     """Vertical load [N] on the foot at x_u that, with the rest at x_c, puts the ZMP at p (clipped)."""
     den = x_u - x_c
@@ -129,7 +184,8 @@ def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_r
     foot_ref: (x, xd, xdd) each (2, 3) for both feet; w_press: () force the unconstrained foot presses with
     while on the ground [N] (see ``pressing_force``). blk, feet: ``dynamics.blocks_s`` and
     ``kinematics.feet_s`` at (q, qd) (arrays or nested lists) if already computed. Also returns the base
-    acceleration command a0 (3,). Computed entry by entry (``jaxbiped.physics.algebra``)."""
+    acceleration command a0 (3,) after it gave way to the contact (``feasible_base_acceleration``) and
+    ``Support``. Computed entry by entry (``jaxbiped.physics.algebra``)."""
     if blk is None:
         blk = dynamics.blocks_s(robot, q, qd)
     if feet is None:
@@ -147,16 +203,26 @@ def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_r
     a0 = [a0[i] for i in range(3)]
     h_u = pick_u(h)
     a0, h_u = alg.stage((a0, h_u))
-    tau_u, qdd_u = swing_torque(imp, part, (pick_u(feet.x), pick_u(feet.xd)), pick_u(feet.J), pick_u(feet.Jdqd),
-                                h_u, pick_u(foot_ref[0]), pick_u(foot_ref[1]), pick_u(foot_ref[2]), a0, w_press,
-                                force_press)
-    # the support foot is commanded to stand still: its velocity on the compliant ground is damped out
-    xd_c = pick_c(feet.xd)
-    xdd_c = [-imp.foot_damping[i] * xd_c[i] for i in range(3)]
-    tau_c, _ = support_torque(part, a0, qdd_u, pick_c(feet.J), pick_c(feet.Jdqd), h_u, xdd_c)
+    J_u, J_c = pick_u(feet.J), pick_c(feet.J)
+
+    def legs(a0):
+        tau_u, qdd_u = swing_torque(imp, part, (pick_u(feet.x), pick_u(feet.xd)), J_u, pick_u(feet.Jdqd), h_u,
+                                    pick_u(foot_ref[0]), pick_u(foot_ref[1]), pick_u(foot_ref[2]), a0, w_press,
+                                    force_press)
+        # the support foot is commanded to stand still: its velocity on the compliant ground is damped out
+        xd_c = pick_c(feet.xd)
+        xdd_c = [-imp.foot_damping[i] * xd_c[i] for i in range(3)]
+        tau_c, h_c = support_torque(part, a0, qdd_u, J_c, pick_c(feet.Jdqd), h_u, xdd_c)
+        return tau_u, tau_c, h_c
+
+    # the rigid-foot law asks the support foot for h_free; where the ground cannot give it, the base gives way
+    _, _, h_free = legs(a0)
+    Lam = alg.stage(support_wrench_map(part, J_c, J_u))
+    a0, h_c, active = feasible_base_acceleration(imp, sole_cone(imp, robot), Lam, a0, alg.stage(h_free))
+    tau_u, tau_c, _ = legs(alg.stage(a0))
     tau_u, tau_c = alg.stage((tau_u, tau_c))
     tau = alg.where(right, tau_u + tau_c, tau_c + tau_u)
-    return jnp.stack(tau), jnp.stack(a0)
+    return jnp.stack(tau), jnp.stack(a0), Support(jnp.stack(h_free), jnp.stack(h_c), active)
 
 
 def pd_controller(params: Params, state: State):
@@ -234,10 +300,11 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     w_press = pressing_force(params.imp, robot.total_mass * robot.gravity, ref.phase.walking & ~last_ds,
                                         ref.phase.support == 0, u_ds, x_c, x_u, p_ref, ref.phase.tau,
                                         w_min=jnp.where(stop_front, 0.0, params.imp.w_t))
-    tau, a0 = impedance_control(robot, params.imp, state.q, state.qd, support, wrench, base_ref,
-                                           foot_ref, w_press, force_press=in_ds.astype(w_press.dtype), blk=blk,
-                                           feet=feet)
-    return tau, support, WalkCommand(base_ref[0], a0, support, cs.u, cs.udd, cs.mode, d, ss.astype(a0.dtype))
+    tau, a0, sup = impedance_control(robot, params.imp, state.q, state.qd, support, wrench, base_ref,
+                                     foot_ref, w_press, force_press=in_ds.astype(w_press.dtype), blk=blk,
+                                     feet=feet)
+    return tau, support, WalkCommand(base_ref[0], a0, support, cs.u, cs.udd, cs.mode, d, ss.astype(a0.dtype),
+                                     sup.h_free, sup.h_req, jnp.asarray(sup.active, a0.dtype))
 
 
 class Control(NamedTuple):
@@ -265,8 +332,8 @@ def control(kind, dt, params: Params, state: State, feet, blk, wrench, cs: CompS
     if kind == "pd":
         tau, kd = pd_controller(params, state)
         z = jnp.zeros_like(q[0])  # (shapes built from q's entries: also right for a batch-last step)
-        cmd = WalkCommand(alg.stack([0.0] * 3, z), alg.stack([0.0] * 3, z), state.support, z, z, z, d,
-                          ss.astype(q.dtype))
+        z3 = alg.stack([0.0] * 3, z)
+        cmd = WalkCommand(z3, z3, state.support, z, z, z, d, ss.astype(q.dtype), z3, z3, z)
         support = state.support
     else:
         tau, support, cmd = walk_controller(params, state, feet, alg.unstack(h_filt, trailing), cs, d, ss, ref, blk)

@@ -64,26 +64,38 @@ def _nz(x, eps=1e-12):
     return jnp.where(jnp.abs(x) < eps, eps, x)
 
 
-def project(w_d, rows, weights=(1.0, 1.0, 1.0), tol=1e-9):
-    """The wrench of the set {a . w <= b} nearest to w_d = (F_x, F_z, M_y) in the metric sum_k
-    weights_k (w_k - w_d,k)^2 (weights > 0: how much each component may give way; e.g. weighting M_y by 1 /
-    l^2 measures a moment in the force it takes at the sole's end). Returns (w, active) with w the projection
-    (3 scalars; w_d itself when feasible) and active the number of constraints active at it (0: w_d was
-    feasible). Exact: every candidate active set is solved (``ACTIVE_SETS``) and the feasible one of least cost
-    kept; tol [N] is the slack a candidate may violate a constraint by (round-off)."""
-    inv = [1.0 / c for c in weights]
+def project(w_d, rows, weights=(1.0, 1.0, 1.0), tol=None, metric_inv=None):
+    """The wrench of the set {a . w <= b} nearest to w_d = (F_x, F_z, M_y) in the metric
+    (w - w_d)^T M (w - w_d), M = diag(weights) (weights > 0: how much each component may give way; e.g.
+    weighting M_y by 1 / l^2 measures a moment in the force it takes at the sole's end), or any symmetric
+    positive definite M given by its inverse ``metric_inv`` (3 x 3 scalars; the controller's metric is the
+    base accelerations' one mapped to wrenches, docs/controller.md section 9). Returns (w, active) with w the
+    projection (3 scalars; w_d itself when feasible) and active the number of constraints active at it (0: w_d
+    was feasible). Exact: every candidate active set is solved (``ACTIVE_SETS``) and the feasible one of least
+    cost kept; tol [N] is the slack a candidate may violate a constraint by (round-off; default 64 machine
+    epsilons of the dtype times 1 + |w_d|_1, so a candidate on a constraint passes in float32 too)."""
+    if metric_inv is None:
+        metric_inv = [[1.0 / weights[i] if i == j else 0.0 for j in range(3)] for i in range(3)]
+    Mi = metric_inv
+    if tol is None:
+        eps = jnp.finfo(jnp.result_type(*[jnp.asarray(x) for x in w_d])).eps
+        tol = 64.0 * eps * (1.0 + jnp.abs(w_d[0]) + jnp.abs(w_d[1]) + jnp.abs(w_d[2]))
     best_w, best_cost, best_k = list(w_d), None, None
     for S in ACTIVE_SETS:
         if not S:
             w = list(w_d)
+            cost = jnp.zeros_like(w_d[1]) if hasattr(w_d[1], "shape") else 0.0
         else:
             A = [rows[i][0] for i in S]
-            # minimize (w - w_d)^T W (w - w_d) s.t. A w = b: w = w_d - W^-1 A^T lam, (A W^-1 A^T) lam = A w_d - b
-            M = [[sum(A[i][k] * inv[k] * A[j][k] for k in range(3)) for j in range(len(S))] for i in range(len(S))]
-            lam = _solve_small(M, [alg.dot(A[i], w_d) - rows[S[i]][1] for i in range(len(S))])
-            w = [w_d[k] - inv[k] * sum(A[i][k] * lam[i] for i in range(len(S))) for k in range(3)]
+            # minimize (w - w_d)^T M (w - w_d) s.t. A w = b: w = w_d - M^-1 A^T lam, (A M^-1 A^T) lam = A w_d - b;
+            # its cost is lam . (A w_d - b)
+            MiAt = [[alg.dot(Mi[k], A[i]) for i in range(len(S))] for k in range(3)]  # M^-1 A^T, 3 x |S|
+            G = [[alg.dot(A[i], [MiAt[k][j] for k in range(3)]) for j in range(len(S))] for i in range(len(S))]
+            r = [alg.dot(A[i], w_d) - rows[S[i]][1] for i in range(len(S))]
+            lam = _solve_small(G, r)
+            w = [w_d[k] - alg.dot(MiAt[k], lam) for k in range(3)]
+            cost = alg.dot(lam, r)
         ok = violation(w, rows) <= tol
-        cost = sum(weights[k] * (w[k] - w_d[k]) ** 2 for k in range(3))
         cost = jnp.where(ok, cost, jnp.inf)
         if best_cost is None:  # the empty set: w_d itself
             best_cost, best_w, best_k = cost, w, 0.0

@@ -137,7 +137,7 @@ def _warm_state_file(path, quick):
     the walk's initial standing pose in quick mode."""
     params = pipeline.default_params()
     cfg = pipeline.Config(dt=DT, n_steps=int(round(WARM_T / DT)), record_every=100, n_contacts=N_CONTACTS)
-    s0 = jax.jit(lambda p: pipeline.initial_state(cfg, p, pipeline.walk_initial_pose(p)))(params)
+    s0 = jax.jit(lambda p: pipeline.initial_state(cfg, p))(params)
     if not quick:
         s0, _ = pipeline.rollout(cfg, params, s0)
     leaves = jax.tree_util.tree_leaves(s0)

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxbiped.physics import controller
+from jaxbiped.physics import wrench, controller
 from jaxbiped.physics import dynamics
 from jaxbiped.physics import kinematics
 from jaxbiped import params as jparams
@@ -36,7 +36,7 @@ def test_support_leg_realizes_commanded_base_acceleration(support, seed):
     h_meas = jnp.array(rng.normal(0, 10, (2, 3))).at[:, 1].add(40.0)
     base_ref = (q[:3] + jnp.array(rng.normal(0, 0.01, 3)), jnp.array(rng.normal(0, 0.1, 3)), jnp.array(rng.normal(0, 1, 3)))
     foot_ref = tuple(jnp.array(rng.normal(0, s, (2, 3))) for s in (0.3, 0.3, 1.0))
-    tau, a0 = controller.impedance_control(robot, imp, q, qd, jnp.array(support), h_meas, base_ref, foot_ref,
+    tau, a0, sup = controller.impedance_control(robot, imp, q, qd, jnp.array(support), h_meas, base_ref, foot_ref,
                                            jnp.array(0.0))
     c = int(support)
     u = 1 - c
@@ -59,6 +59,12 @@ def test_support_leg_realizes_commanded_base_acceleration(support, seed):
     _, qdd = foot_acc(hc_true)
     np.testing.assert_allclose(qdd[:3], a0, atol=1e-9)
     np.testing.assert_allclose(qdd[jparams.LEG_SLICES[c]], qdd_c, atol=1e-9)
+    # that wrench is the one the controller asks for, and it lies in the contact wrench cone
+    np.testing.assert_allclose(hc_true, sup.h_req, atol=1e-8)
+    rows = controller.sole_cone(imp, robot)
+    assert float(wrench.violation(list(sup.h_req), rows)) <= 1e-7
+    if float(wrench.violation(list(sup.h_free), rows)) <= 0.0:  # feasible: the base keeps its command
+        np.testing.assert_allclose(sup.h_req, sup.h_free, atol=1e-9)
     # the swing foot accelerates as its impedance law says (Eq. (4)); in the air here (h_u passed as measured)
     x_u, xd_u = feet.x[u], feet.xd[u]
     e, ed = x_u - foot_ref[0][u], xd_u - foot_ref[1][u]

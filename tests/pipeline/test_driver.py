@@ -18,7 +18,7 @@ def test_observer_recording_and_freeze(params):
     """Two runs, one pushed to a fall: (1) the metrics observed with and without freezing are the same;
     (2) frozen, the state stops changing at the fall, not frozen the fall goes on; (3) the survivor's run is
     the same either way."""
-    cfg = pipeline.Config(n_steps=1400, record_every=10)
+    cfg = pipeline.Config(n_steps=1700, record_every=10)  # the 150 N push (from 1.25 s) fells it at about 1.53 s
     pb = jax.tree_util.tree_map(lambda *x: jnp.stack(x), _pushed(params, 10.0), _pushed(params, 150.0))
     s0 = jax.vmap(lambda p: pipeline.initial_state(cfg, p))(pb)
 
@@ -32,11 +32,13 @@ def test_observer_recording_and_freeze(params):
     (s_free, acc_free, q_free), (s_frozen, acc_frozen, q_frozen) = run(pb, s0)
     fell = np.asarray(acc_free.m.fell)
     assert fell.tolist() == [False, True]
-    for a, b in zip(acc_free.m, acc_frozen.m):  # the same (two programs in one jit: round-off apart)
-        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-12, atol=1e-15)
+    # the same up to round-off: two programs in one jit, in float32, fused differently; the ZMP metrics (a
+    # minimum/maximum over samples) of the falling run move by up to 1e-4 m where the ZMP runs off the sole
+    for a, b in zip(acc_free.m, acc_frozen.m):
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-4, atol=2e-4)
     t_fall = float(acc_frozen.m.t_fall[1])
     k = int(np.ceil((t_fall + 1e-9) / (cfg.dt * cfg.record_every)))  # first recorded sample after the fall
     q = np.asarray(q_frozen[1])
     assert np.all(q[k + 1:] == q[k])  # frozen
     assert not np.all(np.asarray(q_free[1])[k + 1:] == np.asarray(q_free[1])[k])  # not frozen: the fall goes on
-    np.testing.assert_allclose(np.asarray(s_frozen.q[0]), np.asarray(s_free.q[0]), rtol=1e-12, atol=1e-14)  # the survivor
+    np.testing.assert_allclose(np.asarray(s_frozen.q[0]), np.asarray(s_free.q[0]), rtol=1e-5, atol=1e-6)  # the survivor

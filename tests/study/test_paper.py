@@ -2,13 +2,14 @@
 1.8-2.0 s, return over 0.4 s, end at T_TEST), float32 as the command runs by default."""
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxbiped import cli
 from jaxbiped import pipeline
-from jaxbiped.study import paper as reproduce
+from jaxbiped.study import contact_quality, paper as reproduce
 from jaxbiped.plots import paper as paper_plots
 
 T_TEST = 2.6  # [s]: past the push (1.8-2.0 s) and the return (2.0-2.4 s)
@@ -17,6 +18,26 @@ T_TEST = 2.6  # [s]: past the push (1.8-2.0 s) and the return (2.0-2.4 s)
 @pytest.fixture(scope="module")
 def study():
     return reproduce.run_study(t_end=T_TEST)
+
+
+def test_no_infeasible_wrench_is_requested_and_contact_stays_clean(study):
+    """Through the push and two support switches, in every case: the controller never asks the support foot
+    for a wrench the ground cannot give (F_z <= 0 or the centre of pressure off the sole), although the
+    rigid-foot law alone would have at switches; and the contact meets issue 18's targets (loaded soles tilt
+    < 0.05 rad, support ZMP within 2 mm of a sole end <= 5 ms per stance, slide < 5 mm per stance, peak normal
+    force < 3 body weights)."""
+    robot = jax.tree_util.tree_map(lambda x: x[0], study["params"].robot)
+    out = study["out"]
+    free_bad = 0
+    for i, name in enumerate(reproduce.CASES):
+        o = jax.tree_util.tree_map(lambda x: x[i], out)
+        assert not np.any(contact_quality.infeasible(o.cmd.h_req, robot)), name
+        free_bad += int(np.sum(contact_quality.infeasible(o.cmd.h_free, robot)))
+        q = contact_quality.summary(contact_quality.from_stepout(o), robot)
+        assert not study["metrics"].fell[i], name
+        assert q["max_sole_tilt_rad"] < 0.05 and q["zmp_on_edge_s"] <= 0.005 and q["max_slide_m"] < 0.005, (name, q)
+        assert q["peak_normal_force_N"] < 3.0 * q["body_weight_N"], (name, q)
+    assert free_bad > 10  # the projection had work to do
 
 
 def test_mixed_orders_in_one_batch_equal_separate_runs(study):

@@ -284,7 +284,7 @@ name = "comp.variant"
 values = ["none", "quintic"]
 [[axis]]
 name = "push.force"
-linspace = [8.0, 24.0, 5]
+linspace = [24.0, 36.0, 5]
 [[axis]]
 name = "push.phase"
 values = [0.0, 0.2, 0.45, 0.7]

@@ -22,7 +22,7 @@ TINY = """
 [sweep]
 name = "tiny"
 chunk_size = {chunk}
-duration = 1.6
+duration = 1.8
 cycle_step = 0
 dtype = "float64"
 seed = 3
@@ -35,7 +35,7 @@ name = "comp.variant"
 values = ["none", "quintic"]
 [[axis]]
 name = "push.force"
-values = [0.0, 40.0]
+values = [0.0, 80.0]
 [ensemble]
 n = 2
 [ensemble.perturb]
@@ -47,6 +47,14 @@ def _spec(tmp_path, chunk=4, name="tiny.toml"):
     p = tmp_path / name
     p.write_text(TINY.format(chunk=chunk))
     return specs.load_spec(p)
+
+
+def _tol(name):
+    """How closely two float64 runs of the same walk in differently compiled programs agree: round-off grown
+    over the walk (measured up to 4e-8 relative), except the ZMP metrics (the support margin, a minimum over samples of the
+    distance to a hull whose feet count only above a load threshold (``metrics.loaded``): a foot passing the
+    threshold on round-off at one sample moves it by up to 3e-5 m (measured), and the ZMP's largest forward excursion)."""
+    return dict(rtol=0.0, atol=5e-5) if name in ("min_margin_m", "zmp_max_forward_m") else dict(rtol=1e-7, atol=1e-9)
 
 
 def _arrays(ds):
@@ -62,7 +70,7 @@ def test_spec_points_and_units(tmp_path):
     # C order: variant, force, member
     np.testing.assert_array_equal(np.asarray(params.comp.kind), [0, 0, 0, 0, 1, 1, 1, 1])
     np.testing.assert_array_equal(np.asarray(params.comp.order), [5] * 8)
-    np.testing.assert_array_equal(np.asarray(params.push.force), [0, 0, 40, 40] * 2)
+    np.testing.assert_array_equal(np.asarray(params.push.force), [0, 0, 80, 80] * 2)
     start = np.asarray(params.push.start)
     assert np.all((start >= 1.2) & (start <= 1.2 + 2 * 0.05))  # phase 0 + jitter of the cycle from step 0
     assert len(np.unique(start)) == 4  # seeded jitter: one draw per force and member ...
@@ -81,9 +89,9 @@ def test_sweep_equals_python_loop_and_chunking(tmp_path):
     assert len(np.unique(j.values)) == 4 and json.loads(ds4.attrs["paired_axes"]) == ["comp.variant"]
     # The chunk size changes the compiled program's batch shape, so XLA may fuse and vectorize it differently
     # (a run's lane position decides whether it goes through the vectorized or the scalar remainder loop):
-    # outcomes are the same and floats agree to round-off.
+    # outcomes are the same and floats agree to round-off amplified by the walk (4e-8 relative measured).
     for m in runner.FIELDS:
-        np.testing.assert_allclose(a4[m].astype(float), a3[m].astype(float), rtol=1e-10, atol=1e-13, err_msg=m)
+        np.testing.assert_allclose(a4[m].astype(float), a3[m].astype(float), **_tol(m), err_msg=m)
     for m in ("fell", "diverged"):
         np.testing.assert_array_equal(a4[m], a3[m], err_msg=m)
     # a Python loop over the same points, one run at a time
@@ -97,8 +105,8 @@ def test_sweep_equals_python_loop_and_chunking(tmp_path):
         idx = np.unravel_index(i, spec4.shape)
         for name in runner.FIELDS:
             np.testing.assert_allclose(np.asarray(getattr(m, name), float), a4[name][idx].astype(float),
-                                       rtol=1e-9, atol=1e-12, err_msg=f"{name} run {i}")
-    # the physics is not trivial: the 40 N pushes fall, the unpushed walks do not
+                                       **_tol(name), err_msg=f"{name} run {i}")
+    # the physics is not trivial: the 80 N pushes fall, the unpushed walks do not
     assert not a4["fell"][:, 0].any() and a4["fell"][:, 1].all()
     assert not a4["diverged"].any()
     assert np.all(ds4["success"].values[:, 0] == 1.0)
@@ -145,7 +153,7 @@ def test_sharded_over_two_devices_equals_unsharded(tmp_path):
     for m in ("fell", "diverged"):
         np.testing.assert_array_equal(np.asarray(two[m]), ref[m].astype(float), err_msg=m)
     for m in runner.FIELDS:
-        np.testing.assert_allclose(np.asarray(two[m]), ref[m].astype(float), rtol=1e-10, atol=1e-13, err_msg=m)
+        np.testing.assert_allclose(np.asarray(two[m]), ref[m].astype(float), **_tol(m), err_msg=m)
 
 
 @pytest.mark.slow
@@ -274,7 +282,7 @@ name = "comp.variant"
 values = ["none", "cubic", "quintic", "ref9"]
 [[axis]]
 name = "push.force"
-values = [0.0, 25.0]
+values = [0.0, 60.0]
 """
 
 
@@ -286,11 +294,11 @@ def test_warm_start_equals_runs_from_standing(tmp_path):
     full = _arrays(runner.run_sweep(specs.load_spec(tmp_path / "full.toml"), tmp_path / "f.zarr", progress=False))
     warm = _arrays(runner.run_sweep(specs.load_spec(tmp_path / "warm.toml"), tmp_path / "w.zarr", progress=False))
     # same outcomes; the float metrics agree to round-off (the prefix is one differently fused program: the
-    # start states differ from the from-standing runs' states in the last bits; 3e-13 relative measured)
+    # start states differ from the from-standing runs' states in the last bits)
     for m in ("fell", "diverged"):
         np.testing.assert_array_equal(warm[m], full[m], err_msg=m)
     for m in runner.FIELDS:
-        np.testing.assert_allclose(warm[m].astype(float), full[m].astype(float), rtol=1e-9, atol=1e-12, err_msg=m)
+        np.testing.assert_allclose(warm[m].astype(float), full[m].astype(float), **_tol(m), err_msg=m)
     assert full["fell"][:, 1].any() and not full["fell"][:, 0].any()  # not vacuous
     # a warm start is refused where the walk before the push differs between runs
     bad = WARM.format(duration=1.0, warm=0.05) + '[[axis]]\nname = "robot.m_base"\nvalues = [9.0, 11.0]\n'
