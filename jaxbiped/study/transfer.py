@@ -123,6 +123,13 @@ def _rollouts(cfg, stacked):
     return jax.vmap(one)(stacked)
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _tick(cfg, params, state, f):
+    """``pipeline.control_from_forces`` with its StepOut flattened into one vector (one transfer per step)."""
+    state, out = pipeline.control_from_forces(cfg, params, state, f)
+    return state, jnp.concatenate([jnp.ravel(x).astype(state.q.dtype) for x in jax.tree_util.tree_leaves(out)])
+
+
 class MujocoWalk:
     """The package's controller closing the loop on MuJoCo's physics (module docstring).
 
@@ -177,25 +184,34 @@ class MujocoWalk:
         d.qvel[:] = 0.0
         c_base = np.asarray(params.robot.c_base)
         point = np.asarray(params.push.point)
+        shapes = jax.eval_shape(_tick, cfg.step, params, state, jnp.zeros((2, self.n, 2)))[1]
+        leaves, treedef = jax.tree_util.tree_flatten(shapes)
+        sizes = [int(np.prod(x.shape)) for x in leaves]
+        ends = np.cumsum(sizes)
+        where = jax.tree_util.tree_unflatten(treedef, [slice(e - n, e) for e, n in zip(ends, sizes)])
+        limit = np.asarray(params.robot.torque_limit)
         recs = []
         for _ in range(n_steps):
             mj.mj_forward(m, d)  # contact forces at this state under the torques still applied
             f = self.point_forces()
-            state = dataclasses.replace(state, q=jnp.asarray(d.qpos.copy()), qd=jnp.asarray(d.qvel.copy()))
-            state, out = pipeline.control_from_forces(cfg.step, params, state, jnp.asarray(f))
-            out = jax.device_get(out)
-            recs.append(out)
-            tau = np.clip(out.tau, -np.asarray(params.robot.torque_limit), np.asarray(params.robot.torque_limit))
-            d.ctrl[:] = tau
-            fx, fz = float(out.f_push[0]), float(out.f_push[1])
+            state = dataclasses.replace(state, q=jnp.asarray(d.qpos), qd=jnp.asarray(d.qvel))
+            state, packed = _tick(cfg.step, params, state, jnp.asarray(f))
+            packed = np.asarray(packed)  # one transfer per step: the whole StepOut, flattened
+            recs.append(packed)
+            tau, f_push = packed[where.tau], packed[where.f_push]
+            d.ctrl[:] = np.clip(tau, -limit, limit)
             th = float(d.qpos[2])
             # the push point relative to the base's centre of mass, in W (the package's rotation)
             rx, rz = alg.rot(np.cos(th), np.sin(th), *(point - c_base))
+            fx, fz = float(f_push[0]), float(f_push[1])
             d.xfrc_applied[self.base] = (fx, 0.0, fz, 0.0, rz * fx - rx * fz, 0.0)
             mj.mj_step(m, d)
             if not np.all(np.isfinite(d.qpos)) or abs(d.qpos[1] - float(params.gait.Hz)) > 0.3:
                 break  # fallen far beyond any fall threshold: the rest of the walk tells nothing
-        out = jax.tree_util.tree_map(lambda *x: np.stack(x), *recs)
+        flat = np.stack(recs)
+        cols = np.split(flat, np.cumsum(sizes)[:-1], axis=1)
+        out = jax.tree_util.tree_unflatten(treedef, [c.reshape((len(flat),) + tuple(x.shape))
+                                                     for c, x in zip(cols, leaves)])
         return cfg, out
 
 

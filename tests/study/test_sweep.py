@@ -50,11 +50,14 @@ def _spec(tmp_path, chunk=4, name="tiny.toml"):
 
 
 def _tol(name):
-    """How closely two float64 runs of the same walk in differently compiled programs agree: round-off grown
-    over the walk (measured up to 4e-8 relative), except the ZMP metrics (the support margin, a minimum over samples of the
-    distance to a hull whose feet count only above a load threshold (``metrics.loaded``): a foot passing the
-    threshold on round-off at one sample moves it by up to 3e-5 m (measured), and the ZMP's largest forward excursion)."""
-    return dict(rtol=0.0, atol=5e-5) if name in ("min_margin_m", "zmp_max_forward_m") else dict(rtol=1e-7, atol=1e-9)
+    """How closely two float64 runs of the same walk in differently compiled programs agree (chunk sizes,
+    shards, a warm-start prefix, batch-last against one run). The contact-feasible controller's arithmetic
+    rounds differently in a vectorized lane and in XLA's scalar remainder loop, and a discrete event near its
+    threshold (the support switch's contact confirmation, ``metrics.loaded``) can then come one step apart:
+    lengths differ by up to 3e-5 m (measured: base rise 1.7e-5 m, ZMP 2.9e-5 m on an unpushed walk; with the
+    cone switched off the lanes agree bit for bit), a fall time by a step (docs/design-notes.md section 9).
+    The outcomes are asserted equal separately."""
+    return dict(rtol=0.0, atol=2e-3) if name == "t_fall" else dict(rtol=1e-6, atol=5e-5)
 
 
 def _arrays(ds):
@@ -89,7 +92,7 @@ def test_sweep_equals_python_loop_and_chunking(tmp_path):
     assert len(np.unique(j.values)) == 4 and json.loads(ds4.attrs["paired_axes"]) == ["comp.variant"]
     # The chunk size changes the compiled program's batch shape, so XLA may fuse and vectorize it differently
     # (a run's lane position decides whether it goes through the vectorized or the scalar remainder loop):
-    # outcomes are the same and floats agree to round-off amplified by the walk (4e-8 relative measured).
+    # outcomes are the same and floats agree within _tol.
     for m in runner.FIELDS:
         np.testing.assert_allclose(a4[m].astype(float), a3[m].astype(float), **_tol(m), err_msg=m)
     for m in ("fell", "diverged"):
@@ -148,8 +151,8 @@ def test_sharded_over_two_devices_equals_unsharded(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     two = json.loads(r.stdout.strip().splitlines()[-1])
-    # the outcomes are identical; the float metrics agree to round-off (the sharded program is compiled for a
-    # per-device batch of 2 and XLA may fuse it differently: 1e-14 relative measured)
+    # the outcomes are identical; the float metrics agree within _tol (the sharded program is compiled for a
+    # per-device batch of 2 and XLA may fuse it differently)
     for m in ("fell", "diverged"):
         np.testing.assert_array_equal(np.asarray(two[m]), ref[m].astype(float), err_msg=m)
     for m in runner.FIELDS:
@@ -293,7 +296,7 @@ def test_warm_start_equals_runs_from_standing(tmp_path):
     (tmp_path / "warm.toml").write_text(WARM.format(duration=round(2.6 - 1.85, 6), warm=0.05))
     full = _arrays(runner.run_sweep(specs.load_spec(tmp_path / "full.toml"), tmp_path / "f.zarr", progress=False))
     warm = _arrays(runner.run_sweep(specs.load_spec(tmp_path / "warm.toml"), tmp_path / "w.zarr", progress=False))
-    # same outcomes; the float metrics agree to round-off (the prefix is one differently fused program: the
+    # same outcomes; the float metrics agree within _tol (the prefix is one differently fused program: the
     # start states differ from the from-standing runs' states in the last bits)
     for m in ("fell", "diverged"):
         np.testing.assert_array_equal(warm[m], full[m], err_msg=m)

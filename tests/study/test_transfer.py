@@ -1,14 +1,13 @@
 """The package's controller on MuJoCo's physics (``jaxbiped transfer``): the nominal walk at the exported
 contact settings on a short horizon (two support switches), its records and their assertions; the one-line
 errors."""
-import json
 
 import jax
 import numpy as np
 import pytest
 
-from jaxbiped import cli, pipeline
-from jaxbiped.study import contact_quality, transfer
+from jaxbiped import cli
+from jaxbiped.study import transfer
 
 mujoco = pytest.importorskip("mujoco")
 T_TEST = 2.4  # [s]: standing, the start, step 0 and the switch into step 1 (1.2 s and 2.2 s)
