@@ -184,7 +184,7 @@ class MujocoWalk:
         d.qvel[:] = 0.0
         c_base = np.asarray(params.robot.c_base)
         point = np.asarray(params.push.point)
-        shapes = jax.eval_shape(_tick, cfg.step, params, state, jnp.zeros((2, self.n, 2)))[1]
+        shapes = jax.eval_shape(pipeline.control_from_forces, cfg.step, params, state, jnp.zeros((2, self.n, 2)))[1]
         leaves, treedef = jax.tree_util.tree_flatten(shapes)
         sizes = [int(np.prod(x.shape)) for x in leaves]
         ends = np.cumsum(sizes)
