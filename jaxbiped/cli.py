@@ -225,6 +225,11 @@ def cmd_transfer(args):
                                         solref=(args.solref_timeconst, args.dampratio), friction=args.friction,
                                         t_end=args.t_end, progress=not args.quiet)
     print(transfer.table(doc))
+    n, diff = transfer.agreement(doc)
+    if n:
+        print(f"outcomes agree on {n - len(diff)} of {n} walks" + "".join(
+            f"\n  {c}: " + ", ".join(f"{e} {'fell at %.2f s' % t if t is not None else 'walked'}" for e, t in d.items())
+            for c, d in diff))
     print(f"wrote {out / 'transfer.json'}")
     if doc["meta"]["mode"] == "cases":
         robot = transfer.pipeline.default_params().robot

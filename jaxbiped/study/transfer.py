@@ -97,7 +97,7 @@ def _record(name, engine, params, out, cfg, extra=None):
     t_fall = float(np.asarray(out.t)[k_end]) if bad.any() else None
     t_last = t_fall if bad.any() else float(np.asarray(out.t)[-1]) + cfg.dt
     t0 = float(gp.t_hold + gp.t_start)
-    steps = int(np.clip(np.floor((t_last - t0) / float(gp.T) + 1e-9), 0, float(params.walk_steps)))
+    steps = int(np.clip(np.floor((t_last - t0) / float(gp.T) + 1e-6), 0, float(params.walk_steps)))
     rec = dict(case=name, engine=engine, fell=bool(fell.any()), diverged=bool(div.any()), t_fall_s=t_fall,
                steps_completed=steps, duration_s=float(cfg.n_steps * cfg.dt))
     rec.update(cq.summary(cq.from_stepout(cut), params.robot, cfg.dt))
@@ -276,3 +276,14 @@ def table(doc):
                      f"{r['max_sole_tilt_rad']:8.4f} {1e3 * r['max_slide_m']:8.2f} {1e3 * r['zmp_on_edge_s']:7.0f} "
                      f"{r['peak_normal_force_N']:7.0f}")
     return "\n".join(lines)
+
+
+def agreement(doc):
+    """Where the engines' outcomes differ: (n walks on both engines, list of (case, {engine: t_fall_s}))."""
+    by = {}
+    for r in doc["records"]:
+        by.setdefault(r["case"], {})[r["engine"]] = r
+    both = {c: v for c, v in by.items() if len(v) == 2}
+    diff = [(c, {e: v[e]["t_fall_s"] for e in v}) for c, v in both.items()
+            if v["jaxbiped"]["fell"] != v["mujoco"]["fell"]]
+    return len(both), diff
