@@ -91,3 +91,35 @@ def test_batched_and_jitted():
     for i in range(3):
         np.testing.assert_allclose([float(x[i]) for x in p], _project(np.asarray(ws[i]))[0], rtol=1e-12, atol=1e-12)
     assert [float(x) for x in k] == [1.0, 1.0, 0.0]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_full_metric_projection_is_the_nearest_point(seed):
+    """With a full symmetric positive definite metric (the controller's, Lam G^-1 Lam^T as its inverse), the
+    projection is feasible and no feasible point of a fine grid is nearer in that metric; its gradient
+    matches central differences."""
+    rng = np.random.default_rng(seed)
+    L = rng.normal(0.0, 1.0, (3, 3)) + 3.0 * np.eye(3)
+    Minv = L @ np.diag([1 / 14.0, 1 / 14.0, 2.0]) @ L.T
+    M = np.linalg.inv(Minv)
+    w = np.array([rng.uniform(-60, 60), rng.uniform(-30, 80), rng.uniform(-15, 15)])
+
+    def f(x):
+        p, _ = wrench.project([x[0], x[1], x[2]], ROWS, metric_inv=[[float(v) for v in r] for r in Minv])
+        return jnp.stack(p)
+
+    p = np.asarray(f(jnp.asarray(w)))
+    assert float(wrench.violation(list(p), ROWS)) <= 1e-7
+    cost = (p - w) @ M @ (p - w)
+    g = np.stack(np.meshgrid(np.linspace(-100, 100, 121), np.linspace(0, 150, 121), np.linspace(-20, 20, 121),
+                             indexing="ij"), -1).reshape(-1, 3)
+    feas = np.ones(len(g), bool)
+    for a, b in ROWS:
+        feas &= g @ np.array(a) <= b + 1e-12
+    d = g[feas] - w
+    assert cost <= np.einsum("ni,ij,nj->n", d, M, d).min() + 1e-9
+    h = 1e-5
+    J = np.asarray(jax.jacfwd(f)(jnp.asarray(w)))
+    fd = np.stack([(np.asarray(f(jnp.asarray(w + h * e))) - np.asarray(f(jnp.asarray(w - h * e)))) / (2 * h)
+                   for e in np.eye(3)], 1)
+    np.testing.assert_allclose(J, fd, atol=1e-5)
