@@ -108,7 +108,7 @@ def _record(name, engine, params, out, cfg, extra=None):
 def run_jaxbiped(rows, t_end, dt=1e-3):
     """Every row on the package's own physics from the walk's initial pose, recorded every step: {name: (cfg,
     StepOut numpy)}. One compiled program for all rows (vmapped)."""
-    cfg = pipeline.Config(dt=dt, n_steps=int(round(t_end / dt)))
+    cfg = pipeline.Config(dt=dt, n_steps=int(round(t_end / dt)), record_every=1)
     names = list(rows)
     stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[rows[n] for n in names])
     out = jax.tree_util.tree_map(np.asarray, _rollouts(cfg, stacked))

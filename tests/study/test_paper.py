@@ -9,6 +9,7 @@ import pytest
 
 from jaxbiped import cli
 from jaxbiped import pipeline
+from jaxbiped.physics import gait
 from jaxbiped.study import contact_quality, paper as reproduce
 from jaxbiped.plots import paper as paper_plots
 
@@ -38,6 +39,24 @@ def test_no_infeasible_wrench_is_requested_and_contact_stays_clean(study):
         assert q["max_sole_tilt_rad"] < 0.05 and q["zmp_on_edge_s"] <= 0.005 and q["max_slide_m"] < 0.005, (name, q)
         assert q["peak_normal_force_N"] < 3.0 * q["body_weight_N"], (name, q)
     assert free_bad > 10  # the projection had work to do
+
+
+def test_swing_foot_leaves_flat(study):
+    """In the 100 ms after each support switch the new swing foot rises at most 2 mm above its reference
+    height and its sole tilts less than 0.02 rad (measured: 0.4 mm, 0.006 rad; the support law that asked
+    for infeasible wrenches threw it 28-39 mm up, its sole at 0.29-0.40 rad)."""
+    p = jax.tree_util.tree_map(lambda x: x[0], study["params"])
+    out, feet = study["out"], study["feet"]
+    for i, name in enumerate(reproduce.CASES):
+        t, sup = out.t[i], out.cmd.support[i]
+        ref = jax.vmap(lambda tt: gait.walk_reference(p.gait, tt, p.walk_steps))(jnp.asarray(t))
+        switches = np.flatnonzero(np.diff(sup) != 0) + 1
+        assert len(switches) == 2, name  # 1.2 s and 2.2 s
+        for k in switches:
+            u = 0 if sup[k] > 0.5 else 1
+            z_ref = np.asarray(ref.left.z if u == 0 else ref.right.z)[k:k + 100]
+            assert np.max(feet[i][k:k + 100, u, 1] - z_ref) < 0.002, (name, t[k])
+            assert np.max(np.abs(out.sole_angle[i][k:k + 100, u])) < 0.02, (name, t[k])
 
 
 def test_mixed_orders_in_one_batch_equal_separate_runs(study):
