@@ -62,6 +62,9 @@ def grid_rows(forces, phases, variants=("none", "quintic"), cycle_step=2, walk_s
     """{name: Params} of a small push map: a push from behind of each force [N] at each phase of the gait
     cycle that starts at step ``cycle_step`` (``push.phase``'s definition in the sweeps: start =
     t_hold + t_start + (cycle_step + 2 phase) T), 0.2 s long, for each compensator variant."""
+    bad = [ph for ph in phases if not 0.0 <= ph < 1.0]
+    if bad:
+        raise SpecError(f"--phases must lie in [0, 1) (a fraction of the gait cycle), got {bad[0]:g}")
     base = pipeline.canonical(pipeline.default_params(), jnp.float64)
     gp = base.gait
     t0 = float(gp.t_hold + gp.t_start) + cycle_step * float(gp.T)

@@ -57,6 +57,8 @@ def test_nominal_walk_on_mujoco_meets_the_targets(walk):
 def test_transfer_errors_are_one_line(tmp_path, capsys, monkeypatch):
     assert cli.main(["transfer", "--out", str(tmp_path), "--forces", "10"]) == 2
     assert "needs both --forces and --phases" in capsys.readouterr().err
+    assert cli.main(["transfer", "--out", str(tmp_path), "--forces", "10", "--phases", "1.5"]) == 2
+    assert "--phases must lie in [0, 1)" in capsys.readouterr().err
     assert cli.main(["transfer", "--out", str(tmp_path), "--cases", "nominal,flying"]) == 2
     assert "unknown case 'flying'" in capsys.readouterr().err
 
