@@ -123,9 +123,8 @@ def sole_cone(imp: Impedance, robot):
     """The contact wrench cone the controller asks the support foot to stay in (``wrench.cone_rows``): the
     controller's friction ``imp.mu_c``, the sole's extent about the ankle less ``imp.cop_margin`` at each end,
     normal force at least ``imp.f_min``."""
-    l_heel = 0.5 * robot.sole_length + robot.ankle_x - imp.cop_margin
-    l_toe = 0.5 * robot.sole_length - robot.ankle_x - imp.cop_margin
-    return wrench_.cone_rows(imp.mu_c, l_heel, l_toe, imp.f_min)
+    l_heel, l_toe = wrench_.sole_extent(robot)
+    return wrench_.cone_rows(imp.mu_c, l_heel - imp.cop_margin, l_toe - imp.cop_margin, imp.f_min)
 
 
 def feasible_base_acceleration(imp: Impedance, rows, Lam, a0, h_c):

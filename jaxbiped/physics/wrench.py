@@ -25,6 +25,12 @@ import jax.numpy as jnp
 from jaxbiped.physics import algebra as alg
 
 
+def sole_extent(robot):
+    """(l_heel, l_toe) [m]: how far the sole reaches behind and ahead of the foot's reference point (below the
+    ankle, ``robot.ankle_x`` forward of the sole's centre)."""
+    return 0.5 * robot.sole_length + robot.ankle_x, 0.5 * robot.sole_length - robot.ankle_x
+
+
 def cone_rows(mu, l_heel, l_toe, f_min):
     """The five half-spaces a . w <= b of the feasible wrenches: a list of ((a_Fx, a_Fz, a_My), b), scalars.
     mu: friction coefficient the controller allows; l_heel, l_toe: sole extent behind and ahead of the

@@ -20,6 +20,7 @@ from typing import NamedTuple
 import numpy as np
 
 from jaxbiped import metrics
+from jaxbiped.physics import wrench
 
 EDGE_BAND_M = 0.002
 
@@ -92,7 +93,6 @@ def infeasible(h, robot, tol=1e-6):
     """Which wrenches (..., 3) = (F_x, F_z, M_y) about the foot's reference point a flat sole cannot get
     from a unilateral ground (F_z <= 0, or the centre of pressure x_ref - M_y / F_z off the sole)."""
     h = np.asarray(h)
-    l_heel = 0.5 * float(robot.sole_length) + float(robot.ankle_x)
-    l_toe = 0.5 * float(robot.sole_length) - float(robot.ankle_x)
+    l_heel, l_toe = (float(x) for x in wrench.sole_extent(robot))
     fz, my = h[..., 1], h[..., 2]
     return (fz <= 0.0) | (my > l_heel * fz + tol) | (-my > l_toe * fz + tol)

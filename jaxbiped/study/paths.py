@@ -25,6 +25,12 @@ DERIVED = ("push.phase", "comp.variant")
 _PATH = re.compile(r"^([a-z_][a-z0-9_]*(?:\.[a-zA-Z_][a-zA-Z0-9_]*)*)(?:\[(\d+)\])?$")
 
 
+def phase_start(gp, cycle_step, phase):
+    """``push.phase``'s meaning: the push start [s] at ``phase`` (0..1, array or float) of the gait cycle that
+    begins with step ``cycle_step``: t_hold + t_start + (cycle_step + 2 phase) T."""
+    return float(gp.t_hold + gp.t_start) + cycle_step * float(gp.T) + 2.0 * float(gp.T) * phase
+
+
 def split_unit(name):
     """'push.duration_ms' -> ('push.duration', 1e-3); names without a unit suffix -> (name, 1.0)."""
     base, _, suf = name.rpartition("_")

@@ -32,8 +32,8 @@ from jaxbiped import pipeline
 from jaxbiped.errors import SpecError
 from jaxbiped.params import VARIANTS
 from jaxbiped.study import validate
-from jaxbiped.study.paths import (DERIVED, apply_overrides, check_path, get_path, parse_overrides, read_toml,
-                                  set_path, split_unit, value_to_si)
+from jaxbiped.study.paths import (DERIVED, apply_overrides, check_path, get_path, parse_overrides, phase_start,
+                                  read_toml, set_path, split_unit, value_to_si)
 from jaxbiped.study.validate import number, validate_values
 
 SECTIONS = ("sweep", "defaults", "axis", "ensemble", "boundary")
@@ -368,8 +368,7 @@ def build_params(spec: Spec, cols, sl):
             batched = set_path(batched, "comp.order", order)
         elif p == "push.phase":
             ph = v.astype(float) + perturb.get("push.phase", np.zeros(spec.n_runs))[idx]
-            t0 = float(gp.t_hold + gp.t_start) + spec.cycle_step * float(gp.T)
-            batched = set_path(batched, "push.start", t0 + 2.0 * float(gp.T) * ph)
+            batched = set_path(batched, "push.start", phase_start(gp, spec.cycle_step, ph))
         else:
             batched = set_path(batched, p, v.astype(float) + perturb.get(p, np.zeros(spec.n_runs))[idx])
     for p, noise in perturb.items():

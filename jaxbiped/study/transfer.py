@@ -33,7 +33,7 @@ from jaxbiped.errors import SpecError
 from jaxbiped.params import VARIANTS
 from jaxbiped.physics import algebra as alg
 from jaxbiped.study import contact_quality as cq
-from jaxbiped.study import paper
+from jaxbiped.study import paper, paths
 
 ENGINES = ("jaxbiped", "mujoco")
 DEFAULT_SOLREF = (0.02, 1.0)  # MuJoCo's default contact: timeconst [s], dampratio
@@ -67,7 +67,6 @@ def grid_rows(forces, phases, variants=("none", "quintic"), cycle_step=2, walk_s
         raise SpecError(f"--phases must lie in [0, 1) (a fraction of the gait cycle), got {bad[0]:g}")
     base = pipeline.canonical(pipeline.default_params(), jnp.float64)
     gp = base.gait
-    t0 = float(gp.t_hold + gp.t_start) + cycle_step * float(gp.T)
     rows = {}
     for v in variants:
         if v not in VARIANTS:
@@ -79,7 +78,7 @@ def grid_rows(forces, phases, variants=("none", "quintic"), cycle_step=2, walk_s
                     base, walk_steps=jnp.asarray(float(walk_steps)),
                     comp=dataclasses.replace(base.comp, kind=jnp.asarray(kind), order=jnp.asarray(order)),
                     push=dataclasses.replace(base.push, force=jnp.asarray(float(f)), angle=jnp.asarray(0.0),
-                                             start=jnp.asarray(t0 + 2.0 * float(gp.T) * float(ph)),
+                                             start=jnp.asarray(paths.phase_start(gp, cycle_step, float(ph))),
                                              duration=jnp.asarray(0.2)))
                 rows[f"{v}_F{f:g}_ph{ph:g}"] = pipeline.canonical(p, jnp.float64)
     return rows
