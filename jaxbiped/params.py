@@ -255,6 +255,9 @@ class Impedance:
     the support foot [N]; cop_margin: () how far inside each sole end the support foot's centre of pressure
     must stay [m]; give_way: (3,) weights of the base's x, z, pitch accelerations when they give way to keep
     the support wrench feasible [kg, kg, kg m^2] (docs/controller.md section 9).
+    hold_both: () 1.0 (> 0.5): in the walk's double support, once the landing foot is confirmed, both feet are
+    held and share the wrench the base needs (docs/controller.md section 11); 0.0: the landing foot presses
+    with w_t ramped to f_transfer of the weight (section 5).
     """
 
     M0: jax.Array
@@ -275,6 +278,7 @@ class Impedance:
     f_min: jax.Array
     cop_margin: jax.Array
     give_way: jax.Array
+    hold_both: jax.Array
 
 
 def default_impedance() -> Impedance:
@@ -301,6 +305,7 @@ def default_impedance() -> Impedance:
         f_min=as_float(10.0),
         cop_margin=as_float(0.01),
         give_way=as_float([14.0, 14.0, 0.5]),
+        hold_both=as_float(1.0),
     )
 
 
@@ -501,8 +506,11 @@ class WalkCommand(NamedTuple):
     d: jax.Array  # () ZMP of the support foot minus its sole centre [m] (what the compensator reads)
     ss: jax.Array  # () 1.0 in single support after the load transfer (where the compensator may act), else 0
     h_free: jax.Array  # (3,) wrench (F_x, F_z, M_y) the rigid-foot law asks of the support foot [N, N m]
-    h_req: jax.Array  # (3,) wrench the controller asks of it: h_free moved into the contact wrench cone
-    n_active: jax.Array  # () cone constraints active at h_req (0: h_free was feasible, the base kept its command)
+    #   (with both feet held: of both feet together, about the support foot's reference point)
+    h_req: jax.Array  # (3,) wrench the controller asks of the support foot, within its contact wrench cone
+    h_u_req: jax.Array  # (3,) wrench it asks of the other foot (its measured wrench unless both are held)
+    n_active: jax.Array  # () cone constraints active at the projection (0: h_free was feasible, the base kept its command)
+    both: jax.Array  # () 1.0 where both feet are held (docs/controller.md section 11), else 0
 
 
 class StepOut(NamedTuple):

@@ -16,6 +16,11 @@ Constrained (supporting) leg c, unconstrained leg u, base a_0 = qdd[:3] (x, z, p
   poses, docs/controller.md section 1), then tau_c from Eq. (1). With the same h, forward dynamics then returns a_0 = a_0,des
   exactly (tested at round-off). The push is not measured: it is the disturbance.
 
+Double support in the walk (``imp.hold_both``, the default): once the landing foot is confirmed, both feet are
+held and the wrench the base needs is shared between them by the lever rule (``wrench.distribute``), the
+landing foot's share rising to f_transfer by the switch (docs/controller.md section 11). Otherwise (before
+the confirmation, the last step's double support, the transitions, or hold_both = 0):
+
 Weight in double support: the pressing force of the unconstrained foot is w = max(w_t, lever share), where the
 lever share is the load that puts the reference's point-mass ZMP x_ref - xdd_ref/omega^2 between the feet
 (lever rule). During the GCIPM's own double support the ZMP sits at the support foot and the share is 0, so
@@ -46,11 +51,14 @@ from jaxbiped.physics import kinematics as kin_
 
 
 class Support(NamedTuple):
-    """What the controller asked of the support foot: h_free (3,) the rigid-foot law's wrench, h_req (3,) the
-    feasible wrench it asks instead (= h_free when feasible), active () the cone constraints active at h_req."""
+    """What the controller asked of the ground: h_free (3,) the rigid-foot law's wrench (of the support foot;
+    with both feet held, of both together, about the support foot's reference point), h_req (3,) the feasible
+    wrench the support foot is asked for instead, h_u_req (3,) the wrench the other foot is asked for (its
+    measured wrench unless both feet are held), active () the cone constraints active at the projection."""
 
     h_free: jax.Array
     h_req: jax.Array
+    h_u_req: jax.Array
     active: jax.Array
 
 
@@ -101,6 +109,19 @@ def support_torque(part: dynamics.Partition, a0, qdd_u, J_c, Jdqd_c, h_u, xdd_c=
     return tau_c, h_c
 
 
+def held_torque(part: dynamics.Partition, a0, J_u, Jdqd_u, h_u, xdd_u):
+    """The unconstrained leg's torque when its foot is held like the support foot (both feet held in the
+    walk's double support): the foot's task acceleration xdd_u (3 scalars) fixes
+    qdd_u = J_leg^-1 (xdd_u - J_base a0 - Jdot qd), and Eq. (2) with the foot's wrench h_u (3 scalars: what
+    the foot is to get from the ground) gives tau_u = H_u qdd_u + G_u a0 + D_u h_u + n_u. Returns (tau_u,
+    qdd_u), 3 scalars each."""
+    Jb = [[J_u[i][j] for j in range(3)] for i in range(3)]
+    Jl = [[J_u[i][3 + j] for j in range(3)] for i in range(3)]
+    qdd_u = alg.stage(alg.solve3(Jl, [xdd_u[i] - alg.dot(Jb[i], a0) - Jdqd_u[i] for i in range(3)]))
+    tau_u = alg.vadd(alg.matvec(part.H_u, qdd_u), alg.matvec(part.G_u, a0), alg.matvec(part.D_u, h_u), part.n_u)
+    return tau_u, qdd_u
+
+
 def support_wrench_map(part: dynamics.Partition, J_c, J_u):
     """Lam (3 x 3 scalars): how the wrench the support foot must get changes with the base acceleration,
     h_c(a0 + da) = h_c(a0) + Lam da, with both feet's task accelerations held (the constrained foot's, and the
@@ -119,12 +140,28 @@ def support_wrench_map(part: dynamics.Partition, J_c, J_u):
     return [[cols[k][i] for k in range(3)] for i in range(3)]
 
 
-def sole_cone(imp: Impedance, robot):
-    """The contact wrench cone the controller asks the support foot to stay in (``wrench.cone_rows``): the
-    controller's friction ``imp.mu_c``, the sole's extent about the ankle less ``imp.cop_margin`` at each end,
-    normal force at least ``imp.f_min``."""
+def sole_limits(imp: Impedance, robot):
+    """(mu, l_heel, l_toe, f_min): what the controller asks of a loaded foot: the controller's friction
+    ``imp.mu_c``, the sole's extent about the foot's reference point less ``imp.cop_margin`` at each end [m],
+    normal force at least ``imp.f_min`` [N]."""
     l_heel, l_toe = wrench_.sole_extent(robot)
-    return wrench_.cone_rows(imp.mu_c, l_heel - imp.cop_margin, l_toe - imp.cop_margin, imp.f_min)
+    return imp.mu_c, l_heel - imp.cop_margin, l_toe - imp.cop_margin, imp.f_min
+
+
+def sole_cone(imp: Impedance, robot):
+    """The contact wrench cone of ``sole_limits`` (``wrench.cone_rows``) the support foot must stay in."""
+    return wrench_.cone_rows(*sole_limits(imp, robot))
+
+
+def share_bounds(imp: Impedance, weight, u_ds):
+    """(lo, hi): the share of the load the unconstrained foot may take when both feet are held in the walk's
+    double support (``wrench.distribute``; weight [N]). The landing foot keeps at least the paper's target
+    weight w_t (above f_confirm, so the hold, which starts once the landing foot carries f_confirm, does not
+    chatter), the support foot at least f_min. Over the last ``transfer_window`` fraction of the double
+    support (u_ds: () its elapsed fraction) lo rises (C1 smoothstep) to ``f_transfer``, so the load is on the
+    new support foot when the support switches (docs/controller.md section 11)."""
+    u = jnp.clip((u_ds - 1.0) / imp.transfer_window + 1.0, 0.0, 1.0)
+    return jnp.maximum(imp.w_t / weight, imp.f_transfer * u * u * (3.0 - 2.0 * u)), 1.0 - imp.f_min / weight
 
 
 def feasible_base_acceleration(imp: Impedance, rows, Lam, a0, h_c):
@@ -175,22 +212,30 @@ def pressing_force(imp: Impedance, weight, walking, in_ds, u_ds, x_c, x_u, p_ref
 
 
 def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_ref, w_press,
-                      force_press=0.0, blk=None, feet=None):
+                      force_press=0.0, blk=None, feet=None, both=None, bounds=(0.0, 1.0)):
     """Joint torques (6,) [N m] ordered as q[3:] (left hip, knee, ankle, right hip, knee, ankle).
 
     support: () 0.0 left constrained / 1.0 right constrained; h: (2, 3) measured wrenches on the feet
     (F_x, F_z, M_y about the foot reference points); base_ref: (x0, xd0, xdd0) each (3,);
     foot_ref: (x, xd, xdd) each (2, 3) for both feet; w_press: () force the unconstrained foot presses with
     while on the ground [N] (see ``pressing_force``). blk, feet: ``dynamics.blocks_s`` and
-    ``kinematics.feet_s`` at (q, qd) (arrays or nested lists) if already computed. Also returns the base
-    acceleration command a0 (3,) after it gave way to the contact (``feasible_base_acceleration``) and
-    ``Support``. Computed entry by entry (``jaxbiped.physics.algebra``)."""
+    ``kinematics.feet_s`` at (q, qd) (arrays or nested lists) if already computed.
+
+    both: () bool or None (False): hold both feet (the walk's double support, docs/controller.md section 11).
+    The unconstrained foot is then commanded to stand still like the support foot instead of following its
+    impedance law; the wrench both feet must give together is made feasible for the pair
+    (``wrench.pair_cone_rows``) and shared between them (``wrench.distribute``, the unconstrained foot's share
+    in ``bounds`` = (lo, hi)), and each leg's torque is the one that asks its foot for its share.
+
+    Also returns the base acceleration command a0 (3,) after it gave way to the contact
+    (``feasible_base_acceleration``) and ``Support``. Computed entry by entry (``jaxbiped.physics.algebra``)."""
     if blk is None:
         blk = dynamics.blocks_s(robot, q, qd)
     if feet is None:
         feet = kin_.feet_s(robot, q, qd)
     part = alg.stage(dynamics.partition_s(blk, feet, support))
     right = support > 0.5
+    both = False if both is None else both
 
     def pick_u(x):
         return alg.where(right, alg.unstack(x[0]), alg.unstack(x[1]))
@@ -203,25 +248,40 @@ def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_r
     h_u = pick_u(h)
     a0, h_u = alg.stage((a0, h_u))
     J_u, J_c = pick_u(feet.J), pick_c(feet.J)
+    # a foot held still: its velocity on the compliant ground is damped out
+    hold = lambda xd: [-imp.foot_damping[i] * xd[i] for i in range(3)]  # noqa: E731
+    xdd_c, xdd_u = hold(pick_c(feet.xd)), hold(pick_u(feet.xd))
 
-    def legs(a0):
+    def legs(a0, h_in):
+        # h_in: the unconstrained foot's wrench the support law counts on (measured, or its share when held)
         tau_u, qdd_u = swing_torque(imp, part, (pick_u(feet.x), pick_u(feet.xd)), J_u, pick_u(feet.Jdqd), h_u,
                                     pick_u(foot_ref[0]), pick_u(foot_ref[1]), pick_u(foot_ref[2]), a0, w_press,
                                     force_press)
-        # the support foot is commanded to stand still: its velocity on the compliant ground is damped out
-        xd_c = pick_c(feet.xd)
-        xdd_c = [-imp.foot_damping[i] * xd_c[i] for i in range(3)]
-        tau_c, h_c = support_torque(part, a0, qdd_u, J_c, pick_c(feet.Jdqd), h_u, xdd_c)
-        return tau_u, tau_c, h_c
+        tau_h, qdd_h = held_torque(part, a0, J_u, pick_u(feet.Jdqd), h_in, xdd_u)
+        qdd_u = alg.where(both, qdd_h, qdd_u)
+        tau_c, h_c = support_torque(part, a0, qdd_u, J_c, pick_c(feet.Jdqd), h_in, xdd_c)
+        return alg.where(both, tau_h, tau_u), tau_c, h_c
 
-    # the rigid-foot law asks the support foot for h_free; where the ground cannot give it, the base gives way
-    _, _, h_free = legs(a0)
+    # The rigid-foot law asks the support foot for h_free (with both feet held: both feet together, the other
+    # foot's wrench counted as 0); where the ground cannot give it, the base gives way.
+    zero = [jnp.zeros_like(h_u[0])] * 3
+    _, _, h_free = legs(a0, alg.where(both, zero, h_u))
+    h_free = alg.stage(h_free)
     Lam = alg.stage(support_wrench_map(part, J_c, J_u))
-    a0, h_c, active = feasible_base_acceleration(imp, sole_cone(imp, robot), Lam, a0, alg.stage(h_free))
-    tau_u, tau_c, _ = legs(alg.stage(a0))
+    mu, l_heel, l_toe, f_min = sole_limits(imp, robot)
+    x_c, x_u = pick_c(feet.x), pick_u(feet.x)
+    r_x, r_z = x_u[0] - x_c[0], x_u[1] - x_c[1]
+    lo, hi = bounds
+    rows_pair = wrench_.pair_cone_rows(mu, l_heel, l_toe, f_min, r_x, lo, hi, r_z)
+    rows = [(tuple(alg.where(both, list(a2), list(a1))), alg.where(both, b2, b1))
+            for (a1, b1), (a2, b2) in zip(sole_cone(imp, robot), rows_pair)]
+    a0, h_star, active = feasible_base_acceleration(imp, rows, Lam, a0, h_free)
+    _, h_share_u = wrench_.distribute(h_star, r_x, l_heel, l_toe, lo, hi, r_z)
+    h_in = alg.stage(alg.where(both, h_share_u, h_u))
+    tau_u, tau_c, h_c = legs(alg.stage(a0), h_in)
     tau_u, tau_c = alg.stage((tau_u, tau_c))
     tau = alg.where(right, tau_u + tau_c, tau_c + tau_u)
-    return jnp.stack(tau), jnp.stack(a0), Support(jnp.stack(h_free), jnp.stack(h_c), active)
+    return jnp.stack(tau), jnp.stack(a0), Support(jnp.stack(h_free), jnp.stack(h_c), jnp.stack(h_in), active)
 
 
 def pd_controller(params: Params, state: State):
@@ -299,11 +359,17 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     w_press = pressing_force(params.imp, robot.total_mass * robot.gravity, ref.phase.walking & ~last_ds,
                                         ref.phase.support == 0, u_ds, x_c, x_u, p_ref, ref.phase.tau,
                                         w_min=jnp.where(stop_front, 0.0, params.imp.w_t))
+    # Both feet held in the walk's double support (imp.hold_both), once the landing foot carries f_confirm;
+    # the share it may take rises to f_transfer by the switch (docs/controller.md section 11).
+    weight = robot.total_mass * robot.gravity
+    fz_u = jnp.where(right, wrench[0][1], wrench[1][1])
+    both = (params.imp.hold_both > 0.5) & ref.phase.walking & in_ds & ~last_ds & (fz_u > params.imp.f_confirm)
     tau, a0, sup = impedance_control(robot, params.imp, state.q, state.qd, support, wrench, base_ref,
                                      foot_ref, w_press, force_press=in_ds.astype(w_press.dtype), blk=blk,
-                                     feet=feet)
+                                     feet=feet, both=both, bounds=share_bounds(params.imp, weight, u_ds))
     return tau, support, WalkCommand(base_ref[0], a0, support, cs.u, cs.udd, cs.mode, d, ss.astype(a0.dtype),
-                                     sup.h_free, sup.h_req, jnp.asarray(sup.active, a0.dtype))
+                                     sup.h_free, sup.h_req, sup.h_u_req, jnp.asarray(sup.active, a0.dtype),
+                                     both.astype(a0.dtype))
 
 
 class Control(NamedTuple):
@@ -332,7 +398,7 @@ def control(kind, dt, params: Params, state: State, feet, blk, wrench, cs: CompS
         tau, kd = pd_controller(params, state)
         z = jnp.zeros_like(q[0])  # (shapes built from q's entries: also right for a batch-last step)
         z3 = alg.stack([0.0] * 3, z)
-        cmd = WalkCommand(z3, z3, state.support, z, z, z, d, ss.astype(q.dtype), z3, z3, z)
+        cmd = WalkCommand(z3, z3, state.support, z, z, z, d, ss.astype(q.dtype), z3, z3, z3, z, z)
         support = state.support
     else:
         tau, support, cmd = walk_controller(params, state, feet, alg.unstack(h_filt, trailing), cs, d, ss, ref, blk)

@@ -47,9 +47,11 @@ def violation(w, rows):
     return functools.reduce(jnp.maximum, [alg.dot(a, w) - b for a, b in rows])
 
 
-# Every set of at most 3 of the 5 rows that can be active together, except the two that are singular for any
-# parameters: {F_z, both friction rows} and {F_z, both centre-of-pressure rows} (none of their rows has an
-# M_y, resp. an F_x, component). 24 sets.
+# Every set of at most 3 of the 5 rows that can be active together, except the two that are singular for a
+# sole's rows: {F_z, both friction rows} and {F_z, both centre-of-pressure rows} (none of their rows has an
+# M_y, resp. an F_x, component). 24 sets. Two feet's rows (``pair_cone_rows``) with a height difference give
+# the centre-of-pressure rows a small F_x component; the second set is then the cone's apex at the least
+# normal force, far from any wrench a standing robot needs, and is left out too.
 ACTIVE_SETS = [s for k in range(4) for s in itertools.combinations(range(5), k) if s not in ((0, 1, 2), (0, 3, 4))]
 
 
@@ -111,3 +113,52 @@ def project(w_d, rows, weights=(1.0, 1.0, 1.0), tol=None, metric_inv=None):
         best_cost = jnp.where(better, cost, best_cost)
         best_k = jnp.where(better, float(len(S)), best_k)
     return best_w, best_k
+
+
+def transport(w, r):
+    """The wrench w = (F_x, F_z, M_y) about a point moved to a point r = (r_x, r_z) [m] behind it (w about
+    p + r expressed about p): the same forces, M_y + r_z F_x - r_x F_z (the contact model's convention)."""
+    return [w[0], w[1], w[2] + r[1] * w[0] - r[0] * w[1]]
+
+
+def distribute(w, r_x, l_heel, l_toe, lo, hi, r_z=0.0):
+    """Share a total ground wrench w = (F_x, F_z, M_y) about foot c's reference point between foot c and a
+    foot u whose reference point is r_x [m] ahead of it (behind for r_x < 0) and r_z [m] above it, both flat
+    with the same sole [-l_heel, l_toe] about its reference point (docs/controller.md section 11).
+
+    The lever rule: foot u takes the share alpha of both forces that puts the two feet's forces' centre of
+    pressure at w's, alpha = p / r_x with p = -M_y / F_z, clipped to [lo, hi] (0 <= lo <= hi <= 1); whatever
+    moment the clipped lever leaves goes to foot c's ankle up to its sole's end, the rest to foot u's. Both
+    feet's forces keep w's friction ratio. Where w lies in ``pair_cone_rows(mu, l_heel, l_toe, f_min, r_x, lo,
+    hi)`` both wrenches are in their sole's cone (with normal forces of at least lo and 1 - hi of F_z) and add
+    up to w (``transport``); otherwise the moment each foot gets is clipped at its sole's end and the sum falls
+    short. Returns (w_c, w_u), each 3 scalars about its own foot's reference point."""
+    fx, fz, my = w
+    safe_fz = jnp.where(fz > 1e-6, fz, 1e-6)
+    side = jnp.abs(r_x) > 1e-4  # feet side by side: no lever
+    safe_r = jnp.where(side, r_x, 1e-4)
+    alpha = jnp.clip(jnp.where(side, -my / safe_fz / safe_r, 0.5), lo, hi)
+    fu = [alpha * fx, alpha * fz]
+    fc = [fx - fu[0], fz - fu[1]]
+    # the moment left for the ankles once u's forces act at its reference point (a pure moment is the same
+    # about either foot's point)
+    m_res = my - r_z * fu[0] + r_x * fu[1]
+    m_c = jnp.clip(m_res, -l_toe * fc[1], l_heel * fc[1])
+    m_u = jnp.clip(m_res - m_c, -l_toe * fu[1], l_heel * fu[1])
+    return [fc[0], fc[1], m_c], [fu[0], fu[1], m_u]
+
+
+def pair_cone_rows(mu, l_heel, l_toe, f_min, r_x, lo, hi, r_z=0.0):
+    """The wrenches about foot c's reference point that two flat feet, foot u's reference point r_x [m] ahead
+    and r_z [m] above, can give together when foot u takes a share in [lo, hi] of the forces
+    (``distribute``): friction mu, a normal force of at least f_min [N], and the moment the ankles must carry
+    once the forces act at the feet's reference points, M_y + alpha (r_x F_z - r_z F_x), within the two soles'
+    reach [-l_toe F_z, l_heel F_z] for some share alpha. With r_z = 0 the centre of pressure lies between
+    lo r_x - l_heel and hi r_x + l_toe (for r_x >= 0; the other way round for r_x < 0); the feet's height
+    difference (millimetres on the ground) is taken as too small to change the sign of r_x F_z - r_z F_x.
+    The five rows of ``cone_rows``, with the reach widened."""
+    a_lo = jnp.where(r_x >= 0.0, lo, hi)  # the share at the heel-side end of the reach
+    a_hi = jnp.where(r_x >= 0.0, hi, lo)
+    rows = cone_rows(mu, l_heel, l_toe, f_min)
+    return rows[:3] + [((-a_lo * r_z, a_lo * r_x - l_heel, 1.0), 0.0),
+                       ((a_hi * r_z, -l_toe - a_hi * r_x, -1.0), 0.0)]

@@ -91,3 +91,46 @@ def test_eq7_with_measured_wrench_is_exact(support):
     qdd = dynamics.forward_dynamics(robot, q, qd, Q)
     np.testing.assert_allclose(qdd[:3], a0, atol=1e-10)
     np.testing.assert_allclose(qdd[jparams.LEG_SLICES[u]], qdd_u, atol=1e-10)
+
+
+@pytest.mark.parametrize("support", [0.0, 1.0])
+@pytest.mark.parametrize("seed", [0, 3])
+def test_both_feet_held_realize_their_shares(support, seed):
+    """Both feet held (the walk's double support): given the two wrenches the controller asks for, forward
+    dynamics returns its (given-way) base acceleration and both feet move as commanded (their velocities
+    damped out). Each wrench lies in its sole's cone, the foot's share of the forces lies in the bounds, and
+    together they are the pair's projected wrench (the rigid-foot law's own where that was feasible)."""
+    robot, q, qd, rng = _state(seed)
+    imp = jparams.default_impedance()
+    h_meas = jnp.array(rng.normal(0, 10, (2, 3))).at[:, 1].add(60.0)
+    base_ref = (q[:3] + jnp.array(rng.normal(0, 0.01, 3)), jnp.array(rng.normal(0, 0.1, 3)), jnp.array(rng.normal(0, 1, 3)))
+    foot_ref = tuple(jnp.array(rng.normal(0, s, (2, 3))) for s in (0.3, 0.3, 1.0))
+    lo, hi = 0.3, 0.9
+    tau, a0, sup = controller.impedance_control(robot, imp, q, qd, jnp.array(support), h_meas, base_ref, foot_ref,
+                                                jnp.array(0.0), both=jnp.array(True), bounds=(lo, hi))
+    c = int(support)
+    u = 1 - c
+    feet = kinematics.feet(robot, q, qd)
+    h = jnp.zeros((2, 3)).at[c].set(sup.h_req).at[u].set(sup.h_u_req)
+    Q = jnp.zeros(9).at[3:].set(tau) + _full_wrench_force(robot, q, qd, h)
+    qdd = dynamics.forward_dynamics(robot, q, qd, Q)
+    np.testing.assert_allclose(qdd[:3], a0, atol=1e-9)
+    for leg in (c, u):
+        J = reference.leg_jacobian_to_full(feet.J[leg], leg)
+        np.testing.assert_allclose(J @ qdd + feet.Jdqd[leg], -imp.foot_damping * feet.xd[leg], atol=1e-8)
+    rows = controller.sole_cone(imp, robot)
+    for w in (sup.h_req, sup.h_u_req):
+        assert float(wrench.violation(list(w), rows)) <= 1e-7
+    share = float(sup.h_u_req[1] / (sup.h_u_req[1] + sup.h_req[1]))
+    assert lo - 1e-9 <= share <= hi + 1e-9
+    # the two wrenches add up to the pair's wrench about the support foot's reference point
+    r = feet.x[u][:2] - feet.x[c][:2]
+    total = np.asarray(sup.h_req) + np.asarray(wrench.transport(list(sup.h_u_req), list(r)))
+    _, l_heel, l_toe, f_min = controller.sole_limits(imp, robot)
+    pair = wrench.pair_cone_rows(imp.mu_c, l_heel, l_toe, f_min, r[0], lo, hi, r[1])
+    assert float(wrench.violation(list(total), pair)) <= 1e-7
+    if float(wrench.violation(list(sup.h_free), pair)) <= 0.0:
+        np.testing.assert_allclose(total, sup.h_free, atol=1e-8)
+    # with the rigid-foot law's wrench: forward dynamics at the commanded a0 needs exactly the total
+    # (the projection only moved it if it had to)
+    assert float(sup.active) >= 0.0

@@ -123,3 +123,54 @@ def test_full_metric_projection_is_the_nearest_point(seed):
     fd = np.stack([(np.asarray(f(jnp.asarray(w + h * e))) - np.asarray(f(jnp.asarray(w - h * e)))) / (2 * h)
                    for e in np.eye(3)], 1)
     np.testing.assert_allclose(J, fd, atol=1e-5)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_distribution_gives_both_feet_feasible_wrenches_adding_up_to_the_total(seed):
+    """``distribute``: for totals in the pair's cone, both feet's wrenches are in their soles' cones, foot u's
+    share of the normal force is in [lo, hi], and they add up to the total about foot c's point (exactly);
+    for totals outside it, each foot still gets a wrench of its sole (clipped moments)."""
+    rng = np.random.default_rng(seed)
+    l_heel, l_toe, mu = 0.08, 0.12, 0.6
+    for r_x in (0.15, -0.12, 0.0):
+        lo, hi = 0.2, 0.85
+        pair = wrench.pair_cone_rows(mu, l_heel, l_toe, 0.0, r_x, lo, hi)
+        fz = rng.uniform(20.0, 200.0, 400)
+        fx = rng.uniform(-0.8, 0.8, 400) * fz
+        p = rng.uniform(-0.25, 0.35, 400)  # centre of pressure about c
+        w = [jnp.asarray(fx), jnp.asarray(fz), jnp.asarray(-p * fz)]
+        w_c, w_u = wrench.distribute(w, r_x, l_heel, l_toe, lo, hi)
+        total = np.asarray(w_c) + np.asarray(wrench.transport(w_u, [r_x, 0.0]))
+        inside = np.asarray(wrench.violation(w, pair)) <= 0.0
+        assert inside.sum() > 50 and (~inside).sum() > 50
+        np.testing.assert_allclose(total[:, inside], np.asarray(w)[:, inside], atol=1e-9, rtol=1e-12)
+        share = np.asarray(w_u[1]) / np.asarray(w[1])
+        assert np.all(share >= lo - 1e-12) and np.all(share <= hi + 1e-12)
+        for f, rows in ((w_c, wrench.cone_rows(mu, l_heel, l_toe, 0.0)), (w_u, wrench.cone_rows(mu, l_heel, l_toe, 0.0))):
+            v = np.asarray(wrench.violation(f, rows))
+            friction_ok = np.abs(fx) <= mu * fz
+            assert np.all(v[friction_ok] <= 1e-9)
+        # outside the cone: the shortfall is in the moment only
+        np.testing.assert_allclose(total[:2], np.asarray(w)[:2], rtol=1e-12, atol=1e-9)
+
+
+def test_pair_cone_is_what_two_sole_cones_can_give():
+    """The pair's cone against brute force: a total whose centre of pressure lies just inside the reach
+    (lo r_x - l_heel .. hi r_x + l_toe) has a split, one just outside has none (grid over shares and
+    moments)."""
+    l_heel, l_toe, r_x, lo, hi = 0.08, 0.12, 0.15, 0.25, 0.8
+    rows_pair = wrench.pair_cone_rows(0.6, l_heel, l_toe, 0.0, r_x, lo, hi)
+    fz = 100.0
+
+    def splittable(p):
+        for a in np.linspace(lo, hi, 111):
+            # CoP of the pair = (1-a) p_c + a (r_x + p_u) with p_c in [-l_heel, l_toe], p_u too
+            reach_lo = (1 - a) * -l_heel + a * (r_x - l_heel)
+            reach_hi = (1 - a) * l_toe + a * (r_x + l_toe)
+            if reach_lo - 1e-12 <= p <= reach_hi + 1e-12:
+                return True
+        return False
+
+    for p in (lo * r_x - l_heel + 1e-3, hi * r_x + l_toe - 1e-3, lo * r_x - l_heel - 1e-3, hi * r_x + l_toe + 1e-3):
+        inside = float(wrench.violation([0.0, fz, -p * fz], rows_pair)) <= 0.0
+        assert inside == splittable(p)

@@ -112,7 +112,7 @@ def _hetero_batch(n):
     for path, rel in [("robot.m_seg", 0.1), ("robot.m_base", 0.1), ("robot.l_shank", 0.02), ("gait.T", 0.05),
                       ("ground.k_n", 0.3), ("ground.mu", 0.2), ("imp.Ku", 0.1)]:
         vary(path, rel)
-    pb = paths.set_path(pb, "push.force", jnp.asarray(np.linspace(0.0, 60.0, n)))
+    pb = paths.set_path(pb, "push.force", jnp.asarray(np.linspace(0.0, 90.0, n)))
     pb = paths.set_path(pb, "push.start", jnp.asarray(np.linspace(1.5, 1.7, n)))
     pb = paths.set_path(pb, "comp.kind", jnp.asarray(np.arange(n) % 3, float))
     pb = paths.set_path(pb, "comp.order", jnp.asarray(np.where(np.arange(n) % 2, 3.0, 5.0)))
@@ -135,13 +135,15 @@ def test_batch_last_evaluate_equals_vmapped_evaluate():
     ref = jax.jit(jax.vmap(lambda p, s: metrics.evaluate(cfg, p, s)))(pb, s0)
     got = jax.jit(lambda p, s: metrics.evaluate_batch(cfg, p, s))(pb, s0)
     assert bool(np.any(np.asarray(ref.fell))) and not bool(np.all(np.asarray(ref.fell)))  # a mixed batch
+    # atol 1e-9 (a nanometre, a nanosecond): the two programs round differently, and the falling run's minimum
+    # margin amplifies it to ~1e-10 (a layout error changes values at the millimetre scale)
     for k in ref._fields:
         np.testing.assert_allclose(np.asarray(getattr(got, k), float), np.asarray(getattr(ref, k), float),
-                                   rtol=1e-9, atol=1e-12, err_msg=k)
+                                   rtol=1e-9, atol=1e-9, err_msg=k)
     # a batch of one (the benchmark's batch 1): (batch,) = (1,) broadcasts with anything, so only values tell
     one = jax.tree_util.tree_map(lambda x: x[3:4], (pb, s0))
     got1 = jax.jit(lambda p, s: metrics.evaluate_batch(cfg, p, s))(*one)
     for k in ref._fields:
         assert np.shape(getattr(got1, k)) == (1,), k
         np.testing.assert_allclose(np.asarray(getattr(got1, k), float), np.asarray(getattr(ref, k), float)[3:4],
-                                   rtol=1e-9, atol=1e-12, err_msg=k)
+                                   rtol=1e-9, atol=1e-9, err_msg=k)

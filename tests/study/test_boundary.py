@@ -87,7 +87,7 @@ name = "push.phase"
 values = [0.1, 0.25, 0.35]
 [boundary]
 name = "push.force"
-range = [6.0, 38.0]
+range = [6.0, 56.0]
 tolerance = 1.0
 """
 
@@ -102,7 +102,7 @@ def test_simulator_boundary_agrees_with_a_fine_grid_and_compiles_once(tmp_path, 
     ev = runner.Evaluator(spec, cols, runner.check(spec, cols), progress=False)
     probe = boundary._evaluator_probe(spec, ev, cols)
     res = boundary.search(spec, probe, progress=False)
-    grid = np.arange(6.0, 38.0 + 1e-9, 1.0)  # a grid at the tolerance, through the same compiled program
+    grid = np.arange(6.0, 56.0 + 1e-9, 1.0)  # a grid at the tolerance, through the same compiled program
     ok = np.stack([probe(np.full(3, f))[0] > 0.5 for f in grid], 1)  # (points, forces)
     assert len(compiles) == 1
     for i in range(3):

@@ -23,8 +23,8 @@ def study():
 
 def test_no_infeasible_wrench_is_requested_and_contact_stays_clean(study):
     """Through the push and two support switches, in every case: the controller never asks the support foot
-    for a wrench the ground cannot give (F_z <= 0 or the centre of pressure off the sole), although the
-    rigid-foot law alone would have at switches; and the contact meets issue 18's targets (loaded soles tilt
+    (nor, with both feet held in double support, the other foot) for a wrench the ground cannot give (F_z <= 0
+    or the centre of pressure off the sole), although the rigid-foot law alone would have at switches; and the contact meets issue 18's targets (loaded soles tilt
     < 0.05 rad, support ZMP within 2 mm of a sole end <= 5 ms per stance, slide < 5 mm per stance, peak normal
     force < 3 body weights)."""
     robot = jax.tree_util.tree_map(lambda x: x[0], study["params"].robot)
@@ -33,7 +33,10 @@ def test_no_infeasible_wrench_is_requested_and_contact_stays_clean(study):
     for i, name in enumerate(reproduce.CASES):
         o = jax.tree_util.tree_map(lambda x: x[i], out)
         assert not np.any(contact_quality.infeasible(o.cmd.h_req, robot)), name
-        free_bad += int(np.sum(contact_quality.infeasible(o.cmd.h_free, robot)))
+        held = np.asarray(o.cmd.both) > 0.5  # both feet held in double support: the other foot's share too
+        assert held.sum() > 100, name
+        assert not np.any(contact_quality.infeasible(o.cmd.h_u_req[held], robot)), name
+        free_bad += int(np.sum(contact_quality.infeasible(o.cmd.h_free[~held], robot)))
         q = contact_quality.summary(contact_quality.from_stepout(o), robot)
         assert not study["metrics"].fell[i], name
         assert q["max_sole_tilt_rad"] < 0.05 and q["zmp_on_edge_s"] <= 0.005 and q["max_slide_m"] < 0.005, (name, q)

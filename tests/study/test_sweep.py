@@ -290,7 +290,7 @@ name = "comp.variant"
 values = ["none", "cubic", "quintic", "ref9"]
 [[axis]]
 name = "push.force"
-values = [0.0, 60.0]
+values = [0.0, 100.0]
 """
 
 
