@@ -154,14 +154,17 @@ def sole_cone(imp: Impedance, robot):
 
 
 def share_bounds(imp: Impedance, weight, u_ds):
-    """(lo, hi): the share of the load the unconstrained foot may take when both feet are held in the walk's
-    double support (``wrench.distribute``; weight [N]). The landing foot keeps at least the paper's target
-    weight w_t (above f_confirm, so the hold, which starts once the landing foot carries f_confirm, does not
-    chatter), the support foot at least f_min. Over the last ``transfer_window`` fraction of the double
-    support (u_ds: () its elapsed fraction) lo rises (C1 smoothstep) to ``f_transfer``, so the load is on the
+    """(lo, hi, back): the share of the load the unconstrained foot may take when both feet are held in the
+    walk's double support (``wrench.distribute``; weight [N]), and how much of the support foot's sole behind
+    the lever's end the feet's centre of pressure may use (``wrench.pair_cone_rows``). The landing foot keeps
+    at least the paper's target weight w_t (above f_confirm, so the hold, which starts once the landing foot
+    carries f_confirm, does not chatter), the support foot at least f_min. Over the last ``transfer_window``
+    fraction of the double support (u_ds: () its elapsed fraction) the transfer s rises (C1 smoothstep) from 0
+    to 1: lo rises to ``f_transfer`` and back falls to 0, so the load and the centre of pressure are on the
     new support foot when the support switches (docs/controller.md section 11)."""
     u = jnp.clip((u_ds - 1.0) / imp.transfer_window + 1.0, 0.0, 1.0)
-    return jnp.maximum(imp.w_t / weight, imp.f_transfer * u * u * (3.0 - 2.0 * u)), 1.0 - imp.f_min / weight
+    s = u * u * (3.0 - 2.0 * u)
+    return jnp.maximum(imp.w_t / weight, imp.f_transfer * s), 1.0 - imp.f_min / weight, 1.0 - s
 
 
 def feasible_base_acceleration(imp: Impedance, rows, Lam, a0, h_c):
@@ -212,7 +215,7 @@ def pressing_force(imp: Impedance, weight, walking, in_ds, u_ds, x_c, x_u, p_ref
 
 
 def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_ref, w_press,
-                      force_press=0.0, blk=None, feet=None, both=None, bounds=(0.0, 1.0)):
+                      force_press=0.0, blk=None, feet=None, both=None, bounds=(0.0, 1.0, 1.0)):
     """Joint torques (6,) [N m] ordered as q[3:] (left hip, knee, ankle, right hip, knee, ankle).
 
     support: () 0.0 left constrained / 1.0 right constrained; h: (2, 3) measured wrenches on the feet
@@ -224,8 +227,9 @@ def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_r
     both: () bool or None (False): hold both feet (the walk's double support, docs/controller.md section 11).
     The unconstrained foot is then commanded to stand still like the support foot instead of following its
     impedance law; the wrench both feet must give together is made feasible for the pair
-    (``wrench.pair_cone_rows``) and shared between them (``wrench.distribute``, the unconstrained foot's share
-    in ``bounds`` = (lo, hi)), and each leg's torque is the one that asks its foot for its share.
+    (``wrench.pair_cone_rows``, its reach's far end scaled by back) and shared between them
+    (``wrench.distribute``, the unconstrained foot's share in [lo, hi]), with ``bounds`` = (lo, hi, back)
+    (``share_bounds``), and each leg's torque is the one that asks its foot for its share.
 
     Also returns the base acceleration command a0 (3,) after it gave way to the contact
     (``feasible_base_acceleration``) and ``Support``. Computed entry by entry (``jaxbiped.physics.algebra``)."""
@@ -271,8 +275,8 @@ def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_r
     mu, l_heel, l_toe, f_min = sole_limits(imp, robot)
     x_c, x_u = pick_c(feet.x), pick_u(feet.x)
     r_x, r_z = x_u[0] - x_c[0], x_u[1] - x_c[1]
-    lo, hi = bounds
-    rows_pair = wrench_.pair_cone_rows(mu, l_heel, l_toe, f_min, r_x, lo, hi, r_z)
+    lo, hi, back = bounds
+    rows_pair = wrench_.pair_cone_rows(mu, l_heel, l_toe, f_min, r_x, lo, hi, r_z, back)
     rows = [(tuple(alg.where(both, list(a2), list(a1))), alg.where(both, b2, b1))
             for (a1, b1), (a2, b2) in zip(sole_cone(imp, robot), rows_pair)]
     a0, h_star, active = feasible_base_acceleration(imp, rows, Lam, a0, h_free)

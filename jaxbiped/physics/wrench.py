@@ -148,7 +148,7 @@ def distribute(w, r_x, l_heel, l_toe, lo, hi, r_z=0.0):
     return [fc[0], fc[1], m_c], [fu[0], fu[1], m_u]
 
 
-def pair_cone_rows(mu, l_heel, l_toe, f_min, r_x, lo, hi, r_z=0.0):
+def pair_cone_rows(mu, l_heel, l_toe, f_min, r_x, lo, hi, r_z=0.0, back=1.0):
     """The wrenches about foot c's reference point that two flat feet, foot u's reference point r_x [m] ahead
     and r_z [m] above, can give together when foot u takes a share in [lo, hi] of the forces
     (``distribute``): friction mu, a normal force of at least f_min [N], and the moment the ankles must carry
@@ -156,9 +156,14 @@ def pair_cone_rows(mu, l_heel, l_toe, f_min, r_x, lo, hi, r_z=0.0):
     reach [-l_toe F_z, l_heel F_z] for some share alpha. With r_z = 0 the centre of pressure lies between
     lo r_x - l_heel and hi r_x + l_toe (for r_x >= 0; the other way round for r_x < 0); the feet's height
     difference (millimetres on the ground) is taken as too small to change the sign of r_x F_z - r_z F_x.
-    The five rows of ``cone_rows``, with the reach widened."""
-    a_lo = jnp.where(r_x >= 0.0, lo, hi)  # the share at the heel-side end of the reach
-    a_hi = jnp.where(r_x >= 0.0, hi, lo)
+    back in [0, 1] scales the sole length the reach may use at its end away from foot u (foot c's heel for
+    r_x >= 0): 0 keeps the centre of pressure ahead of the lever's end there (the load transfer,
+    docs/controller.md section 11). The five rows of ``cone_rows``, with the reach widened."""
+    ahead = r_x >= 0.0
+    a_lo = jnp.where(ahead, lo, hi)  # the share at the heel-side end of the reach
+    a_hi = jnp.where(ahead, hi, lo)
+    l_heel = jnp.where(ahead, back * l_heel, l_heel)
+    l_toe = jnp.where(ahead, l_toe, back * l_toe)
     rows = cone_rows(mu, l_heel, l_toe, f_min)
     return rows[:3] + [((-a_lo * r_z, a_lo * r_x - l_heel, 1.0), 0.0),
                        ((a_hi * r_z, -l_toe - a_hi * r_x, -1.0), 0.0)]

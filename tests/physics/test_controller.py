@@ -107,7 +107,7 @@ def test_both_feet_held_realize_their_shares(support, seed):
     foot_ref = tuple(jnp.array(rng.normal(0, s, (2, 3))) for s in (0.3, 0.3, 1.0))
     lo, hi = 0.3, 0.9
     tau, a0, sup = controller.impedance_control(robot, imp, q, qd, jnp.array(support), h_meas, base_ref, foot_ref,
-                                                jnp.array(0.0), both=jnp.array(True), bounds=(lo, hi))
+                                                jnp.array(0.0), both=jnp.array(True), bounds=(lo, hi, 0.5))
     c = int(support)
     u = 1 - c
     feet = kinematics.feet(robot, q, qd)
@@ -127,7 +127,7 @@ def test_both_feet_held_realize_their_shares(support, seed):
     r = feet.x[u][:2] - feet.x[c][:2]
     total = np.asarray(sup.h_req) + np.asarray(wrench.transport(list(sup.h_u_req), list(r)))
     _, l_heel, l_toe, f_min = controller.sole_limits(imp, robot)
-    pair = wrench.pair_cone_rows(imp.mu_c, l_heel, l_toe, f_min, r[0], lo, hi, r[1])
+    pair = wrench.pair_cone_rows(imp.mu_c, l_heel, l_toe, f_min, r[0], lo, hi, r[1], 0.5)
     assert float(wrench.violation(list(total), pair)) <= 1e-7
     if float(wrench.violation(list(sup.h_free), pair)) <= 0.0:
         np.testing.assert_allclose(total, sup.h_free, atol=1e-8)

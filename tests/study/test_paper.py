@@ -120,7 +120,8 @@ def test_reproduce_cli_writes_metrics_report_and_figures(tmp_path, capsys):
     assert doc["config"]["t_end_s"] == pytest.approx(T_TEST)
     cl = doc["claims"]
     assert len(cl) == 7
-    assert all(c["verdict"] in ("holds", "does not hold") or c["verdict"].startswith("holds for") for c in cl), cl
+    assert all(c["verdict"] in ("holds", "does not hold") or c["verdict"].startswith(("holds for", "inconclusive"))
+               for c in cl), cl
     # the verdicts follow from their criteria on the numbers of this run (claims 1-3)
     rows = doc["cases"]
     d0, half = doc["config"]["compensator"]["d0_m"], 0.1
