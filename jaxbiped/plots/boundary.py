@@ -92,9 +92,9 @@ def plot_boundary(recs, meta, out_dir):
         ax.set_title(title, fontsize=9)
     if len(groups) > 1:
         handles, labels = ax.get_legend_handles_labels()
-        (top if force else ax).legend(handles, labels, fontsize=8, ncol=min(len(groups), 4),
-                                      loc="center right" if force else "best",
-                                      title=", ".join(a for a in axes if a != x), title_fontsize=8)
+        # below the axes: the curves and their bands fill the panels
+        fig.legend(handles, labels, fontsize=8, ncol=min(len(groups), 4), loc="outside lower center",
+                   title=", ".join(a for a in axes if a != x), title_fontsize=8)
     path = Path(out_dir) / "boundary.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
