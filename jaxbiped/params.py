@@ -312,14 +312,32 @@ def default_impedance() -> Impedance:
 KINDS = {"none": 0.0, "paper": 1.0, "ref9": 2.0}
 TRIGGERS = {"zmp": 0.0, "height": 1.0, "either": 2.0}
 ORDERS = {"cubic": 3.0, "quintic": 5.0}
-# The compensator variants a sweep or study names: (comp.kind, comp.order) each.
-VARIANTS = {"none": (0.0, 5.0), "cubic": (1.0, 3.0), "quintic": (1.0, 5.0), "ref9": (2.0, 3.0)}
+# What the compensator's acceleration moves (comp.channel; docs/compensator.md section 8): the base's height
+# (the paper's), the base's horizontal position (the paper's strategy 2 without regenerating the gait), or the
+# base's height with the swing foot's (strategy 3 complete).
+CHANNELS = {"base_z": 0.0, "base_x": 1.0, "base_swing_z": 2.0}
+# The compensator variants a sweep or study names: the comp fields each sets (``with_variant``).
+VARIANTS = {"none": dict(kind=0.0, order=5.0, channel=0.0),
+            "cubic": dict(kind=1.0, order=3.0, channel=0.0),
+            "quintic": dict(kind=1.0, order=5.0, channel=0.0),
+            "ref9": dict(kind=2.0, order=3.0, channel=0.0),
+            "x_base": dict(kind=1.0, order=5.0, channel=1.0),
+            "z_swing": dict(kind=1.0, order=5.0, channel=2.0)}
+
+
+def with_variant(comp, name):
+    """The compensator ``comp`` with the fields of variant ``name`` (``VARIANTS``) set, as arrays of comp's
+    dtype (the rest of comp kept)."""
+    return dataclasses.replace(comp, **{k: jnp.asarray(v, jnp.result_type(comp.kind))
+                                        for k, v in VARIANTS[name].items()})
 
 
 @pytree_dataclass
 class Compensator:
     """On-line ZMP compensator parameters (every field traced: sweepable, differentiable where continuous).
 
+    channel: () what the acceleration moves (``CHANNELS``): 0 the base's height (the paper's), 1 the base's
+      horizontal position, 2 the base's height with the swing foot's (docs/compensator.md section 8);
     kind: () 0 none, 1 the paper's f(d) with a polynomial return, 2 the earlier method of ref. [9]
       (acts only once the ZMP leaves a boundary near the sole's ends, with the base acceleration that puts the
       ZMP back on that boundary, docs/compensator.md section 6; its return uses the same polynomial machinery);
@@ -350,6 +368,7 @@ class Compensator:
     a_cancel_max: jax.Array
     f_min: jax.Array
     t_enable: jax.Array
+    channel: jax.Array
 
 
 def default_compensator(kind="none") -> Compensator:
@@ -362,7 +381,8 @@ def default_compensator(kind="none") -> Compensator:
     10 m/s^2."""
     return Compensator(kind=as_float(KINDS[kind]), d0=as_float(0.04), ds=as_float(0.09), amax=as_float(1.0), order=as_float(5.0),
                        t_return=as_float(0.4), trigger=as_float(2.0), h_max=as_float(0.015), d_boundary=as_float(0.08),
-                       a_cancel_max=as_float(10.0), f_min=as_float(20.0), t_enable=as_float(0.05))
+                       a_cancel_max=as_float(10.0), f_min=as_float(20.0), t_enable=as_float(0.05),
+                       channel=as_float(0.0))
 
 
 @pytree_dataclass

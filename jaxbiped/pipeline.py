@@ -123,8 +123,11 @@ def _control(cfg, p, s, legs, blk, feet, ground, trailing):
     with jax.named_scope("compensator"):  # 2. the gait at t, and the ZMP compensator's base-height offset
         ref = stage(gait.walk_reference(p.gait, s.t, p.walk_steps))
         x0 = s.q[0] + alg.rot(*legs[0]["cs"][0], p.robot.c_base[0], p.robot.c_base[1])[0]  # base CoM x
+        # the swing leg (channel 2): its mass at the midpoint of the hip and the swing foot
+        x_swing = jnp.where(s.support > 0.5, feet.x[0][0], feet.x[1][0])
+        m_leg = p.robot.m_seg[0] + p.robot.m_seg[1] + p.robot.m_seg[2]
         cs, d, ss = compensator.update(p.comp, s.comp, s.t, cfg.dt, s.support, ground, ref.phase, x0,
-                                       p.robot.m_base)
+                                       p.robot.m_base, 0.5 * (s.q[0] + x_swing), m_leg)
     with jax.named_scope("controller"):  # 3. the impedance controller's torques (Sec. 3)
         ctl = controller.control(cfg.controller, cfg.dt, p, s, feet, blk, ground.wrench, cs, ref, d, ss, trailing)
     return cs, ctl

@@ -54,6 +54,25 @@ def f_of_d(a, d0, ds, amax):
     return jnp.where(ac <= dm, rise, fall)
 
 
+def command(d, lever, d0, ds, amax):
+    """The paper's command along any channel (docs/compensator.md sections 2 and 8): -sgn(d) sgn(lever) f(|d|)
+    [m/s^2], where lever has the sign of the ZMP's sensitivity to the channel's acceleration, so the command
+    moves the ZMP toward the sole centre. d: ZMP deviation [m]; d0, ds, amax: see f_of_d."""
+    return -jnp.sign(d) * jnp.sign(lever) * f_of_d(jnp.abs(d), d0, ds, amax)
+
+
+def channel_lever(c: Compensator, x0, SF, SM, m0, x_leg, m_leg):
+    """The sign quantity of ``command`` for the channel ``c.channel`` (docs/compensator.md section 8), from
+    Eq. (11)'s sums (SF [N], SM [N m] about the frame of x0):
+    0 base height: d x_zmp / d zdd_0 = m0 (x0 SF - SM) / SF^2, lever x0 SF - SM;
+    1 base horizontal: d x_zmp / d xdd_0 = -m0 z0 / SF < 0 always, lever -1;
+    2 base and swing leg height together: m0 (x0 SF - SM) + m_leg (x_leg SF - SM), the swing leg's mass m_leg
+      [kg] at x_leg [m] (the midpoint of hip and swing foot) moving with the base."""
+    lz = x0 * SF - SM
+    both = m0 * lz + m_leg * (x_leg * SF - SM)
+    return jnp.where(c.channel < 0.5, lz, jnp.where(c.channel < 1.5, -jnp.ones_like(lz), both))
+
+
 def zdd_command(d, x0, SF, SM, d0, ds, amax):
     """Commanded extra base vertical acceleration [m/s^2] (docs/compensator.md section 2 sign rule; replaces Eq. 13).
 
@@ -68,7 +87,7 @@ def zdd_command(d, x0, SF, SM, d0, ds, amax):
     Gradient note: jnp.sign has zero derivative (and sign(0) = 0 gives a zero command); d/dd of the result is
     -sgn(x0 SF - SM) f'(|d|), continuous because f vanishes on |d| <= d0 (d0 > 0), so |d|'s kink at 0 is harmless.
     """
-    return -jnp.sign(d) * jnp.sign(x0 * SF - SM) * f_of_d(jnp.abs(d), d0, ds, amax)
+    return command(d, x0 * SF - SM, d0, ds, amax)
 
 
 def exact_cancel_accel(x_star, SF, SM, m0, x0):
@@ -81,7 +100,8 @@ def exact_cancel_accel(x_star, SF, SM, m0, x0):
     return (x_star * SF - SM) / den
 
 
-def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM, m0, enable=True) -> CompState:
+def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM, m0, enable=True,
+                lever=None) -> CompState:
     """One step of the compensator's state machine; returns the new offset (u, ud, udd) the base tracks.
 
     t: () time [s]; dt: () step [s]; d: () ZMP of the support foot minus its sole centre (positive toward the
@@ -91,7 +111,8 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     enable: () bool, the compensator may act (the walk is in single support: in double support the rear
     support foot rolls onto its toe by design, which is not a disturbance). When it closes while acting, the
     command is 0 and, with the ZMP trigger (``trigger`` 0 or 2), the return starts; with the height trigger
-    alone (1) the offset keeps its rate until |u| reaches h_max.
+    alone (1) the offset keeps its rate until |u| reaches h_max. lever: () the sign quantity of the paper's
+    command for the channel (``channel_lever``; default x0 SF - SM, the base's height).
 
     idle --(|d| > dead zone, kind > 0)--> acting --(trigger)--> returning --(t - t_trig >= Tr)--> idle.
     While acting, udd = command (semi-implicit Euler into ud, u). At the trigger the polynomial starts from
@@ -100,7 +121,7 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     a = jnp.abs(d)
     is9 = c.kind > 1.5
     on = (c.kind > 0.5) & valid & enable
-    a_paper = zdd_command(d, x0, SF, SM, c.d0, c.ds, c.amax)
+    a_paper = command(d, x0 * SF - SM if lever is None else lever, c.d0, c.ds, c.amax)
     # ref [9]: beyond the boundary, the acceleration that puts the ZMP exactly on it; bounded (singular pose)
     x_star = x_c + jnp.sign(d) * c.d_boundary  # the boundary point on d's side
     a9 = jnp.clip(exact_cancel_accel(x_star, SF, SM, m0, x0), -c.a_cancel_max, c.a_cancel_max)
@@ -137,13 +158,16 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     return CompState(u, ud, udd, mode, t_trig, jnp.stack(coeffs))
 
 
-def update(c: Compensator, cs: CompState, t, dt, support, contact, phase, x0, m0):
+def update(c: Compensator, cs: CompState, t, dt, support, contact, phase, x0, m0, x_leg=0.0, m_leg=0.0):
     """The compensator's step in the loop: measure d at the support foot (``support_deviation``), gate it to
-    single support (``gate``) and advance the state machine (``comp_update``). contact: the step's
-    ``contact.ContactMeasurement``; phase: the gait's ``PhaseInfo`` at t; x0: () base-mass x [m]; m0: () base
-    mass [kg]. Returns (the new CompState, staged; d (); ss () bool, the gate)."""
+    single support (``gate``) and advance the state machine (``comp_update``) along its channel
+    (``channel_lever``). contact: the step's ``contact.ContactMeasurement``; phase: the gait's ``PhaseInfo``
+    at t; x0: () base-mass x [m]; m0: () base mass [kg]; x_leg, m_leg: () the swing leg's x [m] and mass [kg]
+    (channel 2). Returns (the new CompState, staged; d (); ss () bool, the gate)."""
     d, valid, x_c = support_deviation(c, support, contact.sole_x, contact.zmp_feet, contact.fz)
     ss = gate(c, phase)
     SF = contact.fz_total
-    cs = stage(comp_update(c, cs, t, dt, d, valid, x_c, x0, SF, contact.zmp * SF, m0, enable=ss))
+    SM = contact.zmp * SF
+    lever = channel_lever(c, x0, SF, SM, m0, x_leg, m_leg)
+    cs = stage(comp_update(c, cs, t, dt, d, valid, x_c, x0, SF, SM, m0, enable=ss, lever=lever))
     return cs, d, ss

@@ -339,11 +339,23 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     fz_new = jnp.where(sched > 0.5, wrench[1][1], wrench[0][1])
     support = jnp.where(fz_new > params.imp.f_confirm, sched, state.support)
     zero = jnp.zeros_like(ref.base_x)
-    base_ref = (jnp.stack([ref.base_x, ref.base_z + cs.u, ref.base_pitch]),
-                jnp.stack([ref.base_xd, ref.base_zd + cs.ud, ref.base_pitchd]),
-                jnp.stack([ref.base_xdd, ref.base_zdd + cs.udd, ref.base_pitchdd]))
-    foot = lambda f, a, b: [getattr(f, a), getattr(f, b), zero]  # noqa: E731  (x, z, angle) as scalars
-    foot_ref = tuple([foot(ref.left, a, b), foot(ref.right, a, b)] for a, b in (("x", "z"), ("xd", "zd"), ("xdd", "zdd")))
+    # the compensator's offset along its channel (docs/compensator.md section 8): the base's height (0, 2),
+    # the base's horizontal position (1), and with channel 2 the swing foot's height too
+    ch = params.comp.channel
+    on_x, on_z, on_foot = (ch > 0.5) & (ch < 1.5), (ch < 0.5) | (ch > 1.5), ch > 1.5
+    off = [jnp.where(on_x, v, 0.0) for v in (cs.u, cs.ud, cs.udd)]
+    offz = [jnp.where(on_z, v, 0.0) for v in (cs.u, cs.ud, cs.udd)]
+    base_ref = (jnp.stack([ref.base_x + off[0], ref.base_z + offz[0], ref.base_pitch]),
+                jnp.stack([ref.base_xd + off[1], ref.base_zd + offz[1], ref.base_pitchd]),
+                jnp.stack([ref.base_xdd + off[2], ref.base_zdd + offz[2], ref.base_pitchdd]))
+    swing_right = state.support < 0.5
+    lift = [jnp.where(on_foot, v, 0.0) for v in (cs.u, cs.ud, cs.udd)]
+
+    def foot(f, a, b, k, is_swing):  # (x, z, angle) as scalars
+        return [getattr(f, a), getattr(f, b) + jnp.where(is_swing, lift[k], 0.0), zero]
+
+    foot_ref = tuple([foot(ref.left, a, b, k, ~swing_right), foot(ref.right, a, b, k, swing_right)]
+                     for k, (a, b) in enumerate((("x", "z"), ("xd", "zd"), ("xdd", "zdd"))))
     right = support > 0.5
     x_c = jnp.where(right, feet.x[1][0], feet.x[0][0])
     x_u = jnp.where(right, feet.x[0][0], feet.x[1][0])

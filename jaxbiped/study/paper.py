@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxbiped import engine, metrics, pipeline
-from jaxbiped.params import VARIANTS
+from jaxbiped.params import VARIANTS, with_variant
 from jaxbiped.physics import kinematics
 from jaxbiped.plots import paper as figures
 from jaxbiped.study import paths
@@ -64,17 +64,17 @@ RMS_WINDOW_S = 1.0
 def case_params(base=None, cases=CASES, overrides=None):
     """Params stacked along a leading axis, one row per case (same order as ``cases``). overrides: {dotted
     path: value} (a parameter file, e.g. tuned gains); ``comp.*`` entries apply to every case's compensator
-    except its kind and order, which define the case (``CASE_SPEC``: the compensator variant's)."""
+    except the variant's fields (kind, order, channel), which define the case (``CASE_SPEC``)."""
     overrides = overrides or {}
-    comp_over = {k: v for k, v in overrides.items() if k.startswith("comp.") and k not in ("comp.kind", "comp.order")}
+    comp_over = {k: v for k, v in overrides.items()
+                 if k.startswith("comp.") and k[len("comp."):] not in VARIANTS["none"]}
     base = pipeline.default_params() if base is None else base
     base = paths.apply_overrides(base, {k: v for k, v in overrides.items() if not k.startswith("comp.")})
     base = dataclasses.replace(base, walk_steps=jnp.asarray(float(WALK_STEPS)))
     rows = []
     for name in cases:
         force, variant = CASE_SPEC[name]
-        kind, order = VARIANTS[variant]
-        comp = dataclasses.replace(base.comp, kind=jnp.asarray(kind), order=jnp.asarray(order))
+        comp = with_variant(base.comp, variant)
         comp = paths.apply_overrides(dataclasses.replace(base, comp=comp), comp_over).comp
         push = dataclasses.replace(base.push, force=jnp.asarray(force), angle=jnp.asarray(0.0),
                                    start=jnp.asarray(PUSH_START), duration=jnp.asarray(PUSH_DURATION),
@@ -488,7 +488,7 @@ def _config_block(res):
                                  trigger="ZMP back inside d0 or height offset >= h_max (or the gate closes)",
                                  ref9_boundary_m=r6(p.comp.d_boundary[4])),
                 cases={n: dict(push_force_N=CASE_SPEC[n][0], variant=CASE_SPEC[n][1],
-                               kind=VARIANTS[CASE_SPEC[n][1]][0], order=VARIANTS[CASE_SPEC[n][1]][1]) for n in CASES},
+                               **VARIANTS[CASE_SPEC[n][1]]) for n in CASES},
                 sim_wall_s=round(res["wall_s"], 2), sim_run_s=round(res["wall_run_s"], 3))
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from jaxbiped.errors import SpecError
 from jaxbiped import pipeline
-from jaxbiped.params import KINDS, ORDERS, TRIGGERS, VARIANTS
+from jaxbiped.params import CHANNELS, KINDS, ORDERS, TRIGGERS, VARIANTS
 from jaxbiped.study.validate import number, validate_values
 
 UNITS = {"ms": 1e-3, "mm": 1e-3, "cm": 1e-2, "deg": math.pi / 180.0}
@@ -153,6 +153,10 @@ def value_to_si(path, v, scale, field):
         if v not in VARIANTS:
             raise SpecError(f"{field}: unknown compensator variant {v!r} (allowed: {', '.join(VARIANTS)})")
         return v
+    if path == "comp.channel" and isinstance(v, str):
+        if v not in CHANNELS:
+            raise SpecError(f"{field}: unknown compensator channel {v!r} (allowed: {', '.join(CHANNELS)})")
+        return CHANNELS[v]
     if path == "comp.kind" and isinstance(v, str):
         if v not in KINDS:
             raise SpecError(f"{field}: unknown compensator kind {v!r} (allowed: {', '.join(KINDS)})")

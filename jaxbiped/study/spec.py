@@ -362,10 +362,8 @@ def build_params(spec: Spec, cols, sl):
             continue
         v = col[idx]
         if p == "comp.variant":
-            kind = np.array([VARIANTS[x][0] for x in v])
-            order = np.array([VARIANTS[x][1] for x in v])
-            batched = set_path(batched, "comp.kind", kind)
-            batched = set_path(batched, "comp.order", order)
+            for field in VARIANTS["none"]:
+                batched = set_path(batched, f"comp.{field}", np.array([VARIANTS[x][field] for x in v]))
         elif p == "push.phase":
             ph = v.astype(float) + perturb.get("push.phase", np.zeros(spec.n_runs))[idx]
             batched = set_path(batched, "push.start", phase_start(gp, spec.cycle_step, ph))

@@ -30,7 +30,7 @@ import numpy as np
 
 from jaxbiped import metrics, mjcf, pipeline
 from jaxbiped.errors import SpecError
-from jaxbiped.params import VARIANTS
+from jaxbiped.params import VARIANTS, with_variant
 from jaxbiped.physics import algebra as alg
 from jaxbiped.study import contact_quality as cq
 from jaxbiped.study import paper, paths
@@ -71,12 +71,11 @@ def grid_rows(forces, phases, variants=("none", "quintic"), cycle_step=2, walk_s
     for v in variants:
         if v not in VARIANTS:
             raise SpecError(f"unknown variant {v!r} (variants: {', '.join(VARIANTS)})")
-        kind, order = VARIANTS[v]
         for f in forces:
             for ph in phases:
                 p = dataclasses.replace(
                     base, walk_steps=jnp.asarray(float(walk_steps)),
-                    comp=dataclasses.replace(base.comp, kind=jnp.asarray(kind), order=jnp.asarray(order)),
+                    comp=with_variant(base.comp, v),
                     push=dataclasses.replace(base.push, force=jnp.asarray(float(f)), angle=jnp.asarray(0.0),
                                              start=jnp.asarray(paths.phase_start(gp, cycle_step, float(ph))),
                                              duration=jnp.asarray(0.2)))

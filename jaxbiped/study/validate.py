@@ -53,6 +53,8 @@ def validate_values(values, where="params"):
             raise SpecError(f"{where}: {p} must be >= 0, got {v!r}")
         if base == "comp.kind" and not np.all(np.isin(arr, (0.0, 1.0, 2.0))):
             raise SpecError(f"{where}: comp.kind must be 0 (none), 1 (paper) or 2 (ref9), got {v!r}")
+        if base == "comp.channel" and not np.all(np.isin(arr, (0.0, 1.0, 2.0))):
+            raise SpecError(f"{where}: comp.channel must be 0 (base_z), 1 (base_x) or 2 (base_swing_z), got {v!r}")
         if base == "comp.trigger" and not np.all(np.isin(arr, (0.0, 1.0, 2.0))):
             raise SpecError(f"{where}: comp.trigger must be 0 (zmp), 1 (height) or 2 (either), got {v!r}")
         if base == "walk_steps" and not np.all(arr == np.round(arr)):

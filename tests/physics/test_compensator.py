@@ -183,3 +183,47 @@ def test_mixed_orders_in_one_vmapped_batch():
     other = jnp.stack([_eval(_coeffs(u0[i], v0[i], a0[i], Tr[i], 8.0 - order[i]), t[i], Tr[i])
                        for i in range(4)])
     assert np.all(np.max(np.abs(np.asarray(other - sep)), axis=1) > 1e-6)
+
+
+def _eq11(m, x, z, xdd, zdd):
+    """Eq. (11)'s sums over point masses: SF = sum m (zdd + g), SM = sum m (zdd + g) x - sum m xdd z; x_zmp."""
+    SF = np.sum(m * (zdd + G))
+    SM = np.sum(m * (zdd + G) * x - m * xdd * z)
+    return SF, SM, SM / SF
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_channels_move_the_zmp_toward_the_sole_centre_by_eq11(seed):
+    """Each channel's command (docs/compensator.md section 8), applied to a random set of point masses (mass 0
+    the base, mass 1 the swing leg), moves Eq. (11)'s ZMP toward the sole centre x_c; along the base's
+    horizontal channel by exactly -m0 z0 a / SF (Eq. (11) is linear in xdd_0)."""
+    from jaxbiped.params import default_compensator, with_variant
+    from jaxbiped.physics.compensator import channel_lever, command
+
+    rng = np.random.default_rng(seed)
+    m = np.array([10.0, 2.0, 1.5, 0.5])
+    x = rng.uniform(-0.15, 0.15, 4)
+    z = np.array([0.6, 0.3, 0.25, 0.05]) + rng.uniform(-0.02, 0.02, 4)
+    xdd, zdd = rng.normal(0, 1.0, 4), rng.normal(0, 1.0, 4)
+    SF, SM, p = _eq11(m, x, z, xdd, zdd)
+    moved = 0
+    for x_c in (p - 0.06, p + 0.06):  # the ZMP ahead of, then behind, the sole centre, beyond the dead zone
+        d = p - x_c
+        for name in ("quintic", "x_base", "z_swing"):
+            c = with_variant(default_compensator(), name)
+            lever = channel_lever(c, x[0], SF, SM, m[0], x[1], m[1])
+            a = float(command(d, lever, 0.04, 0.09, 1.0))
+            assert abs(a) > 0.1
+            xdd2, zdd2 = xdd.copy(), zdd.copy()
+            if name == "x_base":
+                xdd2[0] += a
+            else:
+                zdd2[0] += a
+                if name == "z_swing":
+                    zdd2[1] += a
+            _, _, p2 = _eq11(m, x, z, xdd2, zdd2)
+            assert abs(p2 - x_c) < abs(p - x_c), (name, d, a)
+            moved += 1
+            if name == "x_base":
+                np.testing.assert_allclose(p2 - p, -m[0] * z[0] * a / SF, rtol=1e-12)
+    assert moved == 6
