@@ -1,0 +1,46 @@
+"""The compensation strategies as data (docs/compensator.md section 8): every variant in one compiled batch
+equals its separate run, and each channel's offset lands on its own reference."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxbiped import pipeline
+from jaxbiped.params import VARIANTS, with_variant
+from jaxbiped.physics import gait
+from jaxbiped.study import paths
+
+NAMES = ("none", "quintic", "z_swing", "x_base")
+
+
+def test_variants_in_one_batch_equal_separate_runs_and_offset_their_channel():
+    base = paths.apply_overrides(pipeline.default_params(), {"walk_steps": 2.0, "push.force": 30.0,
+                                                            "push.start": 1.9, "push.duration": 0.2})
+    rows = [pipeline.canonical(jax.tree_util.tree_map(jnp.asarray, base), jnp.float64) for _ in NAMES]
+    rows = [type(r)(**{**r.__dict__, "comp": with_variant(r.comp, n)}) for r, n in zip(rows, NAMES)]
+    cfg = pipeline.Config(dt=1e-3, n_steps=2400, record_every=10)
+
+    def one(p):
+        return pipeline.simulate(cfg, p, pipeline.initial_state(cfg, p), record=lambda s, o: o)[2]
+
+    run = jax.jit(jax.vmap(one))
+    stack = lambda rs: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *rs)  # noqa: E731
+    batch = run(stack(rows))
+    # each variant's run alone: a batch of copies of it, compared in the same lane (the same program; XLA's
+    # lanes may round differently, docs/design-notes.md section 9, so lane i is compared with lane i)
+    for i, n in enumerate(NAMES):
+        sep = run(stack([rows[i]] * len(NAMES)))
+        for a, b in zip(jax.tree_util.tree_leaves(sep), jax.tree_util.tree_leaves(batch)):
+            np.testing.assert_array_equal(np.asarray(b[i]), np.asarray(a[i]), err_msg=n)
+    out = jax.tree_util.tree_map(np.asarray, batch)
+    ref = jax.vmap(lambda t: gait.walk_reference(base.gait, t, base.walk_steps))(jnp.asarray(out.t[0]))
+    ref_x, ref_z = np.asarray(ref.base_x), np.asarray(ref.base_z)
+    for i, n in enumerate(NAMES):
+        u = out.cmd.comp_u[i]
+        dx, dz = out.cmd.base_ref[i][:, 0] - ref_x, out.cmd.base_ref[i][:, 1] - ref_z
+        if n == "none":
+            assert np.max(np.abs(u)) == 0.0
+            continue
+        assert np.max(np.abs(u)) > 1e-3, n  # the compensator acted
+        on_x = VARIANTS[n]["channel"] == 1.0
+        np.testing.assert_allclose(dx, u if on_x else 0.0, atol=1e-12, err_msg=n)
+        np.testing.assert_allclose(dz, 0.0 if on_x else u, atol=1e-12, err_msg=n)
