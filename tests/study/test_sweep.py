@@ -120,12 +120,14 @@ def test_sweep_equals_python_loop_and_chunking(tmp_path):
     assert np.all(ds4["success"].values[:, 0] == 1.0)
 
 
-def test_resume_equals_uninterrupted_and_compiles_once(tmp_path):
+def test_resume_equals_uninterrupted_and_compiles_once(tmp_path, monkeypatch):
     spec = _spec(tmp_path, chunk=2)
+    compiles = []
+    real = runner._compile_evaluator
+    monkeypatch.setattr(runner, "_compile_evaluator", lambda *a: compiles.append(1) or real(*a))
     full = _arrays(runner.run_sweep(spec, tmp_path / "full.zarr", progress=False))
     n_compiled = len(engine._EVAL_CACHE)
-    fn = next(iter(engine._EVAL_CACHE.values()))
-    n_traces = fn._cache_size()  # one per chunk shape this process has seen
+    assert len(compiles) == 1  # four chunks, one compiled program
     assert runner.run_sweep(spec, tmp_path / "part.zarr", progress=False, max_chunks=2) is None
     assert store.Store(tmp_path / "part.zarr", spec, resume=True).done().tolist() == [True, True, False, False]
     with pytest.raises(SpecError, match="exists; pass --resume"):
@@ -133,10 +135,11 @@ def test_resume_equals_uninterrupted_and_compiles_once(tmp_path):
     resumed = _arrays(runner.run_sweep(spec, tmp_path / "part.zarr", resume=True, progress=False))
     for m in runner.FIELDS:
         np.testing.assert_array_equal(full[m], resumed[m], err_msg=m)
-    # one compiled evaluator per static Config and chunk shape: the partial and resumed sweeps (new values,
-    # same Config and chunk size) reuse the compilation of the first
+    # one evaluator per static Config: the partial and resumed sweeps (new values, same Config and chunk
+    # size) reuse the first's, and each sweep compiles its program once, not once per chunk (a repeated
+    # compile of the same program is a hit in the compilation cache, tests below)
     assert len(engine._EVAL_CACHE) == n_compiled
-    assert fn._cache_size() == n_traces
+    assert len(compiles) == 3
 
 
 @pytest.mark.slow
