@@ -139,9 +139,9 @@ def test_shipped_specs_parse():
     """Every sweep, boundary and mfpt file in sweeps/ parses (what the README runs)."""
     from jaxbiped.study import mfpt
 
-    for name in ("default", "d0_order", "uncertainty", "boundary"):
+    for name in ("default", "d0_order", "uncertainty", "boundary", "strategies"):
         spec = specs.load_spec(f"sweeps/{name}.toml")
-        assert (spec.boundary is not None) == (name == "boundary")
+        assert (spec.boundary is not None) == (name in ("boundary", "strategies"))
         assert spec.paired == tuple(a.path for a in spec.axes if a.path.startswith("comp."))
     assert specs.load_spec("sweeps/default.toml").n_runs == 3240
     ms = mfpt.load_mfpt("sweeps/mfpt.toml")
