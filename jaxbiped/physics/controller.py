@@ -92,6 +92,14 @@ def swing_torque(imp, part: dynamics.Partition, foot_u, J_u, Jdqd_u, h_u, x_ref,
     return tau_u, qdd_u
 
 
+def held_leg_acceleration(J, Jdqd, a0, xdd):
+    """The leg's joint accelerations (3 scalars) that give its foot the task acceleration xdd (3 scalars) at
+    the base acceleration a0: qdd = J_leg^-1 (xdd - J_base a0 - Jdot qd), J: 3 rows of 6 (base, leg)."""
+    Jb = [[J[i][j] for j in range(3)] for i in range(3)]
+    Jl = [[J[i][3 + j] for j in range(3)] for i in range(3)]
+    return alg.stage(alg.solve3(Jl, [xdd[i] - alg.dot(Jb[i], a0) - Jdqd[i] for i in range(3)]))
+
+
 def support_torque(part: dynamics.Partition, a0, qdd_u, J_c, Jdqd_c, h_u, xdd_c=None):
     """Eq. (7) with the support constraint: the constrained foot is held still (its task acceleration is 0),
     which fixes qdd_c = J_leg^-1 (-J_base a0 - Jdot qd); Eq. (3) is then solved for the wrench h_c that the
@@ -99,9 +107,7 @@ def support_torque(part: dynamics.Partition, a0, qdd_u, J_c, Jdqd_c, h_u, xdd_c=
     foot's measured wrench h_u enters as in the paper. Returns (tau_c, h_c the required wrench), 3 scalars
     each (arguments: arrays or lists of scalars, see ``swing_torque``)."""
     xdd_c = [0.0, 0.0, 0.0] if xdd_c is None else xdd_c
-    Jb = [[J_c[i][j] for j in range(3)] for i in range(3)]
-    Jl = [[J_c[i][3 + j] for j in range(3)] for i in range(3)]
-    qdd_c = alg.stage(alg.solve3(Jl, [xdd_c[i] - alg.dot(Jb[i], a0) - Jdqd_c[i] for i in range(3)]))
+    qdd_c = held_leg_acceleration(J_c, Jdqd_c, a0, xdd_c)
     rhs = alg.vadd(alg.matvec(part.Q_c, qdd_c), alg.matvec(part.Q_u, qdd_u), alg.matvec(part.R, a0),
                    alg.matvec(part.P_u, h_u), part.g)
     h_c = alg.stage(alg.solve3(part.P_c, [-r for r in alg.stage(rhs)]))
@@ -115,9 +121,7 @@ def held_torque(part: dynamics.Partition, a0, J_u, Jdqd_u, h_u, xdd_u):
     qdd_u = J_leg^-1 (xdd_u - J_base a0 - Jdot qd), and Eq. (2) with the foot's wrench h_u (3 scalars: what
     the foot is to get from the ground) gives tau_u = H_u qdd_u + G_u a0 + D_u h_u + n_u. Returns (tau_u,
     qdd_u), 3 scalars each."""
-    Jb = [[J_u[i][j] for j in range(3)] for i in range(3)]
-    Jl = [[J_u[i][3 + j] for j in range(3)] for i in range(3)]
-    qdd_u = alg.stage(alg.solve3(Jl, [xdd_u[i] - alg.dot(Jb[i], a0) - Jdqd_u[i] for i in range(3)]))
+    qdd_u = held_leg_acceleration(J_u, Jdqd_u, a0, xdd_u)
     tau_u = alg.vadd(alg.matvec(part.H_u, qdd_u), alg.matvec(part.G_u, a0), alg.matvec(part.D_u, h_u), part.n_u)
     return tau_u, qdd_u
 
