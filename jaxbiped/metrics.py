@@ -23,7 +23,12 @@ Definitions (SI units):
   ``zmp_max_forward_m``: largest ZMP deviation of the support foot toward its toe (d of the compensator);
   ``base_rise_max_m``: largest base height above the gait's nominal height;
   ``zdd_desired_max_jump``: largest change of the compensator's desired base acceleration between steps
-  [m/s^2].
+  [m/s^2];
+  ``footstep_max_m``: largest |footstep adjustment| (how far a landing foot lies from its plan, the stride
+  change of the step-adjusting strategies, docs/gait.md section 6);
+  ``tau_max_Nm``: largest |joint torque| (after the limits).
+  These last three, like the base rise, are taken over the whole window (every sample, not only single
+  support).
 """
 from __future__ import annotations
 
@@ -52,6 +57,8 @@ class Metrics(NamedTuple):
     zmp_max_forward_m: jax.Array
     base_rise_max_m: jax.Array
     zdd_desired_max_jump: jax.Array
+    footstep_max_m: jax.Array
+    tau_max_Nm: jax.Array
 
 
 FIELDS = Metrics._fields  # the per-run result names, in order (the sweep store's variables)
@@ -72,7 +79,7 @@ def init(dtype) -> _Acc:
     z = jnp.zeros((), dtype)
     inf = jnp.full((), jnp.inf, dtype)
     f = jnp.zeros((), bool)
-    return _Acc(Metrics(f, f, inf, inf, -inf, -inf, z), z)
+    return _Acc(Metrics(f, f, inf, inf, -inf, -inf, z, z, z), z)
 
 
 def weight(robot):
@@ -145,6 +152,8 @@ def update(acc: _Acc, params, out, i) -> _Acc:
         base_rise_max_m=jnp.where(in_win, jnp.maximum(m.base_rise_max_m, out.q[1] - params.gait.Hz),
                                   m.base_rise_max_m),
         zdd_desired_max_jump=jnp.where(in_win, jnp.maximum(m.zdd_desired_max_jump, jump), m.zdd_desired_max_jump),
+        footstep_max_m=jnp.where(in_win, jnp.maximum(m.footstep_max_m, jnp.abs(out.cmd.footstep)), m.footstep_max_m),
+        tau_max_Nm=jnp.where(in_win, jnp.maximum(m.tau_max_Nm, jnp.max(jnp.abs(out.tau))), m.tau_max_Nm),
     )
     return _Acc(m, jnp.where(done, acc.udd_prev, udd))
 

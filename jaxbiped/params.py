@@ -316,13 +316,20 @@ ORDERS = {"cubic": 3.0, "quintic": 5.0}
 # (the paper's), the base's horizontal position (the paper's strategy 2 without regenerating the gait), or the
 # base's height with the swing foot's (strategy 3 complete).
 CHANNELS = {"base_z": 0.0, "base_x": 1.0, "base_swing_z": 2.0}
-# The compensator variants a sweep or study names: the comp fields each sets (``with_variant``).
-VARIANTS = {"none": dict(kind=0.0, order=5.0, channel=0.0),
-            "cubic": dict(kind=1.0, order=3.0, channel=0.0),
-            "quintic": dict(kind=1.0, order=5.0, channel=0.0),
-            "ref9": dict(kind=2.0, order=3.0, channel=0.0),
-            "x_base": dict(kind=1.0, order=5.0, channel=1.0),
-            "z_swing": dict(kind=1.0, order=5.0, channel=2.0)}
+# The compensator variants a sweep or study names: the comp fields each sets (``with_variant``). dcm and
+# footstep select the push-recovery baselines (docs/compensator.md sections 9 and 10): DCM feedback on the ZMP,
+# and the footstep moved to the capture point (1) or by the offset's capture point (2, x_step).
+_PLAIN = dict(dcm=0.0, footstep=0.0)
+VARIANTS = {"none": dict(kind=0.0, order=5.0, channel=0.0, **_PLAIN),
+            "cubic": dict(kind=1.0, order=3.0, channel=0.0, **_PLAIN),
+            "quintic": dict(kind=1.0, order=5.0, channel=0.0, **_PLAIN),
+            "ref9": dict(kind=2.0, order=3.0, channel=0.0, **_PLAIN),
+            "x_base": dict(kind=1.0, order=5.0, channel=1.0, **_PLAIN),
+            "z_swing": dict(kind=1.0, order=5.0, channel=2.0, **_PLAIN),
+            "x_step": dict(kind=1.0, order=5.0, channel=1.0, dcm=0.0, footstep=2.0),
+            "dcm": dict(kind=0.0, order=5.0, channel=0.0, dcm=1.0, footstep=0.0),
+            "step": dict(kind=0.0, order=5.0, channel=0.0, dcm=0.0, footstep=1.0),
+            "dcm_step": dict(kind=0.0, order=5.0, channel=0.0, dcm=1.0, footstep=1.0)}
 
 
 def with_variant(comp, name):
@@ -354,6 +361,15 @@ class Compensator:
     t_enable: () the compensator acts in single support only from this time after the step's start [s]: in
       the first instants the load is still moving onto the new support foot, whose ZMP is at its heel by
       design (the mass is behind it), which is not a disturbance.
+    dcm: () 1.0 (> 0.5): the base's horizontal acceleration follows DCM (capture-point) feedback on the ZMP
+      instead of Eq. (6)'s x row (docs/compensator.md section 9); k_dcm: () its gain k [1/s] (the DCM error
+      decays as exp(-k t)).
+    footstep: () 0 fixed footsteps; 1 the next footstep moves to the predicted capture point (``step``);
+      2 it moves by the capture point of the compensator's horizontal offset (``x_step``) (docs/compensator.md
+      section 10); step_back, step_fwd: () how far the footstep may move back and forward [m] (the leg's
+      reach); step_dead: () dead zone of the predicted footstep change [m]; t_lock: () the footstep is fixed
+      from this time before touch-down on [s]; t_shift: () how long the base's path takes to follow the moved
+      footstep, from the lock on [s] (docs/gait.md section 6).
     """
 
     kind: jax.Array
@@ -369,6 +385,14 @@ class Compensator:
     f_min: jax.Array
     t_enable: jax.Array
     channel: jax.Array
+    dcm: jax.Array
+    k_dcm: jax.Array
+    footstep: jax.Array
+    step_back: jax.Array
+    step_fwd: jax.Array
+    step_dead: jax.Array
+    t_lock: jax.Array
+    t_shift: jax.Array
 
 
 def default_compensator(kind="none") -> Compensator:
@@ -382,14 +406,32 @@ def default_compensator(kind="none") -> Compensator:
     return Compensator(kind=as_float(KINDS[kind]), d0=as_float(0.04), ds=as_float(0.09), amax=as_float(1.0), order=as_float(5.0),
                        t_return=as_float(0.4), trigger=as_float(2.0), h_max=as_float(0.015), d_boundary=as_float(0.08),
                        a_cancel_max=as_float(10.0), f_min=as_float(20.0), t_enable=as_float(0.05),
-                       channel=as_float(0.0))
+                       channel=as_float(0.0), dcm=as_float(0.0), k_dcm=as_float(160.0), footstep=as_float(0.0),
+                       step_back=as_float(0.05), step_fwd=as_float(0.15), step_dead=as_float(0.01),
+                       t_lock=as_float(0.08), t_shift=as_float(0.28))
+
+
+@pytree_dataclass
+class Stride:
+    """The footsteps' adjustment (the gait regenerated, docs/gait.md section 6), all () [m] but k.
+
+    shift: how far the current support foot, and every later footstep and the base's path with them, lie ahead
+    of the planned ones; delta: how far the current step's landing foot moves beyond that (0 while the
+    footsteps are fixed); prev: the previous step's delta (where the swing foot lifted off, relative to its
+    plan); k: () the step index delta belongs to (-1 before the walk)."""
+
+    shift: jax.Array
+    delta: jax.Array
+    prev: jax.Array
+    k: jax.Array
 
 
 @pytree_dataclass
 class CompState:
-    """u, ud, udd: () base-height offset from the nominal height [m], its rate [m/s] and acceleration [m/s^2];
-    mode: () 0 idle, 1 acting (integrating f(d)), 2 returning along the polynomial; t_trig: () return start [s];
-    coeffs: (6,) return polynomial in the time since t_trig."""
+    """u, ud, udd: () the compensator's offset from the nominal path along its channel [m], its rate [m/s] and
+    acceleration [m/s^2]; mode: () 0 idle, 1 acting (integrating f(d)), 2 returning along the polynomial;
+    t_trig: () return start [s]; coeffs: (6,) return polynomial in the time since t_trig; stride: ``Stride``,
+    the footsteps' adjustment."""
 
     u: jax.Array
     ud: jax.Array
@@ -397,11 +439,17 @@ class CompState:
     mode: jax.Array
     t_trig: jax.Array
     coeffs: jax.Array
+    stride: Stride
+
+
+def initial_stride(dtype) -> Stride:
+    z = jnp.zeros((), dtype)
+    return Stride(z, z, z, z - 1.0)
 
 
 def initial_comp_state(dtype) -> CompState:
     z = jnp.zeros((), dtype)
-    return CompState(z, z, z, z, z, jnp.zeros(6, dtype))
+    return CompState(z, z, z, z, z, jnp.zeros(6, dtype), initial_stride(dtype))
 
 
 CONTROLLERS = ("walk", "pd")
@@ -531,6 +579,7 @@ class WalkCommand(NamedTuple):
     h_u_req: jax.Array  # (3,) wrench it asks of the other foot (its measured wrench unless both are held)
     n_active: jax.Array  # () cone constraints active at the projection (0: h_free was feasible, the base kept its command)
     both: jax.Array  # () 1.0 where both feet are held (docs/controller.md section 11), else 0
+    footstep: jax.Array  # () how far the landing foot lies ahead of its plan [m] (docs/gait.md section 6)
 
 
 class StepOut(NamedTuple):

@@ -155,7 +155,7 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     mode = jnp.where(stay_act, 1.0, jnp.where((trig | returning) & ~done, 2.0, 0.0)).astype(cs.mode.dtype)
     zero = jnp.zeros_like(u)
     u, ud, udd = (jnp.where(done, zero, x) for x in (u, ud, udd))
-    return CompState(u, ud, udd, mode, t_trig, jnp.stack(coeffs))
+    return CompState(u, ud, udd, mode, t_trig, jnp.stack(coeffs), cs.stride)
 
 
 def update(c: Compensator, cs: CompState, t, dt, support, contact, phase, x0, m0, x_leg=0.0, m_leg=0.0):

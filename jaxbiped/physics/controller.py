@@ -45,7 +45,7 @@ import jax.numpy as jnp
 
 from jaxbiped.params import CompState, Impedance, Params, State, WalkCommand
 from jaxbiped.physics import algebra as alg
-from jaxbiped.physics import dynamics, gait
+from jaxbiped.physics import dynamics, gait, recovery
 from jaxbiped.physics import wrench as wrench_
 from jaxbiped.physics import kinematics as kin_
 
@@ -219,7 +219,7 @@ def pressing_force(imp: Impedance, weight, walking, in_ds, u_ds, x_c, x_u, p_ref
 
 
 def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_ref, w_press,
-                      force_press=0.0, blk=None, feet=None, both=None, bounds=(0.0, 1.0, 1.0)):
+                      force_press=0.0, blk=None, feet=None, both=None, bounds=(0.0, 1.0, 1.0), x_accel=None):
     """Joint torques (6,) [N m] ordered as q[3:] (left hip, knee, ankle, right hip, knee, ankle).
 
     support: () 0.0 left constrained / 1.0 right constrained; h: (2, 3) measured wrenches on the feet
@@ -234,6 +234,9 @@ def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_r
     (``wrench.pair_cone_rows``, its reach's far end scaled by back) and shared between them
     (``wrench.distribute``, the unconstrained foot's share in [lo, hi]), with ``bounds`` = (lo, hi, back)
     (``share_bounds``), and each leg's torque is the one that asks its foot for its share.
+
+    x_accel: None, or (on () bool, a () [m/s^2]): where on, the base's horizontal acceleration command is a
+    instead of Eq. (6)'s x row (the DCM baseline, ``recovery.dcm_acceleration``); it gives way like Eq. (6)'s.
 
     Also returns the base acceleration command a0 (3,) after it gave way to the contact
     (``feasible_base_acceleration``) and ``Support``. Computed entry by entry (``jaxbiped.physics.algebra``)."""
@@ -253,6 +256,8 @@ def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_r
 
     a0 = base_acceleration_command(imp, q, qd, *base_ref)
     a0 = [a0[i] for i in range(3)]
+    if x_accel is not None:
+        a0[0] = jnp.where(x_accel[0], x_accel[1], a0[0])
     h_u = pick_u(h)
     a0, h_u = alg.stage((a0, h_u))
     J_u, J_c = pick_u(feet.J), pick_c(feet.J)
@@ -299,7 +304,7 @@ def pd_controller(params: Params, state: State):
     return tau, pd.kd
 
 
-def scheduled_support(gp, t, n_steps, p_ref=None):
+def scheduled_support(gp, t, n_steps, p_ref=None, shift=0.0):
     """Constrained leg by the gait's schedule (1.0 right, 0.0 left): the rear (left) foot before walking, the
     support foot of step k (right for even k) while walking; in the stop transition the last step's support
     (rear) foot until the reference ZMP ``p_ref`` passes the midpoint of the last two footprints, then the
@@ -311,12 +316,14 @@ def scheduled_support(gp, t, n_steps, p_ref=None):
     load with it, and at the midpoint both feet carry half, so the switch hands over a loaded, flat foot and the
     new unconstrained (rear) foot keeps pressing with the same force (the lever share is continuous across the
     switch: the shares of the two feet add up to the weight). For n_steps = 0 the walk ends at step 0's start,
-    where the start transition has already put the reference ZMP on the front foot: the front foot at once."""
+    where the start transition has already put the reference ZMP on the front foot: the front foot at once.
+    shift: () [m] how far that midpoint lies ahead of the plan (the footsteps' adjustment, docs/gait.md
+    section 6)."""
     t0 = gp.t_hold + gp.t_start
     n = jnp.asarray(n_steps, dtype=t.dtype)
     k = jnp.clip(jnp.floor((t - t0) / gp.T), -1.0, n)
     if p_ref is not None:
-        stop_rear = (t >= t0 + n * gp.T) & (n > 0.5) & (p_ref < (n - 0.5) * gp.S)
+        stop_rear = (t >= t0 + n * gp.T) & (n > 0.5) & (p_ref < (n - 0.5) * gp.S + shift)
         k = jnp.where(stop_rear, n - 1.0, k)
     return jnp.where(jnp.mod(k, 2.0) < 0.5, 1.0, 0.0).astype(t.dtype)
 
@@ -336,10 +343,13 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     the measured ZMP deviation and ss: () bool, the single-support gate (recorded only). Returns (tau (6,), support, WalkCommand)."""
     gp = params.gait
     robot = params.robot
-    ref = gait.walk_reference(gp, state.t, params.walk_steps) if ref is None else ref
+    if ref is None:
+        ref = gait.walk_reference(gp, state.t, params.walk_steps, state.comp.stride, params.comp.t_lock,
+                                   params.comp.t_shift)
     p_ref = ref.base_x - ref.base_xdd * gp.Hz / gp.g  # point-mass ZMP of the base reference
     # Support switching at the schedule, confirmed by contact: the new support foot must carry f_confirm.
-    sched = scheduled_support(gp, state.t, params.walk_steps, p_ref)
+    mid_shift = cs.stride.shift + 0.5 * cs.stride.delta  # the last two footprints' midpoint, in the stop
+    sched = scheduled_support(gp, state.t, params.walk_steps, p_ref, mid_shift)
     fz_new = jnp.where(sched > 0.5, wrench[1][1], wrench[0][1])
     support = jnp.where(fz_new > params.imp.f_confirm, sched, state.support)
     zero = jnp.zeros_like(ref.base_x)
@@ -384,12 +394,22 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     weight = robot.total_mass * robot.gravity
     fz_u = jnp.where(right, wrench[0][1], wrench[1][1])
     both = (params.imp.hold_both > 0.5) & ref.phase.walking & in_ds & ~last_ds & (fz_u > params.imp.f_confirm)
+    # The DCM baseline (comp.dcm): the base's horizontal acceleration from capture-point feedback on the ZMP,
+    # clipped to the support: the support sole in single support, both soles otherwise.
+    _, l_heel, l_toe, _ = sole_limits(params.imp, robot)
+    single = ref.phase.support > 0
+    lo = jnp.where(single, x_c, jnp.minimum(x_c, x_u)) - l_heel
+    hi = jnp.where(single, x_c, jnp.maximum(x_c, x_u)) + l_toe
+    a_dcm = recovery.dcm_acceleration(params.comp, recovery.lip_omega(gp), state.q[0], state.qd[0],
+                                      base_ref[0][0], base_ref[1][0], base_ref[2][0], lo, hi)
     tau, a0, sup = impedance_control(robot, params.imp, state.q, state.qd, support, wrench, base_ref,
                                      foot_ref, w_press, force_press=in_ds.astype(w_press.dtype), blk=blk,
-                                     feet=feet, both=both, bounds=share_bounds(params.imp, weight, u_ds))
+                                     feet=feet, both=both, bounds=share_bounds(params.imp, weight, u_ds),
+                                     x_accel=(params.comp.dcm > 0.5, a_dcm))
+    sh, de, _ = gait.stride_at(cs.stride, ref.phase.step_index)
     return tau, support, WalkCommand(base_ref[0], a0, support, cs.u, cs.udd, cs.mode, d, ss.astype(a0.dtype),
                                      sup.h_free, sup.h_req, sup.h_u_req, jnp.asarray(sup.active, a0.dtype),
-                                     both.astype(a0.dtype))
+                                     both.astype(a0.dtype), sh + de)
 
 
 class Control(NamedTuple):
@@ -418,7 +438,7 @@ def control(kind, dt, params: Params, state: State, feet, blk, wrench, cs: CompS
         tau, kd = pd_controller(params, state)
         z = jnp.zeros_like(q[0])  # (shapes built from q's entries: also right for a batch-last step)
         z3 = alg.stack([0.0] * 3, z)
-        cmd = WalkCommand(z3, z3, state.support, z, z, z, d, ss.astype(q.dtype), z3, z3, z3, z, z)
+        cmd = WalkCommand(z3, z3, state.support, z, z, z, d, ss.astype(q.dtype), z3, z3, z3, z, z, z)
         support = state.support
     else:
         tau, support, cmd = walk_controller(params, state, feet, alg.unstack(h_filt, trailing), cs, d, ss, ref, blk)

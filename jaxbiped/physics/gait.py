@@ -11,8 +11,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxbiped.params import GaitParams
+from jaxbiped.params import GaitParams, Stride
 from jaxbiped.physics.polynomials import return_coeffs, return_eval
+
 
 class GcipmConstants(NamedTuple):
     w: jax.Array      # sqrt(g/Hz) [1/s]
@@ -138,6 +139,25 @@ def swing_foot(gp: GaitParams, tau):
     return x, z, xd, zd, xdd, zdd
 
 
+def smoothstep5(u):
+    """The quintic smoothstep s(u) = u^3 (10 - 15 u + 6 u^2) on u clipped to [0, 1], with s'(u) and s''(u):
+    0 to 1 with zero slope and curvature at both ends."""
+    u = jnp.clip(u, 0.0, 1.0)
+    s = u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+    ds = 30.0 * u * u * (1.0 - u) * (1.0 - u)
+    dds = 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u)
+    return s, ds, dds
+
+
+def stride_at(st: Stride, k):
+    """(shift, delta, prev) [m] of the footsteps' adjustment ``st`` at step k (docs/gait.md section 6): once
+    the walk is past the step delta belongs to (k > st.k), delta is folded into shift (the foot it moved is
+    now the support foot) and becomes prev."""
+    new = k > st.k + 0.5
+    return (jnp.where(new, st.shift + st.delta, st.shift), jnp.where(new, 0.0, st.delta),
+            jnp.where(new, st.delta, st.prev))
+
+
 class FootRef(NamedTuple):
     """Sole-centre point of one foot, world frame (z = 0 on the ground) [m, m/s, m/s^2]."""
     x: jax.Array
@@ -172,7 +192,7 @@ class WalkRef(NamedTuple):
     phase: PhaseInfo
 
 
-def walk_reference(gp: GaitParams, t, n_steps) -> WalkRef:
+def walk_reference(gp: GaitParams, t, n_steps, stride: Stride | None = None, t_lock=0.0, t_shift=1.0) -> WalkRef:
     """Whole walk at time t [s]: standing hold, start transition, n_steps GCIPM steps, stop transition, standing.
 
     n_steps: integer-valued number of steps, a float (or int) scalar; may be traced (sweeps can vmap over it).
@@ -187,6 +207,14 @@ def walk_reference(gp: GaitParams, t, n_steps) -> WalkRef:
         (x_T, v_T, a_T) to rest at x_end = x_T + v_T t_stop / 2 (= final_base_x(gp, n_steps)); then standing still.
     Base position, velocity and acceleration are continuous at the transition ends; within the walk position and
     velocity are continuous (the acceleration jumps with F at Ts and at step changes, as in the model).
+
+    stride: the footsteps' adjustment (``Stride``; None: the planned footsteps), t_lock [s]: when the
+    adjustment is fixed before touch-down, t_shift [s]: how long the base's path takes to follow it
+    (docs/gait.md section 6). The support foot and everything after it lie ``shift`` ahead of the plan; the
+    swing foot leaves from where it stood (``prev`` behind its plan) and lands ``delta`` beyond it, blended
+    along the single support by ``smoothstep5``; the base's path moves by delta over t_shift from the lock
+    (tau = Ts - t_lock) on, into the next step (t_shift <= t_lock + 2 T - Ts), and from then on it is the
+    periodic orbit about the moved footsteps.
     """
     t = jnp.asarray(t, dtype=jnp.result_type(gp.T))  # the gait's dtype (a float64 t must not promote a float32 run)
     n = jnp.asarray(n_steps, dtype=t.dtype)
@@ -203,8 +231,23 @@ def walk_reference(gp: GaitParams, t, n_steps) -> WalkRef:
     # first/last instant, so these are also the boundary states of the start/stop transitions.
     X0, V0 = periodic_state(gp)
     X, Xd, Xdd = base_in_step(gp, tau, X0, V0)
-    xs, vs, acc = k * gp.S + X, Xd, Xdd
+    zero = jnp.zeros_like(t)
+    sh, de, pv = (zero, zero, zero) if stride is None else stride_at(stride, k)
+    # the base's path moves by delta over t_shift from the lock on (C2: zero rate and curvature at both ends),
+    # the previous step's delta (prev) finishing its move within this step
+    t_b = jnp.maximum(t_shift, 1e-6)
+    tau_l = gp.Ts - t_lock
+    sb, dsb, ddsb = smoothstep5((tau - tau_l) / t_b)
+    sp, dsp, ddsp = smoothstep5((tau + gp.T - tau_l) / t_b)
+    xs = k * gp.S + sh + X + de * sb - pv * (1.0 - sp)
+    vs = Xd + (de * dsb + pv * dsp) / t_b
+    acc = Xdd + (de * ddsb + pv * ddsp) / (t_b * t_b)
     fx, fz, fxd, fzd, fxdd, fzdd = swing_foot(gp, tau)
+    # the swing foot: from where it lifted off (prev behind its plan) to delta beyond its plan, over the SS
+    sw, dsw, ddsw = smoothstep5(tau / gp.Ts)
+    fx = fx - pv * (1.0 - sw) + de * sw
+    fxd = fxd + (pv + de) * dsw / gp.Ts
+    fxdd = fxdd + (pv + de) * ddsw / (gp.Ts * gp.Ts)
 
     # Transitions: quintics to/from rest at `rest` (the start one runs in reversed time s = t0 - t, so it is at
     # rest for s >= t_start, i.e. during the hold).  The rest points lie half a transition at the boundary speed
@@ -220,9 +263,8 @@ def walk_reference(gp: GaitParams, t, n_steps) -> WalkRef:
 
     # Feet: support foot at kS on the ground; swing foot kS + relative motion; at rest outside the walk.
     mv = jnp.where(walking, 1.0, 0.0)
-    zero = jnp.zeros_like(t)
-    sup = FootRef(k * gp.S, zero, zero, zero, zero, zero)
-    swg = FootRef(k * gp.S + fx, fz, mv * fxd, mv * fzd, mv * fxdd, mv * fzdd)
+    sup = FootRef(k * gp.S + sh, zero, zero, zero, zero, zero)
+    swg = FootRef(k * gp.S + sh + fx, fz, mv * fxd, mv * fzd, mv * fxdd, mv * fzdd)
     left_swings = jnp.mod(k, 2.0) < 0.5
     left = FootRef(*(jnp.where(left_swings, a, b) for a, b in zip(swg, sup)))
     right = FootRef(*(jnp.where(left_swings, b, a) for a, b in zip(swg, sup)))

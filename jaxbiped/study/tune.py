@@ -77,7 +77,11 @@ from jaxbiped.study import spec as sweep_specs
 from jaxbiped.study import validate
 from jaxbiped.study.validate import number
 
-TUNABLE = ("comp.d0", "comp.ds", "comp.amax", "comp.t_return", "comp.h_max")
+# the tunable gains, by the strategy that uses them (docs/compensator.md sections 5, 9 and 10)
+PAPER_GAINS = ("comp.d0", "comp.ds", "comp.amax", "comp.t_return", "comp.h_max")
+DCM_GAINS = ("comp.k_dcm",)
+STEP_GAINS = ("comp.step_fwd", "comp.step_back", "comp.step_dead", "comp.t_lock", "comp.t_shift")
+TUNABLE = PAPER_GAINS + DCM_GAINS + STEP_GAINS
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief", "lion")  # optax names
 TERMS = ("zmp", "tilt", "rise")
 # --------------------------------------------------------------------------------------------- spec
@@ -217,9 +221,13 @@ def parse_tune_spec(d, text="") -> TuneSpec:
         if p == "comp.variant":
             raise SpecError("defaults.comp.variant: set comp.kind and comp.order instead")
         base = paths.set_path(base, p, v)
-    if float(base.comp.kind) != 1.0:
-        raise SpecError("defaults: the tuned compensator is the paper's: set \"comp.kind\" = \"paper\"")
     params = _tuned_params(_table(d, "params"), base)
+    for group, on, what in ((PAPER_GAINS, float(base.comp.kind) == 1.0, '"comp.kind" = "paper"'),
+                            (DCM_GAINS, float(base.comp.dcm) == 1.0, '"comp.dcm" = 1'),
+                            (STEP_GAINS, float(base.comp.footstep) == 1.0, '"comp.footstep" = 1')):
+        tuned = [p.path for p in params if p.path in group]
+        if tuned and not on:
+            raise SpecError(f"defaults: {tuned[0]} is tuned but its strategy is off: set {what} in [defaults]")
     objective = _objective(_table(d, "objective"))
     train = _axes(_table(d, "train"), "train")
     heldout = _axes(_table(d, "heldout"), "heldout")
@@ -599,12 +607,21 @@ def tune(spec: TuneSpec, iterations=None, learning_rate=None, optimizer=None, lo
     states, dmax, mode = prefix_states(spec, params)
     d0_lo = [p.lo for p in spec.params if p.path == "comp.d0"]
     d0_min = d0_lo[0] if d0_lo else float(params.comp.d0[0])
-    if np.any(mode != 0) or float(dmax.max()) >= d0_min:
+    paper_on = bool(np.any(np.asarray(params.comp.kind) == 1.0))
+    if paper_on and (np.any(mode != 0) or float(dmax.max()) >= d0_min):
         raise SpecError(f"the compensator acts before the tuning window (largest single-support |d| before the "
                         f"pushes = {100 * float(dmax.max()):.2f} cm, d0 may go down to {100 * d0_min:.2f} cm): raise "
                         f"the lower bound of comp.d0 above it")
-    log(f"prefix: {time.time() - t0:.1f} s (largest |d| before the window {100 * float(dmax.max()):.2f} cm < d0 "
-        f"lower bound {100 * d0_min:.2f} cm: the saved states do not depend on the gains)")
+    moved = np.abs(np.asarray(states.comp.stride.shift)) + np.abs(np.asarray(states.comp.stride.delta))
+    if any(p.path in STEP_GAINS for p in spec.params) and float(moved.max()) > 0.0:
+        raise SpecError(f"the footsteps move before the tuning window (by up to {100 * float(moved.max()):.2f} cm): "
+                        f"raise the lower bound of comp.step_dead")
+    if paper_on:
+        log(f"prefix: {time.time() - t0:.1f} s (largest |d| before the window {100 * float(dmax.max()):.2f} cm < d0 "
+            f"lower bound {100 * d0_min:.2f} cm: the saved states do not depend on the gains)")
+    if any(p.path in DCM_GAINS for p in spec.params):
+        log("prefix: the walk before each window runs with the starting comp.k_dcm (the DCM law acts on the "
+            "undisturbed walk's sub-millimetre errors there; their dependence on k_dcm is not differentiated)")
     opt = make_optimizer(spec, learning_rate, optimizer)
     step_fn = make_train_step(spec, opt)
     z = jnp.asarray(initial_z(spec), dtype)
@@ -706,7 +723,8 @@ def run(spec: TuneSpec, out_dir, iterations=None, learning_rate=None, optimizer=
                 best_iteration=res.best_iteration, objective_start=res.history[0]["J"],
                 objective_best=res.history[res.best_iteration]["J"],
                 gradients=", ".join(f"{p.path} {p.grad}" for p in spec.params),
-                note="gains of the paper compensator (comp.kind = paper); apply on top of the spec's [defaults]")
+                note="tuned gains with the spec's comp.* defaults (the strategy they belong to); apply on top of the "
+                     "spec's [defaults]")
     files["params"] = write_tuned_params(out_dir / "tuned_params.toml", spec, res.gains, meta)
     files["objective"] = tuning.plot_objective(res.history, spec.objective_summary(), out_dir / "objective.png")
     files["history"] = out_dir / "history.json"

@@ -33,7 +33,7 @@ _POSITIVE = ("robot.m_base", "robot.I_base", "robot.m_seg", "robot.I_seg", "robo
              "push.duration", "push.ramp", "comp.ds", "comp.t_return", "comp.h_max", "comp.d_boundary",
              "comp.a_cancel_max", "imp.M0", "imp.Mu")
 _NONNEG = ("ground.c_n", "ground.c_t", "ground.mu", "push.force", "comp.d0", "comp.amax", "comp.f_min",
-           "comp.t_enable", "gait.m", "gait.hf", "imp.B0", "imp.K0", "imp.Bu", "imp.Ku", "walk_steps",
+           "comp.t_enable", "comp.k_dcm", "comp.step_back", "comp.step_fwd", "comp.step_dead", "comp.t_lock", "comp.t_shift", "gait.m", "gait.hf", "imp.B0", "imp.K0", "imp.Bu", "imp.Ku", "walk_steps",
            "robot.joint_damping")
 
 
@@ -55,6 +55,8 @@ def validate_values(values, where="params"):
             raise SpecError(f"{where}: comp.kind must be 0 (none), 1 (paper) or 2 (ref9), got {v!r}")
         if base == "comp.channel" and not np.all(np.isin(arr, (0.0, 1.0, 2.0))):
             raise SpecError(f"{where}: comp.channel must be 0 (base_z), 1 (base_x) or 2 (base_swing_z), got {v!r}")
+        if base in ("comp.dcm", "comp.footstep") and not np.all(np.isin(arr, (0.0, 1.0))):
+            raise SpecError(f"{where}: {base} must be 0 (off) or 1 (on), got {v!r}")
         if base == "comp.trigger" and not np.all(np.isin(arr, (0.0, 1.0, 2.0))):
             raise SpecError(f"{where}: comp.trigger must be 0 (zmp), 1 (height) or 2 (either), got {v!r}")
         if base == "walk_steps" and not np.all(arr == np.round(arr)):
@@ -117,6 +119,10 @@ def check(params, dt, n_contacts=4, duration=None):
     _fail_where(~np.isin(np.asarray(c.kind), (0.0, 1.0, 2.0)), "comp.kind", c.kind,
                 "must be 0 (none), 1 (paper) or 2 (ref9)")
     _fail_where(np.asarray(gp.Ts) > np.asarray(gp.T), "gait.Ts", gp.Ts, "must not exceed the step period gait.T")
+    _fail_where(np.asarray(c.t_lock) >= np.asarray(gp.Ts), "comp.t_lock", c.t_lock,
+                "must be shorter than the single support gait.Ts (the footstep is fixed that long before touch-down)")
+    _fail_where(np.asarray(c.t_shift) > np.asarray(c.t_lock) + 2.0 * np.asarray(gp.T) - np.asarray(gp.Ts),
+                "comp.t_shift", c.t_shift, "must end within the next step (at most comp.t_lock + 2 gait.T - gait.Ts)")
     bound = contact_dt_bound(params, n_contacts)
     _fail_where(dt > bound, "dt", np.broadcast_to(dt, np.shape(bound)),
                 f"too large for the contact stiffness: the explicit ground spring needs dt < "

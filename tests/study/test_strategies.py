@@ -1,5 +1,6 @@
-"""The compensation strategies as data (docs/compensator.md section 8): every variant in one compiled batch
-equals its separate run, and each channel's offset lands on its own reference."""
+"""The compensation strategies and baselines as data (docs/compensator.md sections 8-10): every variant in one
+compiled batch equals its separate run, each channel's offset lands on its own reference, and only the
+stepping variants move the footsteps."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,18 +10,18 @@ from jaxbiped.params import VARIANTS, with_variant
 from jaxbiped.physics import gait
 from jaxbiped.study import paths
 
-NAMES = ("none", "quintic", "z_swing", "x_base")
+NAMES = ("none", "quintic", "z_swing", "x_base", "x_step", "dcm", "step", "dcm_step")
 
 
 def test_variants_in_one_batch_equal_separate_runs_and_offset_their_channel():
     base = paths.apply_overrides(pipeline.default_params(), {"walk_steps": 2.0, "push.force": 30.0,
-                                                            "push.start": 1.9, "push.duration": 0.2})
+                                                            "push.start": 1.5, "push.duration": 0.2})
     rows = [pipeline.canonical(jax.tree_util.tree_map(jnp.asarray, base), jnp.float64) for _ in NAMES]
     rows = [type(r)(**{**r.__dict__, "comp": with_variant(r.comp, n)}) for r, n in zip(rows, NAMES)]
-    cfg = pipeline.Config(dt=1e-3, n_steps=2400, record_every=10)
+    cfg = pipeline.Config(dt=1e-3, n_steps=2200, record_every=10)
 
     def one(p):
-        return pipeline.simulate(cfg, p, pipeline.initial_state(cfg, p), record=lambda s, o: o)[2]
+        return pipeline.simulate(cfg, p, pipeline.initial_state(cfg, p), record=lambda s, o: (o, s.comp.stride))[2]
 
     run = jax.jit(jax.vmap(one))
     stack = lambda rs: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *rs)  # noqa: E731
@@ -31,14 +32,26 @@ def test_variants_in_one_batch_equal_separate_runs_and_offset_their_channel():
         sep = run(stack([rows[i]] * len(NAMES)))
         for a, b in zip(jax.tree_util.tree_leaves(sep), jax.tree_util.tree_leaves(batch)):
             np.testing.assert_array_equal(np.asarray(b[i]), np.asarray(a[i]), err_msg=n)
-    out = jax.tree_util.tree_map(np.asarray, batch)
-    ref = jax.vmap(lambda t: gait.walk_reference(base.gait, t, base.walk_steps))(jnp.asarray(out.t[0]))
-    ref_x, ref_z = np.asarray(ref.base_x), np.asarray(ref.base_z)
+    out, strides = jax.tree_util.tree_map(np.asarray, batch)
+    c = base.comp
+    wr = jax.jit(jax.vmap(lambda t, st: gait.walk_reference(base.gait, t, base.walk_steps, st, c.t_lock, c.t_shift)))
     for i, n in enumerate(NAMES):
+        stride = jax.tree_util.tree_map(lambda x: x[i], strides)
+        ref = wr(jnp.asarray(out.t[0]), stride)
+        ref_x, ref_z = np.asarray(ref.base_x), np.asarray(ref.base_z)
+        moved = np.max(np.abs(out.cmd.footstep[i]))
+        if VARIANTS[n]["footstep"] > 0.5:
+            assert moved > 0.02, (n, moved)  # the push moved the landing foot
+        else:
+            assert moved == 0.0, n
         u = out.cmd.comp_u[i]
         dx, dz = out.cmd.base_ref[i][:, 0] - ref_x, out.cmd.base_ref[i][:, 1] - ref_z
-        if n == "none":
+        if VARIANTS[n]["kind"] == 0.0:  # no compensator: no offset, the base's path is the (moved) plan
             assert np.max(np.abs(u)) == 0.0
+            np.testing.assert_allclose(dx, 0.0, atol=1e-12, err_msg=n)  # (the plan on its own path rounds)
+            np.testing.assert_allclose(dz, 0.0, atol=1e-12, err_msg=n)
+            if VARIANTS[n]["dcm"] > 0.5:  # the DCM law, not Eq. (6), commands the base's x acceleration
+                assert np.max(np.abs(out.cmd.a0[i][:, 0] - out.cmd.a0[0][:, 0])) > 0.1, n
             continue
         assert np.max(np.abs(u)) > 1e-3, n  # the compensator acted
         on_x = VARIANTS[n]["channel"] == 1.0

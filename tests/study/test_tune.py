@@ -17,7 +17,7 @@ from jaxbiped.errors import SpecError
 SMOOTH_START, CONTACT_START = 1.50, 1.88
 
 
-def tiny_spec(grad_h_max="ad", **tune_fields):
+def tiny_spec(grad_h_max="ad", baselines=False, **tune_fields):
     d = {
         "tune": {"name": "test", "dtype": "float64", "lead": 0.02, "window": 0.2, "chunk": 50,
                  "learning_rate": 0.1, "iterations": 3, "clip_run": 1e6, "clip_norm": 1e6, **tune_fields},
@@ -29,6 +29,10 @@ def tiny_spec(grad_h_max="ad", **tune_fields):
         "train": {"push.force": [14.0], "push.start": [SMOOTH_START, CONTACT_START]},
         "heldout": {"push.force": [10.0]},
     }
+    if baselines:  # the DCM feedback and the capture step on as well, their gains tuned with the paper's
+        d["defaults"].update({"comp.dcm": 1, "comp.footstep": 1})
+        d["params"].update({"comp.k_dcm": {"range": [20.0, 400.0]}, "comp.step_dead": {"range": [0.001, 0.05]},
+                            "comp.step_fwd": {"range": [0.02, 0.3]}})
     return tune.parse_tune_spec(d)
 
 
@@ -81,7 +85,7 @@ def test_params_file_roundtrip(tmp_path):
 
 
 def test_tuning_compiles_once_reduces_objective_and_gradients_match_fd():
-    spec = tiny_spec()
+    spec = tiny_spec(baselines=True)
     logs = []
     res = tune.tune(spec, log=logs.append)
     hist = res.history
@@ -100,7 +104,8 @@ def test_tuning_compiles_once_reduces_objective_and_gradients_match_fd():
     g_ad = np.asarray(info.run_grads)  # (2 runs, 5 params)
     h = 1e-4
     g_fd = np.zeros_like(g_ad)
-    for i in range(4):
+    new = [i for i, p in enumerate(spec.params) if p.path in tune.DCM_GAINS + tune.STEP_GAINS]
+    for i in list(range(4)) + new:
         e = jnp.zeros_like(z0).at[i].set(h)
         jp = np.asarray(step(z0 + e, st, res.params, res.states)[2].J_runs)
         jm = np.asarray(step(z0 - e, st, res.params, res.states)[2].J_runs)
@@ -118,6 +123,12 @@ def test_tuning_compiles_once_reduces_objective_and_gradients_match_fd():
     assert err_c < 1e-2, (g_ad[contact], g_fd[contact])
     # h_max enters only through the height trigger's comparison: its reverse-mode gradient is exactly 0
     assert np.all(g_ad[:, 4] == 0.0)
+    # the baselines' gains (docs/compensator.md sections 9-10): the DCM gain and the capture step's dead zone
+    # act (the dead zone before the lock: in the smooth window), and every new gain's gradient agrees with the central difference
+    k_dcm, dead = (new[[spec.params[i].path for i in new].index(n)] for n in ("comp.k_dcm", "comp.step_dead"))
+    assert np.all(np.abs(g_ad[:, k_dcm]) > 1e-5) and abs(g_ad[smooth, dead]) > 1e-5, g_ad[:, new]
+    err_n = np.linalg.norm(g_ad[:, new] - g_fd[:, new]) / np.linalg.norm(g_fd[:, new])
+    assert err_n < 1e-3, (g_ad[:, new], g_fd[:, new])
     print(f"gradient check: smooth rel err {err_s:.2e}, contact-rich rel err {err_c:.2e}")
     print("AD", g_ad, "FD", g_fd, sep="\n")
 
