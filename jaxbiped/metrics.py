@@ -24,8 +24,8 @@ Definitions (SI units):
   ``base_rise_max_m``: largest base height above the gait's nominal height;
   ``zdd_desired_max_jump``: largest change of the compensator's desired base acceleration between steps
   [m/s^2];
-  ``footstep_max_m``: largest |footstep adjustment| (how far a landing foot lies from its plan, the stride
-  change of the step-adjusting strategies, docs/gait.md section 6);
+  ``footstep_max_m``: largest |footstep change| of a step (how far its landing foot moves beyond the plan:
+  the change of that step's length by the step-adjusting strategies, docs/gait.md section 6);
   ``tau_max_Nm``: largest |joint torque| (after the limits).
   These last three, like the base rise, are taken over the whole window (every sample, not only single
   support).

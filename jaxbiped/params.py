@@ -461,11 +461,15 @@ class StepConfig:
 
     dt: time step [s]; n_contacts: contact points per sole (heel to toe); controller: "walk" (the paper's
     impedance controller following the GCIPM walk) or "pd" (joint PD servo about q_ref, for standing and
-    benchmarks)."""
+    benchmarks); recovery: the step carries the push-recovery baselines' code (the DCM law and the footstep
+    adjustment, ``comp.dcm`` and ``comp.footstep``); False leaves it out, for batches in which no run uses
+    them (less work per step; a run with either on would run without them: the sweep sets it from its runs,
+    ``study.runner.config``)."""
 
     dt: float = 1e-3
     n_contacts: int = 4
     controller: str = "walk"
+    recovery: bool = True
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -483,6 +487,7 @@ class Config:
     record_every: int = 10
     n_contacts: int = 4
     controller: str = "walk"
+    recovery: bool = True
 
     def __post_init__(self):
         self.step  # validates the step's fields
@@ -491,7 +496,7 @@ class Config:
 
     @property
     def step(self) -> StepConfig:
-        return StepConfig(self.dt, self.n_contacts, self.controller)
+        return StepConfig(self.dt, self.n_contacts, self.controller, self.recovery)
 
 
 @pytree_dataclass
@@ -579,7 +584,8 @@ class WalkCommand(NamedTuple):
     h_u_req: jax.Array  # (3,) wrench it asks of the other foot (its measured wrench unless both are held)
     n_active: jax.Array  # () cone constraints active at the projection (0: h_free was feasible, the base kept its command)
     both: jax.Array  # () 1.0 where both feet are held (docs/controller.md section 11), else 0
-    footstep: jax.Array  # () how far the landing foot lies ahead of its plan [m] (docs/gait.md section 6)
+    footstep: jax.Array  # () the current step's footstep change: how far its landing foot moves beyond the
+    #   (shifted) plan, the change of this step's length [m] (docs/gait.md section 6)
 
 
 class StepOut(NamedTuple):

@@ -122,20 +122,21 @@ def _bodies(robot, s):
 def _control(cfg, p, s, legs, blk, feet, ground, trailing):
     """Steps 2-3 of the step, from the contact's readings: (new CompState, ``controller.Control``)."""
     with jax.named_scope("compensator"):  # 2. the gait at t, the ZMP compensator's offset, the footsteps
-        ref = stage(gait.walk_reference(p.gait, s.t, p.walk_steps, s.comp.stride, p.comp.t_lock,
-                                         p.comp.t_shift))
+        stride = s.comp.stride if cfg.recovery else None  # (static: without the baselines, the plan's footsteps)
+        ref = stage(gait.walk_reference(p.gait, s.t, p.walk_steps, stride, p.comp.t_lock, p.comp.t_shift))
         x0 = s.q[0] + alg.rot(*legs[0]["cs"][0], p.robot.c_base[0], p.robot.c_base[1])[0]  # base CoM x
         # the swing leg (channel 2): its mass at the midpoint of the hip and the swing foot
         x_swing = jnp.where(s.support > 0.5, feet.x[0][0], feet.x[1][0])
         m_leg = p.robot.m_seg[0] + p.robot.m_seg[1] + p.robot.m_seg[2]
         cs, d, ss = compensator.update(p.comp, s.comp, s.t, cfg.dt, s.support, ground, ref.phase, x0,
                                        p.robot.m_base, 0.5 * (s.q[0] + x_swing), m_leg)
-        # the capture-point step adjustment: where the landing foot goes (docs/gait.md section 6)
-        stride = stage(recovery.stride_update(p.comp, s.comp.stride, p.gait, ref.phase, s.q[0], s.qd[0],
-                                              ref.base_x, ref.base_xd))
-        cs = dataclasses.replace(cs, stride=stride)
+        if cfg.recovery:  # the capture-point step adjustment: where the landing foot goes (docs/gait.md section 6)
+            stride = stage(recovery.stride_update(p.comp, s.comp.stride, p.gait, ref.phase, s.q[0], s.qd[0],
+                                                  ref.base_x, ref.base_xd))
+            cs = dataclasses.replace(cs, stride=stride)
     with jax.named_scope("controller"):  # 3. the impedance controller's torques (Sec. 3)
-        ctl = controller.control(cfg.controller, cfg.dt, p, s, feet, blk, ground.wrench, cs, ref, d, ss, trailing)
+        ctl = controller.control(cfg.controller, cfg.dt, p, s, feet, blk, ground.wrench, cs, ref, d, ss, trailing,
+                                 cfg.recovery)
     return cs, ctl
 
 

@@ -45,7 +45,8 @@ import jax.numpy as jnp
 
 from jaxbiped.params import CompState, Impedance, Params, State, WalkCommand
 from jaxbiped.physics import algebra as alg
-from jaxbiped.physics import dynamics, gait, recovery
+from jaxbiped.physics import dynamics, gait
+from jaxbiped.physics import recovery as recovery_
 from jaxbiped.physics import wrench as wrench_
 from jaxbiped.physics import kinematics as kin_
 
@@ -328,7 +329,8 @@ def scheduled_support(gp, t, n_steps, p_ref=None, shift=0.0):
     return jnp.where(jnp.mod(k, 2.0) < 0.5, 1.0, 0.0).astype(t.dtype)
 
 
-def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d, ss, ref=None, blk=None):
+def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d, ss, ref=None, blk=None,
+                    recovery=True):
     """The paper's impedance controller following the GCIPM walk, its base height offset by the compensator.
 
     The stop transition (after the last step) moves the load from the rear to the front foot like the start
@@ -340,7 +342,8 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
 
     feet: ``kinematics.feet_s`` (or ``feet``) at the state; blk: ``dynamics.blocks_s`` (or ``blocks``) or None;
     wrench: (2, 3) the (filtered) measured foot wrenches; cs: the compensator's state for this step; d: ()
-    the measured ZMP deviation and ss: () bool, the single-support gate (recorded only). Returns (tau (6,), support, WalkCommand)."""
+    the measured ZMP deviation and ss: () bool, the single-support gate (recorded only); recovery (static): the
+    DCM baseline's law is in the program (``StepConfig.recovery``). Returns (tau (6,), support, WalkCommand)."""
     gp = params.gait
     robot = params.robot
     if ref is None:
@@ -396,20 +399,23 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     both = (params.imp.hold_both > 0.5) & ref.phase.walking & in_ds & ~last_ds & (fz_u > params.imp.f_confirm)
     # The DCM baseline (comp.dcm): the base's horizontal acceleration from capture-point feedback on the ZMP,
     # clipped to the support: the support sole in single support, both soles otherwise.
-    _, l_heel, l_toe, _ = sole_limits(params.imp, robot)
-    single = ref.phase.support > 0
-    lo = jnp.where(single, x_c, jnp.minimum(x_c, x_u)) - l_heel
-    hi = jnp.where(single, x_c, jnp.maximum(x_c, x_u)) + l_toe
-    a_dcm = recovery.dcm_acceleration(params.comp, recovery.lip_omega(gp), state.q[0], state.qd[0],
-                                      base_ref[0][0], base_ref[1][0], base_ref[2][0], lo, hi)
+    x_accel = None
+    if recovery:
+        _, l_heel, l_toe, _ = sole_limits(params.imp, robot)
+        single = ref.phase.support > 0
+        lo = jnp.where(single, x_c, jnp.minimum(x_c, x_u)) - l_heel
+        hi = jnp.where(single, x_c, jnp.maximum(x_c, x_u)) + l_toe
+        x_accel = (params.comp.dcm > 0.5,
+                   recovery_.dcm_acceleration(params.comp, recovery_.lip_omega(gp), state.q[0], state.qd[0],
+                                              base_ref[0][0], base_ref[1][0], base_ref[2][0], lo, hi))
     tau, a0, sup = impedance_control(robot, params.imp, state.q, state.qd, support, wrench, base_ref,
                                      foot_ref, w_press, force_press=in_ds.astype(w_press.dtype), blk=blk,
                                      feet=feet, both=both, bounds=share_bounds(params.imp, weight, u_ds),
-                                     x_accel=(params.comp.dcm > 0.5, a_dcm))
-    sh, de, _ = gait.stride_at(cs.stride, ref.phase.step_index)
+                                     x_accel=x_accel)
+    _, de, _ = gait.stride_at(cs.stride, ref.phase.step_index)
     return tau, support, WalkCommand(base_ref[0], a0, support, cs.u, cs.udd, cs.mode, d, ss.astype(a0.dtype),
                                      sup.h_free, sup.h_req, sup.h_u_req, jnp.asarray(sup.active, a0.dtype),
-                                     both.astype(a0.dtype), sh + de)
+                                     both.astype(a0.dtype), de)
 
 
 class Control(NamedTuple):
@@ -424,13 +430,15 @@ class Control(NamedTuple):
     cmd: WalkCommand
 
 
-def control(kind, dt, params: Params, state: State, feet, blk, wrench, cs: CompState, ref, d, ss, trailing=0):
+def control(kind, dt, params: Params, state: State, feet, blk, wrench, cs: CompState, ref, d, ss, trailing=0,
+            recovery=True):
     """The controller ``kind`` ("walk": ``walk_controller``; "pd": ``pd_controller``, static) at one step:
     its force sensors low-pass filter the measured foot wrenches (2, 3) [N, N m] (``imp.tau_filter``), then
     the torques are computed and clipped at ``robot.torque_limit``. feet, blk: ``kinematics.feet_s`` and
     ``dynamics.blocks_s`` at the state; cs: the compensator's state for this step; ref: the gait's
     ``WalkRef`` at t; d, ss: the compensator's measured deviation and gate (recorded); trailing: batch axes
-    at the end of every array (1 in the batch-last step). Returns ``Control``."""
+    at the end of every array (1 in the batch-last step); recovery (static): see ``walk_controller``. Returns
+    ``Control``."""
     alpha = dt / (params.imp.tau_filter + dt)
     h_filt = state.h_filt + alpha * (wrench - state.h_filt)
     q = state.q
@@ -441,7 +449,8 @@ def control(kind, dt, params: Params, state: State, feet, blk, wrench, cs: CompS
         cmd = WalkCommand(z3, z3, state.support, z, z, z, d, ss.astype(q.dtype), z3, z3, z3, z, z, z)
         support = state.support
     else:
-        tau, support, cmd = walk_controller(params, state, feet, alg.unstack(h_filt, trailing), cs, d, ss, ref, blk)
+        tau, support, cmd = walk_controller(params, state, feet, alg.unstack(h_filt, trailing), cs, d, ss, ref, blk,
+                                            recovery)
         kd = [0.0] * 6
     limit = params.robot.torque_limit
     return Control(jnp.clip(tau, -limit, limit), kd, support, h_filt, cmd)

@@ -127,11 +127,16 @@ def plot_maps(path, out_dir=None, x=None, y=None, facet=None, ts_ratio=TS_RATIO)
 def _heatmap(m: _Map, var, fname, title, cmap, vmin, vmax, cbar, contour50=False, pdf=False, dots=False):
     """One map per facet of ``var`` (y, x), diverged cells hatched, double support shaded; ``dots``: a dot on
     every cell whose success interval contains 50 %."""
-    fig, axs = plt.subplots(1, len(m.facets), figsize=(3.6 * len(m.facets) + 1.2, 3.8), sharey=True,
+    n = len(m.facets)
+    cols = n if n <= 4 else (n + 1) // 2  # more than 4 facets: two rows
+    rows = (n + cols - 1) // cols
+    fig, axs = plt.subplots(rows, cols, figsize=(3.6 * cols + 1.2, 3.8 * rows), sharey=True, sharex=True,
                             squeeze=False, constrained_layout=True)
+    for ax in axs.ravel()[n:]:
+        ax.set_visible(False)
     im = None
     for k, f in enumerate(m.facets):
-        ax = axs[0, k]
+        ax = axs[k // cols, k % cols]
         v, dv = m.cell(var, f), m.cell(m.div, f)
         im = ax.pcolormesh(m.xs, m.ys, v, cmap=cmap, vmin=vmin, vmax=vmax, shading="nearest")
         if contour50 and np.nanmin(v) < 0.5 < np.nanmax(v) and len(m.xs) > 1 and len(m.ys) > 1:
@@ -147,11 +152,12 @@ def _heatmap(m: _Map, var, fname, title, cmap, vmin, vmax, cbar, contour50=False
             phase_bands(ax, m.ts_ratio, False)
         ax.set_xlim(*cell_edges(m.xs))
         ax.set_ylim(*cell_edges(m.ys))
-        ax.set_xlabel(label(m.x))
-        if k == 0:
+        if k // cols == rows - 1 or k + cols >= n:
+            ax.set_xlabel(label(m.x))
+        if k % cols == 0:
             ax.set_ylabel(label(m.y))
         ax.set_title(f"{label(m.facet)} = {f}" if m.facet else "", fontsize=10)
-    fig.colorbar(im, ax=axs[0, :].tolist(), label=cbar, shrink=0.9)
+    fig.colorbar(im, ax=axs.ravel().tolist(), label=cbar, shrink=0.9)
     fig.suptitle(f"{title}  ({m.n_runs} walks; shaded: double support; hatched: diverged)", fontsize=10)
     written = []
     for ext in ("png", "pdf") if pdf else ("png",):

@@ -31,9 +31,18 @@ FIELDS = {m: (bool if m in metrics.BOOLEAN else "f8") for m in metrics.FIELDS}
 DERIVED = {"success": lambda a: metrics.success(a["fell"], a["diverged"]).astype("f8")}
 
 
-def config(spec: Spec) -> pipeline.Config:
-    """The run configuration of a sweep's evaluator (one compile per such value)."""
-    return pipeline.Config(dt=spec.dt, n_steps=int(round(spec.duration / spec.dt)), record_every=1)
+def config(spec: Spec, params=None) -> pipeline.Config:
+    """The run configuration of a sweep's evaluator (one compile per such value). params: the sweep's batched
+    Params (all runs) or None: the baselines' code (``StepConfig.recovery``) is compiled in only if a run
+    uses comp.dcm or comp.footstep (static where it must be: a sweep of none and quintic does not pay for
+    it)."""
+    return pipeline.Config(dt=spec.dt, n_steps=int(round(spec.duration / spec.dt)), record_every=1,
+                           recovery=True if params is None else uses_recovery(params))
+
+
+def uses_recovery(params) -> bool:
+    """Whether any run of the batched ``params`` uses a push-recovery baseline (comp.dcm or comp.footstep)."""
+    return bool(np.any(np.asarray(params.comp.dcm) > 0.5) or np.any(np.asarray(params.comp.footstep) > 0.5))
 
 
 def nominal_prefix(spec: Spec, n_steps):
@@ -159,7 +168,7 @@ class Evaluator:
         self.n_dev = len(jax.local_devices()) if n_devices is None else n_devices
         self.pad_to = engine.padded_batch(spec.chunk_size, self.n_dev)  # device count x aligned blocks
         self.warm = spec.warm_start > 0
-        cfg = config(spec)
+        cfg = config(spec, all_p)
         fn = engine.evaluator(cfg, self.n_dev, self.warm)
         self._compiling = None
         if compile_now:

@@ -9,14 +9,16 @@ from jaxbiped.params import StepOut, WalkCommand
 
 
 def _out(params, t=2.0, z=None, pitch=0.0, fz=(70.0, 70.0), sole_x=(0.0, 0.1), sole_angle=(0.0, 0.0), zmp=0.05,
-         qd=None, ss=1.0, d=0.0, udd=0.0):
+         qd=None, ss=1.0, d=0.0, udd=0.0, footstep=0.0, tau=None):
     q = np.zeros(9)
     q[1] = float(params.gait.Hz) if z is None else z
     q[2] = pitch
     z3 = jnp.zeros(3)
     cmd = WalkCommand(z3, z3, jnp.asarray(1.0), jnp.asarray(0.0), jnp.asarray(udd), jnp.asarray(0.0),
-                      jnp.asarray(d), jnp.asarray(ss), z3, z3, z3, jnp.asarray(0.0), jnp.asarray(0.0))
-    return StepOut(jnp.asarray(t), jnp.asarray(q), jnp.zeros(9) if qd is None else jnp.asarray(qd), jnp.zeros(6),
+                      jnp.asarray(d), jnp.asarray(ss), z3, z3, z3, jnp.asarray(0.0), jnp.asarray(0.0),
+                      jnp.asarray(footstep))
+    return StepOut(jnp.asarray(t), jnp.asarray(q), jnp.zeros(9) if qd is None else jnp.asarray(qd),
+                   jnp.zeros(6) if tau is None else jnp.asarray(tau),
                    jnp.zeros((2, 3)), jnp.asarray(zmp), jnp.zeros(2), jnp.asarray(fz), jnp.zeros(2),
                    jnp.asarray(sole_x), jnp.asarray(sole_angle), cmd)
 
@@ -63,15 +65,20 @@ def test_support_polygon_and_margin(params):
 def test_accumulator_window_gates_and_end(params):
     p = params  # push at 1.8 s for 0.2 s: window [1.8, 3.0] s
     acc = metrics.init(jnp.float64)
-    acc = metrics.update(acc, p, _out(p, t=1.0, zmp=0.3, d=0.09, udd=5.0), 0)  # before the window: nothing
+    acc = metrics.update(acc, p, _out(p, t=1.0, zmp=0.3, d=0.09, udd=5.0, footstep=0.2, tau=[50.0] * 6), 0)
+    # (before the window: nothing)
+    assert float(acc.m.footstep_max_m) == 0.0 and float(acc.m.tau_max_Nm) == 0.0
     assert float(acc.m.min_margin_m) == np.inf and float(acc.m.zmp_max_forward_m) == -np.inf
     acc = metrics.update(acc, p, _out(p, t=1.9, zmp=0.05, d=0.03, udd=1.0), 1)
     assert float(acc.m.min_margin_m) == pytest.approx(0.15) and float(acc.m.zmp_max_forward_m) == pytest.approx(0.03)
     assert float(acc.m.zdd_desired_max_jump) == pytest.approx(4.0)  # |1 - 5|: udd_prev from the step before
     acc = metrics.update(acc, p, _out(p, t=2.0, zmp=0.0, d=0.08, ss=0.0), 2)  # double support: margin not gated in
     assert float(acc.m.min_margin_m) == pytest.approx(0.15) and float(acc.m.zmp_max_forward_m) == pytest.approx(0.03)
-    acc = metrics.update(acc, p, _out(p, t=2.1, z=float(p.gait.Hz) + 0.01), 3)
+    acc = metrics.update(acc, p, _out(p, t=2.1, z=float(p.gait.Hz) + 0.01, footstep=-0.04,
+                                      tau=[1.0, -30.0, 2.0, 0.0, 5.0, 0.0]), 3)
     assert float(acc.m.base_rise_max_m) == pytest.approx(0.01)
+    # the footstep change and the peak torque as magnitudes, over the whole window (double support too)
+    assert float(acc.m.footstep_max_m) == pytest.approx(0.04) and float(acc.m.tau_max_Nm) == pytest.approx(30.0)
     acc = metrics.update(acc, p, _out(p, t=2.2, pitch=0.7), 4)  # falls
     assert bool(acc.m.fell) and not bool(acc.m.diverged) and float(acc.m.t_fall) == pytest.approx(2.2)
     assert bool(metrics.ended(acc))

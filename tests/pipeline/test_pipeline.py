@@ -136,10 +136,12 @@ def test_batch_last_evaluate_equals_vmapped_evaluate():
     got = jax.jit(lambda p, s: metrics.evaluate_batch(cfg, p, s))(pb, s0)
     assert bool(np.any(np.asarray(ref.fell))) and not bool(np.all(np.asarray(ref.fell)))  # a mixed batch
     # atol 1e-9 (a nanometre, a nanosecond): the two programs round differently, and the falling run's minimum
-    # margin amplifies it to ~1e-10 (a layout error changes values at the millimetre scale)
+    # margin amplifies it to ~1e-10 (a layout error changes values at the millimetre scale); the peak torque
+    # of the falling run [N m] moves by 3e-8 relative
     for k in ref._fields:
+        tol = 1e-7 if k == "tau_max_Nm" else 1e-9
         np.testing.assert_allclose(np.asarray(getattr(got, k), float), np.asarray(getattr(ref, k), float),
-                                   rtol=1e-9, atol=1e-9, err_msg=k)
+                                   rtol=tol, atol=1e-9, err_msg=k)
     # a batch of one (the benchmark's batch 1): (batch,) = (1,) broadcasts with anything, so only values tell
     one = jax.tree_util.tree_map(lambda x: x[3:4], (pb, s0))
     got1 = jax.jit(lambda p, s: metrics.evaluate_batch(cfg, p, s))(*one)

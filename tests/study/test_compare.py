@@ -139,7 +139,7 @@ def test_shipped_specs_parse():
     """Every sweep, boundary and mfpt file in sweeps/ parses (what the README runs)."""
     from jaxbiped.study import mfpt
 
-    for name in ("default", "d0_order", "uncertainty", "boundary", "strategies"):
+    for name in ("default", "d0_order", "uncertainty", "boundary", "strategies", "strategies_map"):
         spec = specs.load_spec(f"sweeps/{name}.toml")
         assert (spec.boundary is not None) == (name in ("boundary", "strategies"))
         assert spec.paired == tuple(a.path for a in spec.axes if a.path.startswith("comp."))
@@ -171,3 +171,39 @@ def test_every_command_has_a_clean_help(capsys):
         assert e.value.code == 0
         out = capsys.readouterr().out
         assert "option_strings" not in out and "usage: jaxbiped" in out, argv
+
+
+def test_strategy_summary_rows_success_paired_test_costs_and_boundary():
+    """``summary.summarize`` on the synthetic sweep: per variant the success with its n and Wilson interval,
+    the paired test against none (the same numbers as ``compare``), the costs over the successful runs
+    (mean, normal 95 % interval of the mean, largest), and the critical push from boundary records."""
+    from jaxbiped.study import summary
+
+    ds = _synthetic()
+    rng = np.random.default_rng(0)
+    for m in ("base_rise_max_m", "footstep_max_m", "tau_max_Nm"):
+        ds[m] = (ds["success"].dims, rng.uniform(0.0, 1.0, ds["success"].shape))
+    recs = [{"comp.variant": v, "push.phase": ph, "force_50_N": f, "ci_low_N": f - 1, "ci_high_N": f + 1}
+            for v, fs in (("none", (30.0, 28.0)), ("quintic", (31.0, 29.5))) for ph, f in zip((0.1, 0.6), fs)]
+    s = summary.summarize(ds, "comp.variant", boundary=recs)
+    none, qui = s["rows"]
+    assert none["n"] == 60 and none["success"] == pytest.approx(24 / 60)  # (5 + 4 + 3) x 2 phases
+    assert qui["n"] == 59 and qui["success"] == pytest.approx(36 / 59)  # (5 + 6 + 7) x 2; one failure diverged
+    _, lo, hi = stats.wilson(36, 59)
+    assert (qui["success_lo"], qui["success_hi"]) == (pytest.approx(float(lo)), pytest.approx(float(hi)))
+    v = qui["vs_ref"]
+    assert (v["only"], v["ref_only"], v["n_pairs"]) == (12, 0, 59) and v["p"] == pytest.approx(2 * 0.5**12)
+    assert v["p_holm"] == pytest.approx(v["p"])  # one comparison
+    ok = (ds["success"].sel({"comp.variant": "quintic"}).values > 0.5)
+    x = ds["tau_max_Nm"].sel({"comp.variant": "quintic"}).values[ok]
+    c = qui["tau_max_Nm"]
+    assert c["n"] == 36 and c["mean"] == pytest.approx(x.mean()) and c["max"] == pytest.approx(x.max())
+    assert c["hi"] - c["mean"] == pytest.approx(1.96 * x.std(ddof=1) / np.sqrt(x.size))
+    assert none["boundary"]["mean_F50"] == pytest.approx(29.0) and none["boundary"]["worst_F50"] == 28.0
+    assert none["boundary"]["worst_phase"] == 0.6
+    text = summary.table(s)
+    assert "| quintic | 30.2 | 29.5 [28.5, 30.5] | 61.0 % [" in text and "+20.3 pts (12 / 0)" in text
+    with pytest.raises(SpecError, match="--ref"):
+        summary.summarize(ds, "comp.variant", ref="ref9")
+    with pytest.raises(SpecError, match="no 'footstep_max_m'"):
+        summary.summarize(ds.drop_vars("footstep_max_m"), "comp.variant")

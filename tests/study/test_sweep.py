@@ -56,11 +56,12 @@ def _tol(name):
     threshold (the support switch's contact confirmation, ``metrics.loaded``) can then come one step apart:
     lengths differ by up to 3e-5 m (measured: base rise 1.7e-5 m, ZMP 2.9e-5 m on an unpushed walk; with the
     cone switched off the lanes agree bit for bit), a fall time by a step, and the compensator's largest jump
-    of its desired acceleration (m/s^2) on a falling run by 1e-3 relative (measured) (docs/design-notes.md
-    section 9). The outcomes are asserted equal separately."""
+    of its desired acceleration (m/s^2) on a falling run by 1e-3 relative (measured), and so does the peak
+    joint torque (measured 1.0e-3 relative) (docs/design-notes.md section 9). The outcomes are asserted equal
+    separately."""
     if name == "t_fall":
         return dict(rtol=0.0, atol=2e-3)
-    if name == "zdd_desired_max_jump":
+    if name in ("zdd_desired_max_jump", "tau_max_Nm"):
         return dict(rtol=2e-3, atol=1e-4)
     return dict(rtol=1e-6, atol=5e-5)
 

@@ -48,8 +48,16 @@ def test_spec_errors():
                               "train": {"push.force": [1.0]}, "heldout": {"push.force": [1.0]}})
     with pytest.raises(SpecError, match="multiple of tune.chunk"):
         tiny_spec(window=0.125)
-    spec = tune.load_tune_spec("sweeps/tune.toml")  # the shipped spec parses
-    assert {p.path for p in spec.params} == set(tune.TUNABLE)
+    spec = tune.load_tune_spec("sweeps/tune.toml")  # the shipped specs parse
+    assert {p.path for p in spec.params} == set(tune.PAPER_GAINS)
+    shipped = {"tune_dcm": {"comp.k_dcm"}, "tune_step": {"comp.step_fwd", "comp.step_dead", "comp.t_lock",
+                                                         "comp.t_shift"},
+               "tune_x_step": {"comp.d0", "comp.ds", "comp.amax", "comp.step_fwd"}}
+    for name, gains in shipped.items():
+        assert {p.path for p in tune.load_tune_spec(f"sweeps/{name}.toml").params} == gains, name
+    with pytest.raises(SpecError, match="comp.footstep"):  # a tuned gain whose strategy is off
+        tune.parse_tune_spec({"params": {"comp.step_dead": {"range": [0.005, 0.05]}},
+                              "train": {"push.force": [1.0]}, "heldout": {"push.force": [1.0]}})
 
 
 def test_reparametrization_keeps_ranges():
@@ -72,7 +80,7 @@ def test_params_file_roundtrip(tmp_path):
     meta = dict(tool="jaxbiped tune", best_iteration=3, objective_best=1.25, gradients={"comp.d0": "ad"})
     path = tune.write_tuned_params(tmp_path / "tuned_params.toml", spec, gains, meta)
     back = paths.load_params_file(path)
-    assert set(back) == {"comp.kind", "comp.order", *tune.TUNABLE}
+    assert set(back) == {"comp.kind", "comp.order", *tune.PAPER_GAINS}
     assert back["comp.kind"] == 1.0 and back["comp.order"] == 5.0
     for k, v in gains.items():
         assert back[k] == v  # repr round trip: exact
