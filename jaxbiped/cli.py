@@ -393,10 +393,10 @@ def cmd_summary(args):
 
 def _add_summary(sub):
     s = sub.add_parser("summary", help="one row per value of an axis of a finished sweep: success, paired test, costs",
-                       description="Per value of --axis: success with its n and Wilson 95%% interval, the paired "
+                       description="Per value of --axis: success with its n and Wilson 95% interval, the paired "
                                    "difference against --ref on the same pushes (exact McNemar, Holm across the "
                                    "values), and over the successful runs the base rise, footstep change and peak "
-                                   "joint torque (mean, 95%% interval of the mean, largest); with --boundary the "
+                                   "joint torque (mean, 95% interval of the mean, largest); with --boundary the "
                                    "critical push over the gait cycle. A Markdown table on stdout, summary.json.")
     s.add_argument("path", metavar="STORE", help="sweep result store (the --out of `jaxbiped sweep`)")
     s.add_argument("--axis", default="comp.variant", help="the axis of the rows (default comp.variant)")

@@ -207,3 +207,25 @@ def test_strategy_summary_rows_success_paired_test_costs_and_boundary():
         summary.summarize(ds, "comp.variant", ref="ref9")
     with pytest.raises(SpecError, match="no 'footstep_max_m'"):
         summary.summarize(ds.drop_vars("footstep_max_m"), "comp.variant")
+
+
+def test_summary_cli(tmp_path, capsys):
+    ds = _synthetic()
+    for m in ("base_rise_max_m", "footstep_max_m", "tau_max_Nm"):
+        ds[m] = (ds["success"].dims, np.full(ds["success"].shape, 0.01))
+    path = tmp_path / "s.zarr"
+    ds.to_zarr(str(path), consolidated=True)
+    bnd = tmp_path / "boundary.json"
+    bnd.write_text(json.dumps([{"comp.variant": "none", "push.phase": 0.1, "force_50_N": 30.0, "ci_low_N": 29.0,
+                                "ci_high_N": 31.0}]))
+    assert cli.main(["summary", str(path), "--boundary", str(bnd), "--out", str(tmp_path / "o")]) == 0
+    out = capsys.readouterr().out
+    assert "| none | 30.0 | 30.0 [29.0, 31.0] | 40.0 % [" in out and "| quintic | - | - |" in out
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["rows"][1]["vs_ref"]["only"] == 12
+    for argv, msg in ((["summary", str(tmp_path / "missing.zarr")], "no sweep results"),
+                      (["summary", str(path), "--ref", "ref9"], "--ref 'ref9'"),
+                      (["summary", str(path), "--boundary", str(path / "nope.json")], "cannot read it"),
+                      (["summary", str(path), "--axis", "comp.order"], "not an axis")):
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert msg in err and "Traceback" not in err, err
