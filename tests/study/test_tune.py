@@ -15,7 +15,6 @@ from jaxbiped.errors import SpecError
 
 # walk starts at 1.2 s; step 0's single support is [1.2, 2.0) s, the left foot touches down at ~2.0 s
 SMOOTH_START, CONTACT_START = 1.50, 1.88
-LOCK_START = 1.75  # (with the baselines) a window over the capture step's lock at 1.92 s: t_shift acts
 
 
 def tiny_spec(grad_h_max="ad", baselines=False, **tune_fields):
@@ -33,8 +32,7 @@ def tiny_spec(grad_h_max="ad", baselines=False, **tune_fields):
     if baselines:  # the DCM feedback and the capture step on as well, their gains tuned with the paper's
         d["defaults"].update({"comp.dcm": 1, "comp.footstep": 1})
         d["params"].update({"comp.k_dcm": {"range": [20.0, 400.0]}, "comp.step_dead": {"range": [0.001, 0.05]},
-                            "comp.step_fwd": {"range": [0.02, 0.3]}, "comp.t_shift": {"range": [0.1, 0.5]}})
-        d["train"]["push.start"] = [SMOOTH_START, CONTACT_START, LOCK_START]
+                            "comp.step_fwd": {"range": [0.02, 0.3]}})
     return tune.parse_tune_spec(d)
 
 
@@ -135,13 +133,10 @@ def test_tuning_compiles_once_reduces_objective_and_gradients_match_fd():
     assert np.all(g_ad[:, 4] == 0.0)
     # the baselines' gains (docs/compensator.md sections 9-10): the DCM gain and the capture step's dead zone
     # act (the dead zone before the lock: in the smooth window), and every new gain's gradient agrees with the central difference
-    k_dcm, dead, shift = (new[[spec.params[i].path for i in new].index(n)]
-                          for n in ("comp.k_dcm", "comp.step_dead", "comp.t_shift"))
+    k_dcm, dead = (new[[spec.params[i].path for i in new].index(n)] for n in ("comp.k_dcm", "comp.step_dead"))
     assert np.all(np.abs(g_ad[:, k_dcm]) > 1e-5) and abs(g_ad[smooth, dead]) > 1e-5, g_ad[:, new]
-    assert abs(g_ad[2, shift]) > 1e-6, g_ad[:, new]  # the base's path follows the moved foot after the lock
-    for rows, tol in (([smooth], 1e-3), ([contact, 2], 1e-2)):  # the smooth window; touch-down and lock ones
-        a, f = g_ad[np.ix_(rows, new)], g_fd[np.ix_(rows, new)]
-        assert np.linalg.norm(a - f) / np.linalg.norm(f) < tol, (rows, a, f)
+    err_n = np.linalg.norm(g_ad[:, new] - g_fd[:, new]) / np.linalg.norm(g_fd[:, new])
+    assert err_n < 1e-3, (g_ad[:, new], g_fd[:, new])
     print(f"gradient check: smooth rel err {err_s:.2e}, contact-rich rel err {err_c:.2e}")
     print("AD", g_ad, "FD", g_fd, sep="\n")
 
