@@ -616,6 +616,9 @@ def tune(spec: TuneSpec, iterations=None, learning_rate=None, optimizer=None, lo
     if any(p.path in STEP_GAINS for p in spec.params) and float(moved.max()) > 0.0:
         raise SpecError(f"the footsteps move before the tuning window (by up to {100 * float(moved.max()):.2f} cm): "
                         f"raise the lower bound of comp.step_dead")
+    if any(p.path in STEP_GAINS for p in spec.params):
+        log(f"prefix: {time.time() - t0:.1f} s (the footsteps do not move before the windows: the saved states do "
+            f"not depend on the capture step's gains)")
     if paper_on:
         log(f"prefix: {time.time() - t0:.1f} s (largest |d| before the window {100 * float(dmax.max()):.2f} cm < d0 "
             f"lower bound {100 * d0_min:.2f} cm: the saved states do not depend on the gains)")
