@@ -412,9 +412,10 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
                                      foot_ref, w_press, force_press=in_ds.astype(w_press.dtype), blk=blk,
                                      feet=feet, both=both, bounds=share_bounds(params.imp, weight, u_ds),
                                      x_accel=x_accel)
+    _, de, _ = gait.stride_at(cs.stride, ref.phase.step_index)
     return tau, support, WalkCommand(base_ref[0], a0, support, cs.u, cs.udd, cs.mode, d, ss.astype(a0.dtype),
                                      sup.h_free, sup.h_req, sup.h_u_req, jnp.asarray(sup.active, a0.dtype),
-                                     both.astype(a0.dtype), cs.stride.delta)
+                                     both.astype(a0.dtype), de)
 
 
 class Control(NamedTuple):
