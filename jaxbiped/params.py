@@ -310,15 +310,17 @@ def default_impedance() -> Impedance:
 
 
 KINDS = {"none": 0.0, "paper": 1.0, "ref9": 2.0}
-TRIGGERS = {"zmp": 0.0, "height": 1.0, "either": 2.0}
+TRIGGERS = {"zmp": 0.0, "height": 1.0, "either": 2.0, "brake": 3.0}
 ORDERS = {"cubic": 3.0, "quintic": 5.0}
+SIGN_RULES = {"point_mass": 0.0, "whole_body": 1.0}
 # What the compensator's acceleration moves (comp.channel; docs/compensator.md section 8): the base's height
 # (the paper's), the base's horizontal position (the paper's strategy 2 without regenerating the gait), or the
 # base's height with the swing foot's (strategy 3 complete).
 CHANNELS = {"base_z": 0.0, "base_x": 1.0, "base_swing_z": 2.0}
 # The compensator variants a sweep or study names: the comp fields each sets (``with_variant``). dcm and
 # footstep select the push-recovery baselines (docs/compensator.md sections 9 and 10): DCM feedback on the ZMP,
-# and the footstep moved to the capture point (1) or by the offset's capture point (2, x_step).
+# and the footstep moved to the predicted capture point (with x_step, whose horizontal offset moves the base,
+# the capture point includes the offset).
 _PLAIN = dict(dcm=0.0, footstep=0.0)
 VARIANTS = {"none": dict(kind=0.0, order=5.0, channel=0.0, **_PLAIN),
             "cubic": dict(kind=1.0, order=3.0, channel=0.0, **_PLAIN),
@@ -326,7 +328,7 @@ VARIANTS = {"none": dict(kind=0.0, order=5.0, channel=0.0, **_PLAIN),
             "ref9": dict(kind=2.0, order=3.0, channel=0.0, **_PLAIN),
             "x_base": dict(kind=1.0, order=5.0, channel=1.0, **_PLAIN),
             "z_swing": dict(kind=1.0, order=5.0, channel=2.0, **_PLAIN),
-            "x_step": dict(kind=1.0, order=5.0, channel=1.0, dcm=0.0, footstep=2.0),
+            "x_step": dict(kind=1.0, order=5.0, channel=1.0, dcm=0.0, footstep=1.0),
             "dcm": dict(kind=0.0, order=5.0, channel=0.0, dcm=1.0, footstep=0.0),
             "step": dict(kind=0.0, order=5.0, channel=0.0, dcm=0.0, footstep=1.0),
             "dcm_step": dict(kind=0.0, order=5.0, channel=0.0, dcm=1.0, footstep=1.0)}
@@ -352,7 +354,8 @@ class Compensator:
     order: () 3 cubic or 5 quintic return (data: one batch can mix both);
     t_return: () return time Tr [s];
     trigger: () when the return starts: 0 the ZMP is back inside the dead zone (d0, or the boundary for ref [9]),
-      1 the height offset reaches h_max, 2 whichever comes first;
+      1 the height offset reaches h_max, 2 whichever comes first, 3 the ZMP trigger or the return path started
+      now would peak at h_max (braking-aware, docs/compensator.md section 5);
     h_max: () height limit of the offset [m];
     d_boundary: () ref. [9]'s boundary, distance from the sole centre [m];
     a_cancel_max: () bound on ref. [9]'s cancelling acceleration [m/s^2] (it is singular when the base is
@@ -364,12 +367,15 @@ class Compensator:
     dcm: () 1.0 (> 0.5): the base's horizontal acceleration follows DCM (capture-point) feedback on the ZMP
       instead of Eq. (6)'s x row (docs/compensator.md section 9); k_dcm: () its gain k [1/s] (the DCM error
       decays as exp(-k t)).
-    footstep: () 0 fixed footsteps; 1 the next footstep moves to the predicted capture point (``step``);
-      2 it moves by the capture point of the compensator's horizontal offset (``x_step``) (docs/compensator.md
+    footstep: () 0 fixed footsteps; 1 the next footstep moves to the predicted capture point of the base
+      (``step``; with ``x_step`` the base's horizontal offset is part of its DCM error) (docs/compensator.md
       section 10); step_back, step_fwd: () how far the footstep may move back and forward [m] (the leg's
       reach); step_dead: () dead zone of the predicted footstep change [m]; t_lock: () the footstep is fixed
       from this time before touch-down on [s]; t_shift: () how long the base's path takes to follow the moved
       footstep, from the lock on [s] (docs/gait.md section 6).
+    sign_rule: () the sign of the base height channel's command (``SIGN_RULES``): 0 the point-mass
+      sensitivity of Eq. (12) (x0 SF - SM), 1 the controller's whole-body sensitivity of the support foot's ZMP
+      to the base's vertical acceleration, at the previous step (docs/compensator.md section 2).
     """
 
     kind: jax.Array
@@ -393,6 +399,7 @@ class Compensator:
     step_dead: jax.Array
     t_lock: jax.Array
     t_shift: jax.Array
+    sign_rule: jax.Array
 
 
 def default_compensator(kind="none") -> Compensator:
@@ -408,7 +415,7 @@ def default_compensator(kind="none") -> Compensator:
                        a_cancel_max=as_float(10.0), f_min=as_float(20.0), t_enable=as_float(0.05),
                        channel=as_float(0.0), dcm=as_float(0.0), k_dcm=as_float(160.0), footstep=as_float(0.0),
                        step_back=as_float(0.05), step_fwd=as_float(0.15), step_dead=as_float(0.01),
-                       t_lock=as_float(0.08), t_shift=as_float(0.28))
+                       t_lock=as_float(0.08), t_shift=as_float(0.28), sign_rule=as_float(0.0))
 
 
 @pytree_dataclass
@@ -431,7 +438,9 @@ class CompState:
     """u, ud, udd: () the compensator's offset from the nominal path along its channel [m], its rate [m/s] and
     acceleration [m/s^2]; mode: () 0 idle, 1 acting (integrating f(d)), 2 returning along the polynomial;
     t_trig: () return start [s]; coeffs: (6,) return polynomial in the time since t_trig; stride: ``Stride``,
-    the footsteps' adjustment."""
+    the footsteps' adjustment; dh_dz: (2,) how the support foot's required (F_z [N], M_y [N m]) change with the
+    base's vertical acceleration [kg, kg m], from the controller's model at the previous step (0 before the
+    first; ``Support.dh_dz``)."""
 
     u: jax.Array
     ud: jax.Array
@@ -440,6 +449,7 @@ class CompState:
     t_trig: jax.Array
     coeffs: jax.Array
     stride: Stride
+    dh_dz: jax.Array
 
 
 def initial_stride(dtype) -> Stride:
@@ -449,7 +459,7 @@ def initial_stride(dtype) -> Stride:
 
 def initial_comp_state(dtype) -> CompState:
     z = jnp.zeros((), dtype)
-    return CompState(z, z, z, z, z, jnp.zeros(6, dtype), initial_stride(dtype))
+    return CompState(z, z, z, z, z, jnp.zeros(6, dtype), initial_stride(dtype), jnp.zeros(2, dtype))
 
 
 CONTROLLERS = ("walk", "pd")
@@ -586,6 +596,8 @@ class WalkCommand(NamedTuple):
     both: jax.Array  # () 1.0 where both feet are held (docs/controller.md section 11), else 0
     footstep: jax.Array  # () the current step's footstep change: how far its landing foot moves beyond the
     #   (shifted) plan, the change of this step's length [m] (docs/gait.md section 6)
+    dh_dz: jax.Array  # (2,) how the support foot's required (F_z, M_y) change with the base's vertical
+    #   acceleration in the controller's model [kg, kg m] (``controller.Support``)
 
 
 class StepOut(NamedTuple):

@@ -137,6 +137,8 @@ def _control(cfg, p, s, legs, blk, feet, ground, trailing):
     with jax.named_scope("controller"):  # 3. the impedance controller's torques (Sec. 3)
         ctl = controller.control(cfg.controller, cfg.dt, p, s, feet, blk, ground.wrench, cs, ref, d, ss, trailing,
                                  cfg.recovery)
+    # the controller's sensitivity of the support wrench to the base's height, for the next step's sign rule
+    cs = dataclasses.replace(cs, dh_dz=ctl.cmd.dh_dz)
     return cs, ctl
 
 

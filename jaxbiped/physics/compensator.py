@@ -11,7 +11,7 @@ import jax.numpy as jnp
 
 from jaxbiped.params import Compensator, CompState
 from jaxbiped.physics.algebra import stage
-from jaxbiped.physics.polynomials import return_coeffs, return_eval
+from jaxbiped.physics.polynomials import return_coeffs, return_eval, return_peak
 
 
 def support_deviation(c: Compensator, support, sole_x, zmp_feet, fz):
@@ -73,6 +73,15 @@ def channel_lever(c: Compensator, x0, SF, SM, m0, x_leg, m_leg):
     return jnp.where(c.channel < 0.5, lz, jnp.where(c.channel < 1.5, -jnp.ones_like(lz), both))
 
 
+def whole_body_lever(dh_dz, Fz, My):
+    """The sign quantity of the support foot's ZMP sensitivity to the base's vertical acceleration in the
+    controller's whole-body model (docs/compensator.md section 2): with the foot's ZMP at -M_y / F_z from its
+    reference point on the sole, d x_zmp / d zdd_0 = (M_y dF_z - F_z dM_y) / F_z^2, so the lever is
+    M_y dF_z - F_z dM_y. dh_dz: (2,) (dF_z, dM_y) per unit base acceleration [kg, kg m] (``Support.dh_dz``);
+    Fz [N], My [N m]: the support foot's measured wrench."""
+    return My * dh_dz[0] - Fz * dh_dz[1]
+
+
 def zdd_command(d, x0, SF, SM, d0, ds, amax):
     """Commanded extra base vertical acceleration [m/s^2] (docs/compensator.md section 2 sign rule; replaces Eq. 13).
 
@@ -115,6 +124,8 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     command for the channel (``channel_lever``; default x0 SF - SM, the base's height).
 
     idle --(|d| > dead zone, kind > 0)--> acting --(trigger)--> returning --(t - t_trig >= Tr)--> idle.
+    Triggers (``c.trigger``): 0 the ZMP back in the dead zone (or the gate closed), 1 |u| >= h_max, 2 either,
+    3 the ZMP trigger or the return started now would peak at h_max (braking-aware, ``return_peak``).
     While acting, udd = command (semi-implicit Euler into ud, u). At the trigger the polynomial starts from
     (u, ud, udd) so the quintic is C2 and the cubic C1 (its acceleration jumps, as the paper shows).
     """
@@ -136,14 +147,17 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     u_a = cs.u + dt * ud_a
     back = (a <= dead) | ~on
     high = jnp.abs(u_a) >= c.h_max
-    trig_kind = jnp.where(c.trigger < 0.5, back, jnp.where(c.trigger < 1.5, high, back | high))
-    trig = act & trig_kind & ~start
-    # the quintic starts from the acceleration last applied: a_cmd while the gate is open, but when the gate
-    # just closed (double support begins) a_cmd is 0 and the base was still accelerating at cs.udd
-    # staged (jaxbiped.physics.algebra): the branch flags and the polynomial feed every output of the state machine
-    u_a, ud_a, a_cmd, on, trig, act = stage((u_a, ud_a, a_cmd, on, trig, act))
-    # coefficient by coefficient (the state's coeffs is (6,) per run: its first axis), elementwise throughout
+    # the return path if it started now (coefficient by coefficient: the state's coeffs is (6,) per run, its
+    # first axis). The quintic starts from the acceleration last applied: a_cmd while the gate is open, but
+    # when the gate just closed (double support begins) a_cmd is 0 and the base was still accelerating at cs.udd
     coeffs_new = return_coeffs(u_a, ud_a, jnp.where(on, a_cmd, cs.udd), c.t_return, c.order)
+    # the braking-aware height trigger (3): that path would peak at h_max or beyond
+    brake = return_peak(coeffs_new, c.t_return) >= c.h_max
+    trig_kind = jnp.where(c.trigger < 0.5, back, jnp.where(c.trigger < 1.5, high, jnp.where(
+        c.trigger < 2.5, back | high, back | brake)))
+    trig = act & trig_kind & ~start
+    # staged (jaxbiped.physics.algebra): the branch flags and the polynomial feed every output of the state machine
+    u_a, ud_a, a_cmd, trig, act, coeffs_new = stage((u_a, ud_a, a_cmd, trig, act, coeffs_new))
     coeffs = stage([jnp.where(trig, coeffs_new[i], cs.coeffs[i]) for i in range(6)])
     t_trig = jnp.where(trig, t, cs.t_trig)
     u_r, ud_r, udd_r = stage(return_eval(coeffs, t - t_trig, c.t_return))
@@ -155,13 +169,14 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     mode = jnp.where(stay_act, 1.0, jnp.where((trig | returning) & ~done, 2.0, 0.0)).astype(cs.mode.dtype)
     zero = jnp.zeros_like(u)
     u, ud, udd = (jnp.where(done, zero, x) for x in (u, ud, udd))
-    return CompState(u, ud, udd, mode, t_trig, jnp.stack(coeffs), cs.stride)
+    return CompState(u, ud, udd, mode, t_trig, jnp.stack(coeffs), cs.stride, cs.dh_dz)
 
 
 def update(c: Compensator, cs: CompState, t, dt, support, contact, phase, x0, m0, x_leg=0.0, m_leg=0.0):
     """The compensator's step in the loop: measure d at the support foot (``support_deviation``), gate it to
     single support (``gate``) and advance the state machine (``comp_update``) along its channel
-    (``channel_lever``). contact: the step's ``contact.ContactMeasurement``; phase: the gait's ``PhaseInfo``
+    (``channel_lever``; with ``c.sign_rule`` 1 on the base's height, ``whole_body_lever`` from the controller's
+    previous step). contact: the step's ``contact.ContactMeasurement``; phase: the gait's ``PhaseInfo``
     at t; x0: () base-mass x [m]; m0: () base mass [kg]; x_leg, m_leg: () the swing leg's x [m] and mass [kg]
     (channel 2). Returns (the new CompState, staged; d (); ss () bool, the gate)."""
     d, valid, x_c = support_deviation(c, support, contact.sole_x, contact.zmp_feet, contact.fz)
@@ -169,5 +184,10 @@ def update(c: Compensator, cs: CompState, t, dt, support, contact, phase, x0, m0
     SF = contact.fz_total
     SM = contact.zmp * SF
     lever = channel_lever(c, x0, SF, SM, m0, x_leg, m_leg)
+    right = support > 0.5
+    wb = whole_body_lever(cs.dh_dz, jnp.where(right, contact.W[1][1], contact.W[0][1]),
+                          jnp.where(right, contact.W[1][2], contact.W[0][2]))
+    use_wb = (c.sign_rule > 0.5) & (c.channel < 0.5) & (jnp.abs(cs.dh_dz[0]) + jnp.abs(cs.dh_dz[1]) > 0)
+    lever = jnp.where(use_wb, wb, lever)
     cs = stage(comp_update(c, cs, t, dt, d, valid, x_c, x0, SF, SM, m0, enable=ss, lever=lever))
     return cs, d, ss

@@ -55,12 +55,16 @@ class Support(NamedTuple):
     """What the controller asked of the ground: h_free (3,) the rigid-foot law's wrench (of the support foot;
     with both feet held, of both together, about the support foot's reference point), h_req (3,) the feasible
     wrench the support foot is asked for instead, h_u_req (3,) the wrench the other foot is asked for (its
-    measured wrench unless both feet are held), active () the cone constraints active at the projection."""
+    measured wrench unless both feet are held), active () the cone constraints active at the projection,
+    dh_dz (2,) how the support foot's required (F_z, M_y) change with the base's vertical acceleration,
+    (Lam[1][1], Lam[2][1]) of ``support_wrench_map`` [kg, kg m] (the compensator's whole-body sign rule,
+    docs/compensator.md section 2)."""
 
     h_free: jax.Array
     h_req: jax.Array
     h_u_req: jax.Array
     active: jax.Array
+    dh_dz: jax.Array
 
 
 def base_acceleration_command(imp: Impedance, q, qd, x0_ref, xd0_ref, xdd0_ref):
@@ -295,7 +299,8 @@ def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_r
     tau_u, tau_c, h_c = legs(alg.stage(a0), h_in)
     tau_u, tau_c = alg.stage((tau_u, tau_c))
     tau = alg.where(right, tau_u + tau_c, tau_c + tau_u)
-    return jnp.stack(tau), jnp.stack(a0), Support(jnp.stack(h_free), jnp.stack(h_c), jnp.stack(h_in), active)
+    return jnp.stack(tau), jnp.stack(a0), Support(jnp.stack(h_free), jnp.stack(h_c), jnp.stack(h_in), active,
+                                                  jnp.stack([Lam[1][1], Lam[2][1]]))
 
 
 def pd_controller(params: Params, state: State):
@@ -412,10 +417,9 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
                                      foot_ref, w_press, force_press=in_ds.astype(w_press.dtype), blk=blk,
                                      feet=feet, both=both, bounds=share_bounds(params.imp, weight, u_ds),
                                      x_accel=x_accel)
-    _, de, _ = gait.stride_at(cs.stride, ref.phase.step_index)
     return tau, support, WalkCommand(base_ref[0], a0, support, cs.u, cs.udd, cs.mode, d, ss.astype(a0.dtype),
                                      sup.h_free, sup.h_req, sup.h_u_req, jnp.asarray(sup.active, a0.dtype),
-                                     both.astype(a0.dtype), de)
+                                     both.astype(a0.dtype), cs.stride.delta, sup.dh_dz)
 
 
 class Control(NamedTuple):
@@ -446,7 +450,8 @@ def control(kind, dt, params: Params, state: State, feet, blk, wrench, cs: CompS
         tau, kd = pd_controller(params, state)
         z = jnp.zeros_like(q[0])  # (shapes built from q's entries: also right for a batch-last step)
         z3 = alg.stack([0.0] * 3, z)
-        cmd = WalkCommand(z3, z3, state.support, z, z, z, d, ss.astype(q.dtype), z3, z3, z3, z, z, z)
+        cmd = WalkCommand(z3, z3, state.support, z, z, z, d, ss.astype(q.dtype), z3, z3, z3, z, z, z,
+                          alg.stack([0.0] * 2, z))
         support = state.support
     else:
         tau, support, cmd = walk_controller(params, state, feet, alg.unstack(h_filt, trailing), cs, d, ss, ref, blk,

@@ -43,6 +43,13 @@ def return_eval(c, t, Tr):
     return jnp.where(done, 0.0, u), jnp.where(done, 0.0, ud), jnp.where(done, 0.0, udd)
 
 
+def return_peak(c, Tr, n=12):
+    """The largest |u| [m] of the path with coefficients c (6) over [0, Tr] [s], sampled at n + 1 evenly spaced
+    times (the braking-aware trigger, docs/compensator.md section 5). With n = 12 the sampled peak of a
+    rising quintic is within about 1 % of the true one."""
+    return jnp.max(jnp.stack([jnp.abs(return_eval(c, Tr * (k / n), Tr)[0]) for k in range(n + 1)]), axis=0)
+
+
 def return_poly_coeffs(u0, v0, a0, Tr, order):
     """``return_coeffs`` as one array: shape broadcast(inputs) + (6,), [..., i] multiplies t^i."""
     u0, v0, a0, Tr, order = jnp.broadcast_arrays(*(jnp.asarray(x) for x in (u0, v0, a0, Tr, order)))

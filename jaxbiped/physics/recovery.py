@@ -12,12 +12,13 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from jaxbiped.params import Compensator, GaitParams, Stride
-from jaxbiped.physics.gait import stride_at
+from jaxbiped.physics.gait import gcipm_constants, stride_at
 
 
 def lip_omega(gp: GaitParams):
-    """omega = sqrt(g / Hz) [1/s], the gait's pendulum rate (the same as the GCIPM's, docs/gait.md section 1)."""
-    return jnp.sqrt(gp.g / gp.Hz)
+    """omega = sqrt(g / Hz) [1/s], the gait's pendulum rate: the GCIPM's w (``gait.gcipm_constants``,
+    docs/gait.md section 1)."""
+    return gcipm_constants(gp).w
 
 
 def dcm(x, xd, omega):

@@ -16,7 +16,7 @@ import numpy as np
 
 from jaxbiped.errors import SpecError
 from jaxbiped import pipeline
-from jaxbiped.params import CHANNELS, KINDS, ORDERS, TRIGGERS, VARIANTS
+from jaxbiped.params import CHANNELS, KINDS, ORDERS, SIGN_RULES, TRIGGERS, VARIANTS
 from jaxbiped.study.validate import number, validate_values
 
 UNITS = {"ms": 1e-3, "mm": 1e-3, "cm": 1e-2, "deg": math.pi / 180.0}
@@ -166,6 +166,10 @@ def value_to_si(path, v, scale, field):
         if v not in (3, 5, 3.0, 5.0):
             raise SpecError(f"{field}: polynomial order must be 3, 5, 'cubic' or 'quintic', got {v!r}")
         return float(v)
+    if path == "comp.sign_rule" and isinstance(v, str):
+        if v not in SIGN_RULES:
+            raise SpecError(f"{field}: unknown sign rule {v!r} (allowed: {', '.join(SIGN_RULES)})")
+        return SIGN_RULES[v]
     if path == "comp.trigger" and isinstance(v, str):
         if v not in TRIGGERS:
             raise SpecError(f"{field}: unknown trigger {v!r} (allowed: {', '.join(TRIGGERS)})")

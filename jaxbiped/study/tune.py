@@ -72,7 +72,7 @@ import optax
 from jaxbiped import engine, metrics, pipeline
 from jaxbiped.errors import SpecError
 from jaxbiped.plots import tuning
-from jaxbiped.study import paths, runner
+from jaxbiped.study import paths, runner, stats
 from jaxbiped.study import spec as sweep_specs
 from jaxbiped.study import validate
 from jaxbiped.study.validate import number
@@ -677,24 +677,42 @@ def heldout_sweeps(spec: TuneSpec, tuned_values: dict, out_dir: Path, log=print)
 
 
 def summarize(ds):
-    """Success fraction, min ZMP margin and base rise of a held-out sweep (SI units)."""
-    succ = np.asarray(ds["success"].values, float).ravel()
-    ok = succ > 0.5
+    """Success (its n and Wilson 95 % interval; a diverged run is neither a success nor a failure, so it leaves
+    n), min ZMP margin and base rise of a held-out sweep (SI units)."""
+    succ = np.asarray(ds["success"].values, bool)
+    div = np.asarray(ds["diverged"].values, bool)
+    ok = succ.ravel()
     marg = np.asarray(ds["min_margin_m"].values, float).ravel()
     rise = np.asarray(ds["base_rise_max_m"].values, float).ravel()
     fin = ok & np.isfinite(marg)
     forces = np.asarray(ds["push.force"].values, float)
-    by_force = np.asarray(ds["success"].mean([d for d in ds["success"].dims if d != "push.force"]).values, float)
+    k, n = stats.cell_counts(ok, div.ravel())
+    _, lo, hi = stats.wilson(k, n)
+    f_ax = ds["success"].dims.index("push.force")
+    k_f, n_f = stats.cell_counts(np.moveaxis(succ, f_ax, 0).reshape(len(forces), -1),
+                                 np.moveaxis(div, f_ax, 0).reshape(len(forces), -1))
 
     def stat(f, a, m):
         return float(f(a[m])) if np.any(m) else None
 
     return dict(
-        n_runs=int(succ.size), success_fraction=float(succ.mean()),
-        n_diverged=int(np.asarray(ds["diverged"].values).sum()),
+        n_runs=int(n), success_fraction=float(k / n) if n else None, success_ci95=[float(lo), float(hi)],
+        n_diverged=int(div.sum()),
         min_margin_m=dict(mean_over_survivors=stat(np.mean, marg, fin), worst_over_survivors=stat(np.min, marg, fin)),
         base_rise_max_m=dict(mean_over_survivors=stat(np.mean, rise, ok), max_over_survivors=stat(np.max, rise, ok)),
-        success_by_force={f"{f:g}": float(s) for f, s in zip(forces, by_force)})
+        success_by_force={f"{f:g}": (float(a / b) if b else None) for f, a, b in zip(forces, k_f, n_f)})
+
+
+def paired_heldout(ds_default, ds_tuned):
+    """The tuned gains against the default ones on the same held-out pushes (run by run, docs/metrics.md
+    section 10): the exact McNemar test on the discordant pairs (pairs where either run diverged are left out)."""
+    a = np.asarray(ds_default["success"].values, bool).ravel()
+    b = np.asarray(ds_tuned["success"].values, bool).ravel()
+    keep = ~(np.asarray(ds_default["diverged"].values, bool).ravel() | np.asarray(ds_tuned["diverged"].values,
+                                                                                  bool).ravel())
+    only_default, only_tuned, p = stats.mcnemar(a[keep], b[keep])
+    return dict(n_pairs=int(keep.sum()), only_default=int(only_default), only_tuned=int(only_tuned),
+                difference=float(b[keep].mean() - a[keep].mean()) if keep.any() else None, mcnemar_p=float(p))
 
 
 def write_tuned_params(path, spec: TuneSpec, tuned: dict, meta: dict):
@@ -740,6 +758,7 @@ def run(spec: TuneSpec, out_dir, iterations=None, learning_rate=None, optimizer=
         ds_d, ds_t = heldout_sweeps(spec, res.gains, out_dir, log)
         ev = dict(default=dict(gains=res.default_gains, **summarize(ds_d)),
                   tuned=dict(gains=res.gains, **summarize(ds_t)),
+                  paired=paired_heldout(ds_d, ds_t),
                   heldout_pushes={k: list(map(float, v)) for k, v in spec.heldout.items()},
                   train_pushes={k: list(map(float, v)) for k, v in spec.train.items()},
                   definitions="success = not fell and not diverged (metrics.evaluate over the whole walk); "
@@ -755,8 +774,12 @@ def run(spec: TuneSpec, out_dir, iterations=None, learning_rate=None, optimizer=
             e = ev[lab]
             mm = e["min_margin_m"]["mean_over_survivors"]
             br = e["base_rise_max_m"]["mean_over_survivors"]
-            log(f"held-out {lab:8s}: success {e['success_fraction']:.3f}, min margin (mean over survivors) "
+            log(f"held-out {lab:8s}: success {e['success_fraction']:.3f} (n = {e['n_runs']}, 95 % "
+                f"[{e['success_ci95'][0]:.3f}, {e['success_ci95'][1]:.3f}]), min margin (mean over survivors) "
                 f"{'-' if mm is None else f'{100 * mm:.2f} cm'}, base rise (mean) {'-' if br is None else f'{100 * br:.2f} cm'}")
+        pr = ev["paired"]
+        log(f"held-out tuned vs default on the same {pr['n_pairs']} pushes: {pr['only_tuned']} survived only with the "
+            f"tuned gains, {pr['only_default']} only with the default; exact McNemar p = {pr['mcnemar_p']:.3g}")
     log(f"done in {time.time() - t0:.1f} s")
     return files
 

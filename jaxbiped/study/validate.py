@@ -57,8 +57,11 @@ def validate_values(values, where="params"):
             raise SpecError(f"{where}: comp.channel must be 0 (base_z), 1 (base_x) or 2 (base_swing_z), got {v!r}")
         if base in ("comp.dcm", "comp.footstep") and not np.all(np.isin(arr, (0.0, 1.0))):
             raise SpecError(f"{where}: {base} must be 0 (off) or 1 (on), got {v!r}")
-        if base == "comp.trigger" and not np.all(np.isin(arr, (0.0, 1.0, 2.0))):
-            raise SpecError(f"{where}: comp.trigger must be 0 (zmp), 1 (height) or 2 (either), got {v!r}")
+        if base == "comp.sign_rule" and not np.all(np.isin(arr, (0.0, 1.0))):
+            raise SpecError(f"{where}: comp.sign_rule must be 0 (point_mass) or 1 (whole_body), got {v!r}")
+        if base == "comp.trigger" and not np.all(np.isin(arr, (0.0, 1.0, 2.0, 3.0))):
+            raise SpecError(f"{where}: comp.trigger must be 0 (zmp), 1 (height), 2 (either) or 3 (brake), "
+                            f"got {v!r}")
         if base == "walk_steps" and not np.all(arr == np.round(arr)):
             raise SpecError(f"{where}: walk_steps must be a whole number, got {v!r}")
 

@@ -89,6 +89,37 @@ def test_height_trigger_starts_the_return_at_h_max():
     assert all(s.mode == 1 for s in states[:k])
 
 
+def test_braking_trigger_keeps_the_return_below_h_max():
+    """trigger 3 (brake): the return starts when the path started now would peak at h_max, so the offset peaks
+    there; the height trigger (1) starts it at h_max and the still rising base overshoots. Default gains
+    (amax 1 m/s^2, h_max 1.5 cm, Tr 0.4 s), the ZMP held beyond the dead zone. (From a large acceleration,
+    amax = 3 with h_max = 4 mm, even an immediate quintic return peaks at twice h_max: C2 continues it.)"""
+    for order in (3.0, 5.0):
+        peaks = {}
+        for name in ("height", "brake"):
+            c = _comp(trigger=TRIGGERS[name], order=order)
+            states = _run(c, [0.08] * 700)
+            k = next(i for i, s in enumerate(states) if s.mode == 2)
+            end = k + int(round(float(c.t_return) / DT))  # the first return's end (then it acts again: d stays)
+            assert all(s.mode == 2 for s in states[k:end - 1])
+            peaks[name] = (k, max(abs(float(s.u)) for s in states[:end]))
+        (k_h, peak_h), (k_b, peak_b) = peaks["height"], peaks["brake"]
+        h_max = float(_comp().h_max)
+        assert k_b < k_h and peak_h > 1.4 * h_max, (order, peaks)
+        # within 1 %: the 13 samples of the path and one step's delay
+        assert h_max <= peak_b <= 1.01 * h_max, (order, peaks)
+
+
+def test_return_peak_against_a_dense_sampling():
+    from jaxbiped.physics.polynomials import return_coeffs, return_peak
+
+    rng = np.random.default_rng(1)
+    for u0, v0, a0 in rng.normal(0, [0.01, 0.05, 1.0], size=(20, 3)):
+        c = return_coeffs(u0, v0, a0, 0.4, 5.0)
+        dense = max(abs(float(return_eval(c, t, 0.4)[0])) for t in np.linspace(0, 0.4, 2001))
+        assert float(return_peak(c, 0.4)) == pytest.approx(dense, rel=0.03)
+
+
 def test_the_gate_closing_starts_the_return_unless_only_the_height_triggers():
     ds = [0.07] * 20 + [0.07] * 5
     gate = [True] * 20 + [False] * 5

@@ -134,3 +134,32 @@ def test_both_feet_held_realize_their_shares(support, seed):
     # with the rigid-foot law's wrench: forward dynamics at the commanded a0 needs exactly the total
     # (the projection only moved it if it had to)
     assert float(sup.active) >= 0.0
+
+
+@pytest.mark.parametrize("support", [0.0, 1.0])
+def test_whole_body_zmp_sensitivity(support):
+    """Support.dh_dz is the change of the rigid-foot law's support wrench (F_z, M_y) per unit base vertical
+    acceleration (a central difference of the command), and the compensator's whole-body lever has the sign of
+    the support foot's ZMP sensitivity d(-M_y / F_z) / d zdd_0 (docs/compensator.md section 2)."""
+    from jaxbiped.physics.compensator import whole_body_lever
+
+    robot, q, qd, rng = _state(4)
+    imp = jparams.default_impedance()
+    h_meas = jnp.array(rng.normal(0, 10, (2, 3))).at[:, 1].add(40.0)
+    foot_ref = tuple(jnp.array(rng.normal(0, s, (2, 3))) for s in (0.3, 0.3, 1.0))
+
+    def h_free(a_z):
+        base_ref = (q[:3], qd[:3], jnp.array([0.0, a_z, 0.0]))
+        return controller.impedance_control(robot, imp, q, qd, jnp.array(support), h_meas, base_ref, foot_ref,
+                                            jnp.array(0.0))[2]
+
+    sup = h_free(0.0)
+    eps = 1e-3
+    fd = (np.asarray(h_free(eps).h_free) - np.asarray(h_free(-eps).h_free)) / (2 * eps)
+    np.testing.assert_allclose(np.asarray(sup.dh_dz), fd[1:], rtol=1e-6, atol=1e-8)
+    Fz, My = float(sup.h_free[1]), float(sup.h_free[2])
+    zmp = lambda h: -h[2] / h[1]  # noqa: E731  (the foot's ZMP from its reference point on the sole)
+    dzmp = (zmp(np.asarray(h_free(eps).h_free)) - zmp(np.asarray(h_free(-eps).h_free))) / (2 * eps)
+    lever = float(whole_body_lever(sup.dh_dz, Fz, My))
+    assert abs(dzmp) > 1e-5 and np.sign(lever) == np.sign(dzmp)
+    assert lever / Fz ** 2 == pytest.approx(dzmp, rel=1e-5)

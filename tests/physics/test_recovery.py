@@ -173,3 +173,43 @@ def test_stride_update_follows_the_capture_point_until_the_lock_and_folds_at_the
     off = recovery.stride_update(default_compensator(), st, GP, PhaseInfo(jnp.asarray(1), 2.0, 0.3, 0.0, True),
                                  e, 0.0, 0.0, 0.0)
     assert float(off.delta) == 0.0  # footstep off: the plan's footsteps
+
+
+def _central(f, x, h):
+    return (f(x + h) - f(x - h)) / (2 * h)
+
+
+def test_capture_step_gains_gradients_match_central_differences():
+    """Reverse-mode gradients of the capture step's gains against central differences (float64), where each
+    acts: step_dead inside the reach, step_fwd with a forward step clipped at the reach, step_back with a
+    backward one clipped; and of the regenerated base path in t_shift and t_lock, during the base's move.
+    (The rollout-level check of step_fwd, step_dead and k_dcm is tests/study/test_tune.py.)"""
+    c0 = dataclasses.replace(default_compensator(), footstep=jnp.asarray(1.0))
+    t_left = 0.2
+
+    def off(name, e_xi):
+        return lambda v: recovery.capture_offset(dataclasses.replace(c0, **{name: v}), OMEGA, e_xi, t_left)
+
+    # (gain, DCM error [m], the gradient where it acts)
+    gain = np.exp(OMEGA * t_left)
+    for name, e_xi, expect in (("step_dead", 0.03 / gain, -1.0), ("step_dead", -0.03 / gain, 1.0),
+                               ("step_fwd", 0.4 / gain, 1.0), ("step_back", -0.2 / gain, -1.0),
+                               ("step_fwd", 0.03 / gain, 0.0)):
+        f = off(name, e_xi)
+        v = getattr(c0, name)
+        g = float(jax.grad(f)(v))
+        assert abs(g - expect) < 1e-9, (name, e_xi, g, expect)
+        np.testing.assert_allclose(g, float(_central(f, v, 1e-6)), atol=1e-8)
+    # the base path while it follows the moved footstep (step 2's lock at t0 + 2T + Ts - t_lock)
+    t0, Ts, T = float(GP.t_hold + GP.t_start), float(GP.Ts), float(GP.T)
+    st = Stride(*(jnp.asarray(v) for v in (0.0, 0.07, 0.0, 2.0)))
+    t = jnp.asarray(t0 + 2 * T + Ts - 0.08 + 0.1)  # 0.1 s into the move
+    for name, v in (("t_shift", 0.28), ("t_lock", 0.08)):
+        def base(x):
+            kw = dict(t_lock=0.08, t_shift=0.28)
+            kw[name] = x
+            r = gait.walk_reference(GP, t, 6.0, st, kw["t_lock"], kw["t_shift"])
+            return r.base_x + r.base_xd  # position and rate together
+        g = float(jax.grad(base)(jnp.asarray(v)))
+        assert abs(g) > 1e-3, (name, g)
+        np.testing.assert_allclose(g, float(_central(base, jnp.asarray(v), 1e-6)), rtol=1e-6)

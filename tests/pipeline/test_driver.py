@@ -32,13 +32,17 @@ def test_observer_recording_and_freeze(params):
     (s_free, acc_free, q_free), (s_frozen, acc_frozen, q_frozen) = run(pb, s0)
     fell = np.asarray(acc_free.m.fell)
     assert fell.tolist() == [False, True]
-    # the same up to round-off: two programs in one jit, in float32, fused differently; the ZMP metrics (a
-    # minimum/maximum over samples) of the falling run move by up to 1e-4 m where the ZMP runs off the sole,
-    # its fall time by a few steps (measured 4 ms) and its peak torque with it
+    # the survivor: the same up to round-off in both programs (two programs in one jit, fused differently)
     for name, a, b in zip(metrics.FIELDS, acc_free.m, acc_frozen.m):
-        tol = dict(t_fall=dict(rtol=0, atol=6e-3), tau_max_Nm=dict(rtol=2e-2, atol=0)).get(name, dict(rtol=1e-4,
-                                                                                                    atol=2e-4))
-        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), err_msg=name, **tol)
+        np.testing.assert_allclose(np.asarray(a, float)[0], np.asarray(b, float)[0], err_msg=name, rtol=1e-4,
+                                   atol=2e-4)
+    # the falling run: a fall amplifies round-off, and float32 fusion differs between the programs
+    # (docs/design-notes.md section 9), so its metrics agree only loosely: the fall time within a few steps
+    # (measured 4 ms), the ZMP extremes (taken where the ZMP runs off the sole) within 2 mm (measured 0.56 mm),
+    # the rest within 2 %
+    for name, a, b in zip(metrics.FIELDS, acc_free.m, acc_frozen.m):
+        tol = dict(t_fall=dict(rtol=0, atol=6e-3)).get(name, dict(rtol=2e-2, atol=2e-3))
+        np.testing.assert_allclose(np.asarray(a, float)[1], np.asarray(b, float)[1], err_msg=name, **tol)
     t_fall = float(acc_frozen.m.t_fall[1])
     k = int(np.ceil((t_fall + 1e-9) / (cfg.dt * cfg.record_every)))  # first recorded sample after the fall
     q = np.asarray(q_frozen[1])

@@ -16,7 +16,7 @@ def _out(params, t=2.0, z=None, pitch=0.0, fz=(70.0, 70.0), sole_x=(0.0, 0.1), s
     z3 = jnp.zeros(3)
     cmd = WalkCommand(z3, z3, jnp.asarray(1.0), jnp.asarray(0.0), jnp.asarray(udd), jnp.asarray(0.0),
                       jnp.asarray(d), jnp.asarray(ss), z3, z3, z3, jnp.asarray(0.0), jnp.asarray(0.0),
-                      jnp.asarray(footstep))
+                      jnp.asarray(footstep), jnp.zeros(2))
     return StepOut(jnp.asarray(t), jnp.asarray(q), jnp.zeros(9) if qd is None else jnp.asarray(qd),
                    jnp.zeros(6) if tau is None else jnp.asarray(tau),
                    jnp.zeros((2, 3)), jnp.asarray(zmp), jnp.zeros(2), jnp.asarray(fz), jnp.zeros(2),

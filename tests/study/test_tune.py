@@ -171,3 +171,36 @@ def test_cli_errors(tmp_path, capsys):
     bad.write_text('[tune]\noptimizer = "newton"\n')
     assert cli.main(["tune", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "tune.optimizer" in capsys.readouterr().err
+
+
+def test_heldout_summary_has_intervals_and_a_paired_test():
+    """The held-out evaluation (tune.summarize, tune.paired_heldout) on hand-made results: 2 forces x 5 phases,
+    the tuned gains save 3 pushes and lose 1; one pair with a diverged run is left out of the test."""
+    import xarray as xr
+
+    from jaxbiped.study import stats
+
+    dims = ("push.force", "push.phase")
+    coords = {"push.force": [20.0, 30.0], "push.phase": np.linspace(0, 0.8, 5)}
+    a = np.array([[1, 1, 1, 1, 0], [0, 0, 0, 1, 1]], bool)
+    b = np.array([[1, 1, 1, 0, 1], [1, 1, 0, 1, 1]], bool)
+    div = np.zeros_like(a)
+    div[1, 2] = True  # diverged with the default gains (its success is False)
+
+    def ds(ok, diverged):
+        ok = ok & ~diverged
+        return xr.Dataset({"success": (dims, ok), "diverged": (dims, diverged),
+                           "min_margin_m": (dims, np.where(ok, 0.01, np.nan)),
+                           "base_rise_max_m": (dims, np.full(ok.shape, 0.002))}, coords=coords)
+
+    d_a, d_b = ds(a, div), ds(b, np.zeros_like(div))
+    s = tune.summarize(d_a)
+    # the diverged run leaves n
+    assert s["n_runs"] == 9 and s["n_diverged"] == 1 and s["success_fraction"] == pytest.approx(6 / 9)
+    _, lo, hi = stats.wilson(6, 9)
+    assert s["success_ci95"] == pytest.approx([float(lo), float(hi)])
+    assert s["success_by_force"] == {"20": pytest.approx(0.8), "30": pytest.approx(0.5)}
+    pr = tune.paired_heldout(d_a, d_b)
+    assert (pr["n_pairs"], pr["only_default"], pr["only_tuned"]) == (9, 1, 3)
+    assert pr["mcnemar_p"] == pytest.approx(0.625)  # 2 P(X <= 1), X ~ Bin(4, 1/2) = 2 * 5/16
+    assert pr["difference"] == pytest.approx(2 / 9)
