@@ -44,10 +44,14 @@ def return_eval(c, t, Tr):
 
 
 def return_peak(c, Tr, n=12):
-    """The largest |u| [m] of the path with coefficients c (6) over [0, Tr] [s], sampled at n + 1 evenly spaced
-    times (the braking-aware trigger, docs/compensator.md section 5). With n = 12 the sampled peak of a
-    rising quintic is within about 1 % of the true one."""
-    return jnp.max(jnp.stack([jnp.abs(return_eval(c, Tr * (k / n), Tr)[0]) for k in range(n + 1)]), axis=0)
+    """The largest |u| [m] of the path with coefficients c (6) over [0, Tr] [s], sampled at the n times
+    k Tr / n, k = 0..n-1 (u(Tr) = 0; the braking-aware trigger, docs/compensator.md section 5). With n = 12 the
+    sampled peak of a rising return is within about 1 % of the true one."""
+    peak = jnp.abs(c[0])
+    for k in range(1, n):
+        t = Tr * (k / n)
+        peak = jnp.maximum(peak, jnp.abs(c[0] + t * (c[1] + t * (c[2] + t * (c[3] + t * (c[4] + t * c[5]))))))
+    return peak
 
 
 def return_poly_coeffs(u0, v0, a0, Tr, order):

@@ -106,7 +106,7 @@ def test_braking_trigger_keeps_the_return_below_h_max():
         (k_h, peak_h), (k_b, peak_b) = peaks["height"], peaks["brake"]
         h_max = float(_comp().h_max)
         assert k_b < k_h and peak_h > 1.4 * h_max, (order, peaks)
-        # within 1 %: the 13 samples of the path and one step's delay
+        # within 1 %: the 12 samples of the path and one step's delay
         assert h_max <= peak_b <= 1.01 * h_max, (order, peaks)
 
 
