@@ -116,7 +116,7 @@ def test_return_peak_against_a_dense_sampling():
     rng = np.random.default_rng(1)
     for u0, v0, a0 in rng.normal(0, [0.01, 0.05, 1.0], size=(20, 3)):
         c = return_coeffs(u0, v0, a0, 0.4, 5.0)
-        dense = max(abs(float(return_eval(c, t, 0.4)[0])) for t in np.linspace(0, 0.4, 2001))
+        dense = float(np.max(np.abs(np.asarray(return_eval(c, jnp.linspace(0, 0.4, 2001), 0.4)[0]))))
         assert float(return_peak(c, 0.4)) == pytest.approx(dense, rel=0.03)
 
 
