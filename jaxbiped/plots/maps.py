@@ -11,6 +11,8 @@
 """
 from __future__ import annotations
 
+import textwrap
+
 from pathlib import Path
 from typing import NamedTuple
 
@@ -158,7 +160,10 @@ def _heatmap(m: _Map, var, fname, title, cmap, vmin, vmax, cbar, contour50=False
             ax.set_ylabel(label(m.y))
         ax.set_title(f"{label(m.facet)} = {f}" if m.facet else "", fontsize=10)
     fig.colorbar(im, ax=axs.ravel().tolist(), label=cbar, shrink=0.9)
-    fig.suptitle(f"{title}  ({m.n_runs} walks; shaded: double support; hatched: diverged)", fontsize=10)
+    # wrapped to the figure's width (about 9 characters per inch at this size): narrow maps keep the whole title
+    width = int(9 * fig.get_size_inches()[0])
+    fig.suptitle(textwrap.fill(f"{title}  ({m.n_runs} walks; shaded: double support; hatched: diverged)", width),
+                 fontsize=10)
     written = []
     for ext in ("png", "pdf") if pdf else ("png",):
         p = m.out_dir / f"{fname}.{ext}"
