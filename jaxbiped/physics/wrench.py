@@ -10,7 +10,7 @@ iff (the contact wrench cone, Caron, Pham and Nakamura, ICRA 2015, restricted to
 
 five half-spaces a_i . w <= b_i (``cone_rows``). ``project`` returns the nearest wrench of that set in the
 metric (w - w_d)^T diag(weights) (w - w_d): a quadratic program in 3 unknowns, solved exactly by enumerating
-its possible active sets (at most 3 of the 5 constraints, 24 sets), each an equality-constrained least-squares
+its possible active sets (at most 3 of the 5 constraints, 20 sets), each an equality-constrained least-squares
 problem in closed form, and keeping the feasible candidate of lowest cost (each feasible candidate costs at
 least the optimum, and the optimum is the candidate of its own active set). No data-dependent control flow;
 differentiable wherever the active set does not change.
@@ -47,12 +47,16 @@ def violation(w, rows):
     return functools.reduce(jnp.maximum, [alg.dot(a, w) - b for a, b in rows])
 
 
-# Every set of at most 3 of the 5 rows that can be active together, except the two that are singular for a
-# sole's rows: {F_z, both friction rows} and {F_z, both centre-of-pressure rows} (none of their rows has an
-# M_y, resp. an F_x, component). 24 sets. Two feet's rows (``pair_cone_rows``) with a height difference give
-# the centre-of-pressure rows a small F_x component; the second set is then the cone's apex at the least
-# normal force, far from any wrench a standing robot needs, and is left out too.
-ACTIVE_SETS = [s for k in range(4) for s in itertools.combinations(range(5), k) if s not in ((0, 1, 2), (0, 3, 4))]
+# Every set of at most 3 of the 5 rows that can be active together, less those that are singular or never
+# feasible for a sole's rows (``cone_rows``, ``pair_cone_rows``: the first three rows are the same in both):
+# {F_z, both friction rows} and {F_z, both centre-of-pressure rows} (none of their rows has an M_y, resp. an
+# F_x, component); both friction rows together, with or without a centre-of-pressure row (F_x = +-mu F_z
+# gives F_z = 0 < f_min; at f_min = 0 that point is the cone's apex, which sets with the F_z row reach too).
+# 20 sets. Two feet's rows with a height difference give the centre-of-pressure rows a small F_x component;
+# {F_z, both centre-of-pressure rows} is then the cone's apex at the least normal force, far from any wrench a
+# standing robot needs, and stays left out.
+ACTIVE_SETS = [s for k in range(4) for s in itertools.combinations(range(5), k)
+               if s not in ((0, 1, 2), (0, 3, 4)) and not {1, 2} <= set(s)]
 
 
 def _solve_small(M, r):
@@ -81,38 +85,42 @@ def project(w_d, rows, weights=(1.0, 1.0, 1.0), tol=None, metric_inv=None):
     projection (3 scalars; w_d itself when feasible) and active the number of constraints active at it (0: w_d
     was feasible). Exact: every candidate active set is solved (``ACTIVE_SETS``) and the feasible one of least
     cost kept; tol [N] is the slack a candidate may violate a constraint by (round-off; default 64 machine
-    epsilons of the dtype times 1 + |w_d|_1, so a candidate on a constraint passes in float32 too)."""
+    epsilons of the dtype times 1 + |w_d|_1, so a candidate on a constraint passes in float32 too).
+
+    With the active set S held as equalities, w = w_d - M^-1 A_S^T lam with (A_S M^-1 A_S^T) lam = r_S,
+    r = A w_d - b, and cost lam . r_S. Every row's value at that w is r_j - sum_{i in S} G_ji lam_i with the
+    rows' Gram matrix G = A M^-1 A^T, so G, r and M^-1 A^T are formed once for all sets and w only for the
+    chosen one (docs/controller.md section 8)."""
     if metric_inv is None:
         metric_inv = [[1.0 / weights[i] if i == j else 0.0 for j in range(3)] for i in range(3)]
-    Mi = metric_inv
     if tol is None:
         eps = jnp.finfo(jnp.result_type(*[jnp.asarray(x) for x in w_d])).eps
         tol = 64.0 * eps * (1.0 + jnp.abs(w_d[0]) + jnp.abs(w_d[1]) + jnp.abs(w_d[2]))
-    best_w, best_cost, best_k = list(w_d), None, None
-    for S in ACTIVE_SETS:
-        if not S:
-            w = list(w_d)
-            cost = jnp.zeros_like(w_d[1]) if hasattr(w_d[1], "shape") else 0.0
-        else:
-            A = [rows[i][0] for i in S]
-            # minimize (w - w_d)^T M (w - w_d) s.t. A w = b: w = w_d - M^-1 A^T lam, (A M^-1 A^T) lam = A w_d - b;
-            # its cost is lam . (A w_d - b)
-            MiAt = [[alg.dot(Mi[k], A[i]) for i in range(len(S))] for k in range(3)]  # M^-1 A^T, 3 x |S|
-            G = [[alg.dot(A[i], [MiAt[k][j] for k in range(3)]) for j in range(len(S))] for i in range(len(S))]
-            r = [alg.dot(A[i], w_d) - rows[S[i]][1] for i in range(len(S))]
-            lam = _solve_small(G, r)
-            w = [w_d[k] - alg.dot(MiAt[k], lam) for k in range(3)]
-            cost = alg.dot(lam, r)
-        ok = violation(w, rows) <= tol
-        cost = jnp.where(ok, cost, jnp.inf)
-        if best_cost is None:  # the empty set: w_d itself
-            best_cost, best_w, best_k = cost, w, 0.0
-            continue
+    A = [a for a, _ in rows]
+    n = len(rows)
+    MiA = [alg.matvec(metric_inv, a) for a in A]  # M^-1 a_i, 3 scalars per row
+    G = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i, n):
+            G[i][j] = G[j][i] = alg.dot(A[i], MiA[j])
+    r = [alg.dot(A[i], w_d) - rows[i][1] for i in range(n)]
+    best_lam = [0.0] * n  # the empty set: w_d itself, feasible iff every r_i <= tol
+    best_cost = jnp.where(functools.reduce(jnp.maximum, r) <= tol, 0.0, jnp.inf)
+    best_k = 0.0
+    for S in ACTIVE_SETS[1:]:
+        lam = _solve_small([[G[i][j] for j in S] for i in S], [r[i] for i in S])
+        # the other rows' values there (the active rows' are 0 by construction: testing their round-off
+        # against tol rejected the optimum where the multipliers are large)
+        slack = [r[j] - alg.dot([G[j][i] for i in S], lam) for j in range(n) if j not in S]
+        ok = functools.reduce(jnp.maximum, slack) <= tol
+        cost = jnp.where(ok, alg.dot(lam, [r[i] for i in S]), jnp.inf)
         better = cost < best_cost
-        best_w = [jnp.where(better, w[k], best_w[k]) for k in range(3)]
+        lam_full = [lam[S.index(j)] if j in S else 0.0 for j in range(n)]
+        best_lam = [jnp.where(better, a, b) for a, b in zip(lam_full, best_lam)]
         best_cost = jnp.where(better, cost, best_cost)
         best_k = jnp.where(better, float(len(S)), best_k)
-    return best_w, best_k
+    w = [w_d[k] - alg.dot([MiA[i][k] for i in range(n)], best_lam) for k in range(3)]
+    return w, best_k
 
 
 def transport(w, r):

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.optimize
 
 from jaxbiped.physics import contact, wrench
 
@@ -174,3 +175,36 @@ def test_pair_cone_is_what_two_sole_cones_can_give():
     for p in (lo * r_x - l_heel + 1e-3, hi * r_x + l_toe - 1e-3, lo * r_x - l_heel - 1e-3, hi * r_x + l_toe + 1e-3):
         inside = float(wrench.violation([0.0, fz, -p * fz], rows_pair)) <= 0.0
         assert inside == splittable(p)
+
+
+@pytest.mark.parametrize("f_min", [5.0, 0.0])
+def test_projection_satisfies_the_optimality_conditions(f_min):
+    """The KKT conditions, which certify the nearest point of a convex set, on 2000 random wrenches and full
+    metrics (float64), on a sole's cone and on two feet's cones with a height difference: the projection is
+    feasible, the rows active there hold multipliers lam >= 0 with M (w - w_d) + A_act^T lam = 0, and the
+    reported count is the number of active rows."""
+    rng = np.random.default_rng(7)
+    n = 2000
+    L = rng.normal(0.0, 0.6, (n, 3, 3)) + 3.0 * np.eye(3)  # metrics of condition number up to ~10^3
+    Minv = np.einsum("nij,j,nkj->nik", L, [1 / 14.0, 1 / 14.0, 2.0], L)
+    W = np.stack([rng.uniform(-80, 80, n), rng.uniform(-40, 120, n), rng.uniform(-20, 20, n)], 1)
+    mi = [[jnp.asarray(Minv[:, i, j]) for j in range(3)] for i in range(3)]
+    for rows in (wrench.cone_rows(MU, L_HEEL, L_TOE, f_min),
+                 wrench.pair_cone_rows(MU, L_HEEL, L_TOE, f_min, 0.15, 0.2, 0.85, r_z=0.004),
+                 wrench.pair_cone_rows(MU, L_HEEL, L_TOE, f_min, -0.12, 0.2, 0.85, r_z=-0.003, back=0.3)):
+        A = np.array([[float(x) for x in a] for a, _ in rows])
+        b = np.array([float(x) for _, x in rows])
+        p, k = jax.jit(lambda w, mi: wrench.project(w, rows, metric_inv=mi))(list(W.T), mi)
+        P, k = np.stack([np.asarray(x) for x in p], 1), np.asarray(k)
+        assert np.mean(k > 0) > 0.3  # most of them are outside the cone
+        v = P @ A.T - b  # (n, 5)
+        assert np.all(v.max(1) <= 1e-11 * (1.0 + np.abs(W).sum(1)))
+        for i in range(n):
+            act = np.abs(v[i]) <= 1e-7 * (1.0 + np.abs(W[i]).sum())
+            g = np.linalg.solve(Minv[i], P[i] - W[i])  # M (w - w_d)
+            if not act.any():
+                assert k[i] == 0 and np.abs(g).max() <= 1e-9
+                continue
+            lam, res = scipy.optimize.nnls(A[act].T, -g)  # lam >= 0 with A_act^T lam = -g, if one exists
+            assert res <= 1e-7 * (1.0 + np.abs(g).max()), (i, v[i], lam)
+            assert k[i] == act.sum() or (act.sum() > 3 and k[i] == 3), (i, k[i], v[i])
