@@ -534,8 +534,9 @@ def _add_tune(sub):
                    help="optax optimizer (default: the spec's tune.optimizer, adam)")
     s.add_argument("--no-heldout", action="store_true", help="skip the held-out evaluation and the stability map")
     s.add_argument("--grad", choices=("ad", "fd"), default=None,
-                   help="gradient of every tuned gain: ad = reverse mode through the rollout, fd = central differences "
-                        "of the objective (h_max is always fd: its reverse-mode gradient is 0); default: the spec's")
+                   help="gradient of every tuned gain: ad = forward-mode automatic differentiation through the "
+                        "rollout, fd = central differences of the objective (h_max is always fd: its automatic "
+                        "gradient is 0); default: the spec's")
     s.set_defaults(func=cmd_tune)
 
 

@@ -474,12 +474,16 @@ class StepConfig:
     benchmarks); recovery: the step carries the push-recovery baselines' code (the DCM law and the footstep
     adjustment, ``comp.dcm`` and ``comp.footstep``); False leaves it out, for batches in which no run uses
     them (less work per step; a run with either on would run without them: the sweep sets it from its runs,
-    ``study.runner.config``)."""
+    ``study.runner.config``); refinements: the step carries the compensator's optional refinements (the
+    braking-aware return trigger, ``comp.trigger`` 3, and the whole-body sign rule, ``comp.sign_rule`` 1);
+    False leaves them out the same way (a run with trigger 3 then triggers on the ZMP alone, as with 0, and
+    one with sign_rule 1 as with 0)."""
 
     dt: float = 1e-3
     n_contacts: int = 4
     controller: str = "walk"
     recovery: bool = True
+    refinements: bool = True
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -498,6 +502,7 @@ class Config:
     n_contacts: int = 4
     controller: str = "walk"
     recovery: bool = True
+    refinements: bool = True
 
     def __post_init__(self):
         self.step  # validates the step's fields
@@ -506,7 +511,7 @@ class Config:
 
     @property
     def step(self) -> StepConfig:
-        return StepConfig(self.dt, self.n_contacts, self.controller, self.recovery)
+        return StepConfig(self.dt, self.n_contacts, self.controller, self.recovery, self.refinements)
 
 
 @pytree_dataclass

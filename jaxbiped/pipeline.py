@@ -129,7 +129,7 @@ def _control(cfg, p, s, legs, blk, feet, ground, trailing):
         x_swing = jnp.where(s.support > 0.5, feet.x[0][0], feet.x[1][0])
         m_leg = p.robot.m_seg[0] + p.robot.m_seg[1] + p.robot.m_seg[2]
         cs, d, ss = compensator.update(p.comp, s.comp, s.t, cfg.dt, s.support, ground, ref.phase, x0,
-                                       p.robot.m_base, 0.5 * (s.q[0] + x_swing), m_leg)
+                                       p.robot.m_base, 0.5 * (s.q[0] + x_swing), m_leg, cfg.refinements)
         if cfg.recovery:  # the capture-point step adjustment: where the landing foot goes (docs/gait.md section 6)
             stride = stage(recovery.stride_update(p.comp, s.comp.stride, p.gait, ref.phase, s.q[0], s.qd[0],
                                                   ref.base_x, ref.base_xd))

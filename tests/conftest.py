@@ -10,11 +10,15 @@ import textwrap
 from jaxbiped.engine import XLA_OPTIONS  # noqa: E402  (imports JAX, creates no backend)
 
 # The package compiles its programs with XLA_OPTIONS (engine.jit); the tests' own jax.jit programs get the
-# same options as flags (a third less compile time than XLA's defaults). The tests also skip LLVM's expensive
-# optimization passes (another ~25 % of compile time; the programs run ~20 % slower, and IEEE results do not
-# change: no fast-math reassociation either way). Most of the suite's time is XLA compiling; set before JAX
-# creates its backend, and inherited by the CLI processes the tests start.
-os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), "--xla_llvm_disable_expensive_passes=true"]
+# same options as flags (a third less compile time than XLA's defaults). The tests also compile with LLVM's
+# optimizations off (xla_backend_optimization_level=0) and without its expensive passes: most of the suite's
+# time is XLA compiling programs that then run for a second or less, and at level 0 they compile in about half
+# the time and run about 3x slower (measured: suite 24 -> 15 minutes on 2 cores, docs/performance.md
+# section 6). The arithmetic is the same IEEE arithmetic either way (no fast-math reassociation at any level),
+# and every comparison in the suite is between programs compiled with the same flags or within a tolerance.
+# Set before JAX creates its backend, and inherited by the CLI processes the tests start.
+os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0",
+                                    "--xla_llvm_disable_expensive_passes=true"]
                                    + [f"--{k}={str(v).lower()}" for k, v in XLA_OPTIONS.items()]).strip()
 
 import jax

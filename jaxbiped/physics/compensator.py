@@ -110,7 +110,7 @@ def exact_cancel_accel(x_star, SF, SM, m0, x0):
 
 
 def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM, m0, enable=True,
-                lever=None) -> CompState:
+                lever=None, brake=True) -> CompState:
     """One step of the compensator's state machine; returns the new offset (u, ud, udd) the base tracks.
 
     t: () time [s]; dt: () step [s]; d: () ZMP of the support foot minus its sole centre (positive toward the
@@ -121,7 +121,8 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     support foot rolls onto its toe by design, which is not a disturbance). When it closes while acting, the
     command is 0 and, with the ZMP trigger (``trigger`` 0 or 2), the return starts; with the height trigger
     alone (1) the offset keeps its rate until |u| reaches h_max. lever: () the sign quantity of the paper's
-    command for the channel (``channel_lever``; default x0 SF - SM, the base's height).
+    command for the channel (``channel_lever``; default x0 SF - SM, the base's height). brake (static): the
+    braking-aware trigger's test is in the program (``StepConfig.refinements``; without it trigger 3 is 0's).
 
     idle --(|d| > dead zone, kind > 0)--> acting --(trigger)--> returning --(t - t_trig >= Tr)--> idle.
     Triggers (``c.trigger``): 0 the ZMP back in the dead zone (or the gate closed), 1 |u| >= h_max, 2 either,
@@ -152,7 +153,7 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     # when the gate just closed (double support begins) a_cmd is 0 and the base was still accelerating at cs.udd
     coeffs_new = return_coeffs(u_a, ud_a, jnp.where(on, a_cmd, cs.udd), c.t_return, c.order)
     # the braking-aware height trigger (3): that path would peak at h_max or beyond
-    brake = return_peak(coeffs_new, c.t_return) >= c.h_max
+    brake = return_peak(coeffs_new, c.t_return) >= c.h_max if brake else False
     trig_kind = jnp.where(c.trigger < 0.5, back, jnp.where(c.trigger < 1.5, high, jnp.where(
         c.trigger < 2.5, back | high, back | brake)))
     trig = act & trig_kind & ~start
@@ -172,22 +173,26 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     return CompState(u, ud, udd, mode, t_trig, jnp.stack(coeffs), cs.stride, cs.dh_dz)
 
 
-def update(c: Compensator, cs: CompState, t, dt, support, contact, phase, x0, m0, x_leg=0.0, m_leg=0.0):
+def update(c: Compensator, cs: CompState, t, dt, support, contact, phase, x0, m0, x_leg=0.0, m_leg=0.0,
+           refinements=True):
     """The compensator's step in the loop: measure d at the support foot (``support_deviation``), gate it to
     single support (``gate``) and advance the state machine (``comp_update``) along its channel
     (``channel_lever``; with ``c.sign_rule`` 1 on the base's height, ``whole_body_lever`` from the controller's
     previous step). contact: the step's ``contact.ContactMeasurement``; phase: the gait's ``PhaseInfo``
     at t; x0: () base-mass x [m]; m0: () base mass [kg]; x_leg, m_leg: () the swing leg's x [m] and mass [kg]
-    (channel 2). Returns (the new CompState, staged; d (); ss () bool, the gate)."""
+    (channel 2); refinements (static): the braking-aware trigger and the whole-body sign rule are in the
+    program (``StepConfig.refinements``). Returns (the new CompState, staged; d (); ss () bool, the gate)."""
     d, valid, x_c = support_deviation(c, support, contact.sole_x, contact.zmp_feet, contact.fz)
     ss = gate(c, phase)
     SF = contact.fz_total
     SM = contact.zmp * SF
     lever = channel_lever(c, x0, SF, SM, m0, x_leg, m_leg)
-    right = support > 0.5
-    wb = whole_body_lever(cs.dh_dz, jnp.where(right, contact.W[1][1], contact.W[0][1]),
-                          jnp.where(right, contact.W[1][2], contact.W[0][2]))
-    use_wb = (c.sign_rule > 0.5) & (c.channel < 0.5) & (jnp.abs(cs.dh_dz[0]) + jnp.abs(cs.dh_dz[1]) > 0)
-    lever = jnp.where(use_wb, wb, lever)
-    cs = stage(comp_update(c, cs, t, dt, d, valid, x_c, x0, SF, SM, m0, enable=ss, lever=lever))
+    if refinements:
+        right = support > 0.5
+        wb = whole_body_lever(cs.dh_dz, jnp.where(right, contact.W[1][1], contact.W[0][1]),
+                              jnp.where(right, contact.W[1][2], contact.W[0][2]))
+        use_wb = (c.sign_rule > 0.5) & (c.channel < 0.5) & (jnp.abs(cs.dh_dz[0]) + jnp.abs(cs.dh_dz[1]) > 0)
+        lever = jnp.where(use_wb, wb, lever)
+    cs = stage(comp_update(c, cs, t, dt, d, valid, x_c, x0, SF, SM, m0, enable=ss, lever=lever,
+                           brake=refinements))
     return cs, d, ss

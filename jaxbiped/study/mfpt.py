@@ -35,7 +35,7 @@ import numpy as np
 
 from jaxbiped import engine, pipeline
 from jaxbiped.errors import SpecError
-from jaxbiped.study import stats, validate
+from jaxbiped.study import runner, stats, validate
 from jaxbiped.study.paths import read_toml, set_path
 from jaxbiped.study.spec import Spec, build_params, parse_spec, point_table
 from jaxbiped.study.validate import number
@@ -148,8 +148,9 @@ def run_mfpt(ms: MfptSpec, out_dir, progress=True, n_devices=None):
     n_dev = len(jax.local_devices()) if n_devices is None else n_devices
     pad_to = engine.padded_batch(spec.n_runs, n_dev)
     dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
-    lead = pipeline.Config(dt=spec.dt, n_steps=int(round(t0 / spec.dt)), record_every=1)
-    seg = pipeline.Config(dt=spec.dt, n_steps=int(round(T / spec.dt)), record_every=1)
+    options = runner.step_options(params)  # the code the runs use, no more
+    lead = pipeline.Config(dt=spec.dt, n_steps=int(round(t0 / spec.dt)), record_every=1, **options)
+    seg = pipeline.Config(dt=spec.dt, n_steps=int(round(T / spec.dt)), record_every=1, **options)
     state = jax.vmap(lambda p: pipeline.initial_state(lead, p))(params)
     params = engine.pad_rows(params, pad_to)
     state = engine.pad_rows(state, pad_to)

@@ -33,16 +33,30 @@ DERIVED = {"success": lambda a: metrics.success(a["fell"], a["diverged"]).astype
 
 def config(spec: Spec, params=None) -> pipeline.Config:
     """The run configuration of a sweep's evaluator (one compile per such value). params: the sweep's batched
-    Params (all runs) or None: the baselines' code (``StepConfig.recovery``) is compiled in only if a run
-    uses comp.dcm or comp.footstep (static where it must be: a sweep of none and quintic does not pay for
-    it)."""
+    Params (all runs) or None (everything compiled in): see ``step_options``."""
     return pipeline.Config(dt=spec.dt, n_steps=int(round(spec.duration / spec.dt)), record_every=1,
-                           recovery=True if params is None else uses_recovery(params))
+                           **step_options(params))
+
+
+def step_options(params) -> dict:
+    """The static code options of the step (``StepConfig``) that the runs of the batched ``params`` need:
+    the baselines' code (``recovery``) only if a run uses comp.dcm or comp.footstep, the compensator's
+    refinements (``refinements``) only if a run uses comp.trigger 3 or comp.sign_rule 1 (static where it must
+    be: a sweep of none and quintic does not pay for them). params None: everything on."""
+    if params is None:
+        return dict(recovery=True, refinements=True)
+    return dict(recovery=uses_recovery(params), refinements=uses_refinements(params))
 
 
 def uses_recovery(params) -> bool:
     """Whether any run of the batched ``params`` uses a push-recovery baseline (comp.dcm or comp.footstep)."""
     return bool(np.any(np.asarray(params.comp.dcm) > 0.5) or np.any(np.asarray(params.comp.footstep) > 0.5))
+
+
+def uses_refinements(params) -> bool:
+    """Whether any run of the batched ``params`` uses the braking-aware trigger (comp.trigger 3) or the
+    whole-body sign rule (comp.sign_rule 1)."""
+    return bool(np.any(np.asarray(params.comp.trigger) > 2.5) or np.any(np.asarray(params.comp.sign_rule) > 0.5))
 
 
 def nominal_prefix(spec: Spec, n_steps):
@@ -52,7 +66,7 @@ def nominal_prefix(spec: Spec, n_steps):
     dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
     base = set_path(set_path(resolved_defaults(spec), "push.force", 0.0), "comp.kind", 0.0)
     base = pipeline.canonical(base, dtype)
-    cfg = pipeline.Config(dt=spec.dt, n_steps=max(int(n_steps), 1), record_every=1)
+    cfg = pipeline.Config(dt=spec.dt, n_steps=max(int(n_steps), 1), record_every=1, **step_options(base))
 
     @engine.jit
     def run(p):

@@ -24,8 +24,8 @@ which its gradient vanishes exponentially. A run that falls (``metrics.fall_test
 in J, but no gradient comes from a robot lying on the ground (why: docs/design-notes.md section 8).
 
 What the gradient can and cannot see (measured; see docs/performance.md and the README's tuning section): J is piecewise smooth in
-the gains, with a jump (~0.17 for 24 runs) wherever a run starts or stops falling. Reverse mode is the exact
-derivative of the smooth pieces (checked against central differences in float64); it does not see the jumps.
+the gains, with a jump (~0.17 for 24 runs) wherever a run starts or stops falling. Automatic differentiation
+gives the exact derivative of the smooth pieces (checked against central differences in float64); it does not see the jumps.
 
 Gradient handling:
 
@@ -34,10 +34,13 @@ Gradient handling:
   not an approximation, as long as the compensator does not act before the window: it acts only once |d|
   exceeds d0 in single support, and the undisturbed walk keeps |d| below ~2.1 cm, so the lower bound of d0 must
   stay above the largest |d| of the prefixes (checked at start: ``SpecError`` otherwise).
-* The window's scan is split into chunks of ``chunk`` steps, each under ``jax.checkpoint``: reverse mode keeps
-  one state per chunk and recomputes a chunk's steps in the backward pass, so memory grows with
-  window / chunk, not with the window's length in steps.
-* Per-run gradients (vmap of value_and_grad, the same work as the batch gradient) are norm-clipped at
+* Forward mode: one tangent per tuned gain, carried along the walk with it (vmapped over the gains); no
+  state is stored, so memory does not grow with the window. For the few gains a spec tunes (at most 8) it
+  is cheaper than reverse mode in every way: on the paper compensator's spec (24 runs, 4 gains by AD, 0.8 s
+  windows) an iteration takes 1.5 s against 6.3 s and the update compiles in about a third of the time,
+  with the same iterates to round-off (docs/performance.md section 6). The window's scan records the
+  objective once per ``chunk`` steps.
+* Per-run gradients (vmapped over the runs) are norm-clipped at
   ``clip_run`` before the batch mean, so no single run near a fall (norms up to ~20 against a median ~0.05)
   steers the update; optax then clips the mean's norm (``clip_by_global_norm``) and skips a non-finite update
   (``apply_if_finite``).
@@ -88,8 +91,8 @@ TERMS = ("zmp", "tilt", "rise")
 @dataclasses.dataclass(frozen=True)
 class TunedParam:
     """One tuned parameter: value = lo + (hi - lo) sigmoid(z) (for comp.ds: ds = d0 + that, the gap);
-    init: the starting value (the default's, or the spec's); grad: "ad" (reverse mode) or "fd" (central
-    difference of the objective in z with step ``fd_step``)."""
+    init: the starting value (the default's, or the spec's); grad: "ad" (automatic differentiation, forward
+    mode) or "fd" (central difference of the objective in z with step ``fd_step``)."""
 
     path: str
     lo: float
@@ -130,7 +133,7 @@ class TuneSpec:
     cycle_step: float
     lead: float  # [s] the window starts this long before the push
     window: float  # [s] differentiated window length
-    chunk: int  # steps per jax.checkpoint chunk
+    chunk: int  # steps per scan chunk of the window
     optimizer: str
     learning_rate: float
     iterations: int
@@ -303,7 +306,7 @@ def _objective(ob):
 
 def with_grad(spec: TuneSpec, grad):
     """The spec with every tuned parameter's gradient source set to ``grad`` ("ad" | "fd"), except h_max, whose
-    reverse-mode gradient is identically 0 (it stays "fd")."""
+    automatic gradient is identically 0 (it stays "fd")."""
     if grad not in ("ad", "fd"):
         raise SpecError(f"grad must be 'ad' or 'fd', got {grad!r}")
     ps = tuple(dataclasses.replace(p, grad="fd" if p.path == "comp.h_max" else grad) for p in spec.params)
@@ -444,13 +447,12 @@ def window_observer(ob: Objective) -> pipeline.Observer:
     return pipeline.Observer(init, update, lambda w: w.stop)
 
 
-def window_cost(cfg, ob: Objective, n_chunks, chunk, params, state, checkpoint=True):
+def window_cost(cfg, ob: Objective, n_chunks, chunk, params, state):
     """Time-averaged (3,) cost terms over n_chunks * chunk steps from ``state``, and whether the run fell
-    (``metrics.fall_test``). One run (vmap it). The step is scanned in chunks, each under ``jax.checkpoint``
-    (bounded reverse-mode memory); a run far beyond a fall is frozen (``freeze_test``)."""
-    cfg = pipeline.Config(dt=cfg.dt, n_steps=n_chunks * chunk, record_every=chunk, n_contacts=cfg.n_contacts,
-                          controller=cfg.controller)
-    _, w, _ = pipeline.simulate(cfg, params, state, window_observer(ob), checkpoint=checkpoint)
+    (``metrics.fall_test``). One run (vmap it). The step is scanned in chunks of ``chunk`` steps; a run far
+    beyond a fall is frozen (``freeze_test``)."""
+    cfg = dataclasses.replace(cfg, n_steps=n_chunks * chunk, record_every=chunk)
+    _, w, _ = pipeline.simulate(cfg, params, state, window_observer(ob))
     return w.cost / (n_chunks * chunk), w.fell
 
 
@@ -464,7 +466,7 @@ def prefix_states(spec: TuneSpec, params):
     n_pre = np.round((starts - spec.lead) / spec.dt).astype(int)
     if np.any(n_pre < 1):
         raise SpecError("a push starts before tune.lead: move it later")
-    fn = _prefix_fn(float(spec.dt), int(n_pre.max()))
+    fn = _prefix_fn(float(spec.dt), int(n_pre.max()), tuple(sorted(runner.step_options(params).items())))
     s, dmax = fn(params, jnp.asarray(n_pre))
     return s, np.asarray(dmax), np.asarray(s.comp.mode)
 
@@ -472,13 +474,14 @@ def prefix_states(spec: TuneSpec, params):
 _PREFIX_CACHE = {}
 
 
-def _prefix_fn(dt, n_max):
-    """The jitted, vmapped prefix walk (cached per time step and length): each run's state after its own n
-    steps, and the largest |d| in the compensator's gate before it (``metrics.deviation_observer``)."""
-    key = (dt, n_max)
+def _prefix_fn(dt, n_max, options=()):
+    """The jitted, vmapped prefix walk (cached per time step, length and the step's code options, pairs of
+    ``runner.step_options``): each run's state after its own n steps, and the largest |d| in the
+    compensator's gate before it (``metrics.deviation_observer``)."""
+    key = (dt, n_max, options)
     if key in _PREFIX_CACHE:
         return _PREFIX_CACHE[key]
-    cfg = pipeline.Config(dt=dt, n_steps=n_max, record_every=1)
+    cfg = pipeline.Config(dt=dt, n_steps=n_max, record_every=1, **dict(options))
 
     def one(p, n):
         s0 = pipeline.canonical(pipeline.initial_state(cfg, p), p.comp.d0.dtype)
@@ -496,17 +499,19 @@ def batch_params(spec: TuneSpec, which="train", defaults=None):
     return sweep_specs.build_params(s, cols, slice(None)), cols, s
 
 
-def make_run_objective(spec: TuneSpec, checkpoint=True):
-    """J_i(z, params_i, state_i) -> (J_i, (terms_i (3,), fell_i)) for ONE run (unbatched); not jitted."""
+def make_run_objective(spec: TuneSpec):
+    """J_i(z, params_i, state_i) -> (J_i, (terms_i (3,), fell_i)) for ONE run (unbatched); not jitted. The
+    step carries the code the training runs use (``runner.step_options``)."""
 
-    cfg = pipeline.Config(dt=spec.dt, n_steps=spec.n_window, record_every=1)
+    cfg = pipeline.Config(dt=spec.dt, n_steps=spec.n_window, record_every=1,
+                          **runner.step_options(batch_params(spec, "train")[0]))
     n_chunks = spec.n_window // spec.chunk
     ob = spec.objective
     w = term_weights(ob)
 
     def J(z, params, state):
         p = apply_values(params, spec.params, z)
-        terms, fell = window_cost(cfg, ob, n_chunks, spec.chunk, p, state, checkpoint)
+        terms, fell = window_cost(cfg, ob, n_chunks, spec.chunk, p, state)
         return w[0] * terms[0] + w[1] * terms[1] + w[2] * terms[2], (terms, fell)
 
     return J
@@ -538,15 +543,23 @@ class StepInfo(NamedTuple):
 def make_train_step(spec: TuneSpec, opt):
     """The jitted update: (z, opt_state, params, states) -> (z, opt_state, StepInfo).
 
-    Per-run gradients (vmap of value_and_grad: the same work as the batch gradient), reverse mode for the "ad"
-    parameters and a central difference of the run's objective (z step ``fd_step``) for the "fd" ones; each
+    Per-run gradients (vmapped over the runs), in forward mode for the "ad" parameters (one JVP per parameter,
+    vmapped over them, the primal walk computed once) and a central difference of the run's objective (z step ``fd_step``) for the "fd" ones; each
     run's gradient norm is clipped at ``clip_run`` (a run through a fall's contact chaos has gradients ~30x the
     others'), then averaged and handed to optax (which clips the mean's norm at ``clip_norm``)."""
 
     Ji = make_run_objective(spec)
-    vg = jax.vmap(jax.value_and_grad(Ji, has_aux=True), in_axes=(None, 0, 0))
-    fwd = jax.vmap(Ji, in_axes=(None, 0, 0))
     fd_idx = [i for i, p in enumerate(spec.params) if p.grad == "fd"]
+    ad_idx = [i for i, p in enumerate(spec.params) if p.grad == "ad"]
+
+    def value_and_grad(z, params, state):  # one tangent per "ad" parameter, vmapped; the primal walk runs once
+        E = jnp.zeros((len(ad_idx), z.shape[0]), z.dtype).at[jnp.arange(len(ad_idx)), jnp.asarray(ad_idx)].set(1.0)
+        v, dv, aux = jax.vmap(lambda t: jax.jvp(lambda zz: Ji(zz, params, state), (z,), (t,), has_aux=True),
+                              out_axes=(None, 0, None))(E)
+        return (v, aux), jnp.zeros(z.shape, z.dtype).at[jnp.asarray(ad_idx)].set(dv)
+
+    vg = jax.vmap(value_and_grad, in_axes=(None, 0, 0))
+    fwd = jax.vmap(Ji, in_axes=(None, 0, 0))
     any_ad = len(fd_idx) < len(spec.params)
     h = spec.fd_step
     c = spec.clip_run
@@ -554,7 +567,7 @@ def make_train_step(spec: TuneSpec, opt):
     def train_step(z, opt_state, params, states):
         if any_ad:
             (v, (terms, fell)), g = vg(z, params, states)
-        else:  # all by finite differences: no reverse pass
+        else:  # all by finite differences: no tangents
             v, (terms, fell) = fwd(z, params, states)
             g = jnp.zeros(v.shape + z.shape, z.dtype)
         if fd_idx:  # all 2k perturbed points in one vmapped forward pass (one copy of the window in the graph)
@@ -603,7 +616,7 @@ def tune(spec: TuneSpec, iterations=None, learning_rate=None, optimizer=None, lo
     params, cols, _ = batch_params(spec, "train")
     n = int(params.comp.d0.shape[0])
     log(f"tune {spec.name!r}: {n} training pushes, window {spec.window:g} s from {spec.lead:g} s before each push "
-        f"({spec.n_window} steps, checkpointed every {spec.chunk}), {spec.dtype}")
+        f"({spec.n_window} steps), {spec.dtype}")
     states, dmax, mode = prefix_states(spec, params)
     d0_lo = [p.lo for p in spec.params if p.path == "comp.d0"]
     d0_min = d0_lo[0] if d0_lo else float(params.comp.d0[0])

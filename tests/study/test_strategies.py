@@ -61,25 +61,29 @@ def test_variants_in_one_batch_equal_separate_runs_and_offset_their_channel():
 
 def test_the_baselines_code_is_static_and_left_out_where_no_run_uses_it():
     """A sweep without dcm or footstep runs compiles the step without the baselines' code
-    (``StepConfig.recovery``): the same step, less work; a sweep with them compiles it in."""
+    (``StepConfig.recovery``), one without comp.trigger 3 or comp.sign_rule 1 without the compensator's
+    refinements (``StepConfig.refinements``): the same step, less work; a sweep with them compiles it in."""
     import dataclasses
 
     from jaxbiped.study import runner, spec as specs
 
-    for name, uses in (("default", False), ("strategies", True)):
-        spec = specs.load_spec(f"sweeps/{name}.toml")
-        cols = specs.point_table(spec)
-        assert runner.config(spec, specs.build_params(spec, cols, slice(None))).recovery == uses, name
+    for name, rec, ref in (("sweeps/default.toml", False, False), ("sweeps/strategies.toml", True, False),
+                           ("analysis/specs/refinements.toml", False, True)):
+        spec = specs.load_spec(name)
+        cfg = runner.config(spec, specs.build_params(spec, specs.point_table(spec), slice(None)))
+        assert (cfg.recovery, cfg.refinements) == (rec, ref), name
     p = pipeline.canonical(jax.tree_util.tree_map(jnp.asarray, pipeline.default_params()), jnp.float64)
     cfg = pipeline.Config(dt=1e-3, n_steps=1, record_every=1)
     s = pipeline.initial_state(cfg, p)
     s = dataclasses.replace(s, t=jnp.asarray(1.45))  # in step 0's single support, off its reference
     out = {}
-    for rec in (True, False):
-        step = jax.jit(lambda p, s, rec=rec: pipeline._step(dataclasses.replace(cfg.step, recovery=rec), p, s))
+    for opts in ((True, True), (False, True), (True, False)):
+        c = dataclasses.replace(cfg.step, recovery=opts[0], refinements=opts[1])
+        step = jax.jit(lambda p, s, c=c: pipeline._step(c, p, s))
         new, o = step(p, s)
         new = dataclasses.replace(new, comp=dataclasses.replace(new.comp, stride=s.comp.stride))  # (not kept off)
-        out[rec] = ((new, o), step.lower(p, s).cost_analysis()["flops"])
-    for a, b in zip(jax.tree_util.tree_leaves(out[True][0]), jax.tree_util.tree_leaves(out[False][0])):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
-    assert out[False][1] < out[True][1], (out[False][1], out[True][1])
+        out[opts] = ((new, o), step.lower(p, s).cost_analysis()["flops"])
+    for opts in ((False, True), (True, False)):
+        for a, b in zip(jax.tree_util.tree_leaves(out[True, True][0]), jax.tree_util.tree_leaves(out[opts][0])):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+        assert out[opts][1] < out[True, True][1], (opts, out[opts][1], out[True, True][1])

@@ -1,7 +1,7 @@
 """Tuning the compensator's gains by gradients through the closed-loop walk (jaxbiped.study.tune).
 
 One compile of the jitted tuning update (float64, conftest enables x64) serves the whole gradient test: a few
-optimizer iterations, then reverse-mode gradients against central finite differences of the same objective,
+optimizer iterations, then forward-mode gradients against central finite differences of the same objective,
 for a smooth window (single support, the compensator acting, no touch-down) and a contact-rich one (the swing
 foot's touch-down, the single-support gate closing and the return starting inside the window)."""
 
@@ -104,7 +104,7 @@ def test_tuning_compiles_once_reduces_objective_and_gradients_match_fd():
     assert res.step_fn._cache_size() == 1
     assert not any(h["fell"] for h in hist)
 
-    # gradients at the start point: reverse mode vs central differences of the same objective (float64)
+    # gradients at the start point: forward mode vs central differences of the same objective (float64)
     z0 = jnp.asarray(tune.initial_z(spec), jnp.float64)
     st = res.opt.init(z0)
     step = res.step_fn
@@ -129,7 +129,7 @@ def test_tuning_compiles_once_reduces_objective_and_gradients_match_fd():
     assert abs(g_ad[contact, 3]) > 1e-5, g_ad[contact]
     err_c = np.linalg.norm(g_ad[contact, :4] - g_fd[contact, :4]) / np.linalg.norm(g_fd[contact, :4])
     assert err_c < 1e-2, (g_ad[contact], g_fd[contact])
-    # h_max enters only through the height trigger's comparison: its reverse-mode gradient is exactly 0
+    # h_max enters only through the height trigger's comparison: its automatic gradient is exactly 0
     assert np.all(g_ad[:, 4] == 0.0)
     # the baselines' gains (docs/compensator.md sections 9-10): the DCM gain and the capture step's dead zone
     # act (the dead zone before the lock: in the smooth window), and every new gain's gradient agrees with the central difference
@@ -142,7 +142,7 @@ def test_tuning_compiles_once_reduces_objective_and_gradients_match_fd():
 
 
 def test_fd_gradients_compile_once():
-    """grad = "fd" for every gain (no reverse pass): the update's gradient is the central difference of each
+    """grad = "fd" for every gain (no tangents): the update's gradient is the central difference of each
     run's objective with the spec's z step, and the update compiles once."""
     spec = tune.with_grad(tiny_spec(grad_h_max="fd", dtype="float32", window=0.1), "fd")
     assert all(p.grad == "fd" for p in spec.params)
