@@ -40,10 +40,20 @@ def compiler_options():
     return {} if os.environ.get("JAXBIPED_XLA_DEFAULTS") else dict(XLA_OPTIONS)
 
 
-def jit(fun, **kwargs):
+# A program that runs once and briefly (the warm-start walk: one run) spends most of its time compiling. LLVM's
+# optimizations off halve that and make it run ~3x slower (docs/performance.md section 5); the arithmetic is
+# the same IEEE arithmetic (no fast-math at either level).
+QUICK_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def jit(fun, quick=False, **kwargs):
     """``jax.jit`` with the package's compiler options (see ``XLA_OPTIONS``), for top-level programs only
-    (JAX refuses compiler options on a jit nested in another)."""
-    return jax.jit(fun, compiler_options=compiler_options() or None, **kwargs)
+    (JAX refuses compiler options on a jit nested in another). quick: also ``QUICK_COMPILE``, for a program
+    that runs once and briefly."""
+    options = compiler_options()
+    if quick:
+        options.update(QUICK_COMPILE)
+    return jax.jit(fun, compiler_options=options or None, **kwargs)
 
 
 

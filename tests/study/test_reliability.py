@@ -226,7 +226,7 @@ walk_steps = 1
 "push.start" = 1.2
 [[axis]]
 name = "push.force"
-values = [0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0, 55.0, 60.0, 65.0, 70.0, 75.0]
+values = [0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0]
 [ensemble]
 n = 1
 [ensemble.perturb]

@@ -93,7 +93,9 @@ def test_params_file_roundtrip(tmp_path):
 
 
 def test_tuning_compiles_once_reduces_objective_and_gradients_match_fd():
-    spec = tiny_spec(baselines=True)
+    """Forward-mode gradients (d0, ds, amax, t_return and the baselines' gains) and the central difference
+    inside the update (h_max, ``grad = "fd"``) in one program."""
+    spec = tiny_spec(grad_h_max="fd", baselines=True)
     logs = []
     res = tune.tune(spec, log=logs.append)
     hist = res.history
@@ -108,16 +110,16 @@ def test_tuning_compiles_once_reduces_objective_and_gradients_match_fd():
     z0 = jnp.asarray(tune.initial_z(spec), jnp.float64)
     st = res.opt.init(z0)
     step = res.step_fn
-    info = step(z0, st, res.params, res.states)[2]
-    g_ad = np.asarray(info.run_grads)  # (2 runs, 5 params)
-    h = 1e-4
+
+    def J_runs(z):
+        return np.asarray(step(z, st, res.params, res.states)[2].J_runs)
+
+    g_ad = np.asarray(step(z0, st, res.params, res.states)[2].run_grads)  # (2 runs, 8 params)
     g_fd = np.zeros_like(g_ad)
     new = [i for i, p in enumerate(spec.params) if p.path in tune.DCM_GAINS + tune.STEP_GAINS]
-    for i in list(range(4)) + new:
+    for i, h in [(i, 1e-4) for i in list(range(4)) + new] + [(4, spec.fd_step)]:
         e = jnp.zeros_like(z0).at[i].set(h)
-        jp = np.asarray(step(z0 + e, st, res.params, res.states)[2].J_runs)
-        jm = np.asarray(step(z0 - e, st, res.params, res.states)[2].J_runs)
-        g_fd[:, i] = (jp - jm) / (2 * h)
+        g_fd[:, i] = (J_runs(z0 + e) - J_runs(z0 - e)) / (2 * h)
     assert step._cache_size() == 1
     smooth, contact = 0, 1
     # smooth window: d0, ds and amax act (the return does not start inside it: t_return's gradient is 0)
@@ -129,37 +131,26 @@ def test_tuning_compiles_once_reduces_objective_and_gradients_match_fd():
     assert abs(g_ad[contact, 3]) > 1e-5, g_ad[contact]
     err_c = np.linalg.norm(g_ad[contact, :4] - g_fd[contact, :4]) / np.linalg.norm(g_fd[contact, :4])
     assert err_c < 1e-2, (g_ad[contact], g_fd[contact])
-    # h_max enters only through the height trigger's comparison: its automatic gradient is exactly 0
-    assert np.all(g_ad[:, 4] == 0.0)
+    # h_max (grad = "fd"): the update's central difference (z step fd_step) is that of separate calls
+    np.testing.assert_allclose(g_ad[:, 4], g_fd[:, 4], rtol=1e-7, atol=1e-9)
     # the baselines' gains (docs/compensator.md sections 9-10): the DCM gain and the capture step's dead zone
-    # act (the dead zone before the lock: in the smooth window), and every new gain's gradient agrees with the central difference
+    # act (the dead zone before the lock: in the smooth window), and every new gain's gradient agrees with the
+    # central difference
     k_dcm, dead = (new[[spec.params[i].path for i in new].index(n)] for n in ("comp.k_dcm", "comp.step_dead"))
     assert np.all(np.abs(g_ad[:, k_dcm]) > 1e-5) and abs(g_ad[smooth, dead]) > 1e-5, g_ad[:, new]
     err_n = np.linalg.norm(g_ad[:, new] - g_fd[:, new]) / np.linalg.norm(g_fd[:, new])
     assert err_n < 1e-3, (g_ad[:, new], g_fd[:, new])
     print(f"gradient check: smooth rel err {err_s:.2e}, contact-rich rel err {err_c:.2e}")
-    print("AD", g_ad, "FD", g_fd, sep="\n")
 
 
-def test_fd_gradients_compile_once():
-    """grad = "fd" for every gain (no tangents): the update's gradient is the central difference of each
-    run's objective with the spec's z step, and the update compiles once."""
-    spec = tune.with_grad(tiny_spec(grad_h_max="fd", dtype="float32", window=0.1), "fd")
-    assert all(p.grad == "fd" for p in spec.params)
-    res = tune.tune(spec, iterations=2, log=lambda m: None)
-    assert res.step_fn._cache_size() == 1
-    z0 = jnp.asarray(tune.initial_z(spec), jnp.float32)
-    st = res.opt.init(z0)
-    info = res.step_fn(z0, st, res.params, res.states)[2]
-    h = spec.fd_step
-    for i in (2, 4):
-        e = jnp.zeros_like(z0).at[i].set(h)
-        jp = np.asarray(res.step_fn(z0 + e, st, res.params, res.states)[2].J_runs)
-        jm = np.asarray(res.step_fn(z0 - e, st, res.params, res.states)[2].J_runs)
-        # float32: the two programs (FD inside the update, FD of separate calls) round differently; the
-        # objective's round-off (~1e-6 after the walk's amplification) over 2 h bounds the difference
-        np.testing.assert_allclose(np.asarray(info.run_grads)[:, i], (jp - jm) / (2 * h), rtol=1e-3, atol=2e-5)
-    assert res.step_fn._cache_size() == 1
+def test_with_grad_sets_every_gain_but_h_max():
+    """``--grad fd`` (``tune.with_grad``): every tuned gain by central differences; ``--grad ad`` every gain but
+    h_max, whose automatic gradient is 0 (it only enters a comparison). The all-"fd" update is the forward
+    walk at the 2k perturbed points only (no tangents; its central differences are the ones checked in the
+    mixed update above)."""
+    spec = tiny_spec(grad_h_max="fd")
+    assert all(p.grad == "fd" for p in tune.with_grad(spec, "fd").params)
+    assert [p.grad for p in tune.with_grad(spec, "ad").params] == ["ad"] * 4 + ["fd"]
 
 
 def test_cli_errors(tmp_path, capsys):
