@@ -10,6 +10,7 @@ push. Several processes may share the chunks (``jax.distributed``); process 0 wr
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 import sys
 import time
 from pathlib import Path
@@ -68,7 +69,7 @@ def nominal_prefix(spec: Spec, n_steps):
     base = pipeline.canonical(base, dtype)
     cfg = pipeline.Config(dt=spec.dt, n_steps=max(int(n_steps), 1), record_every=1, **step_options(base))
 
-    @engine.jit
+    @functools.partial(engine.jit, quick=True)  # one walk, run once: compile time is what it costs
     def run(p):
         _, dev, states = pipeline.simulate(cfg, p, pipeline.initial_state(cfg, p), metrics.deviation_observer(),
                                            record=lambda s, out: s)

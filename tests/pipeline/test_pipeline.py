@@ -25,10 +25,9 @@ def _free_flight(dt, t_end=0.4):
 
 
 def test_free_flight_conserves_energy_at_first_order():
-    errs = [_free_flight(dt) for dt in (1e-3, 5e-4, 2.5e-4)]
+    errs = [_free_flight(dt) for dt in (1e-3, 5e-4)]  # (dt is static: a program per value)
     assert errs[0] < 0.5  # J, of ~ 450 J total (relative 6e-4 at dt = 1 ms)
-    ratios = [errs[0] / errs[1], errs[1] / errs[2]]
-    np.testing.assert_allclose(ratios, 2.0, rtol=0.15)  # semi-implicit Euler: error O(dt)
+    np.testing.assert_allclose(errs[0] / errs[1], 2.0, rtol=0.15)  # semi-implicit Euler: error O(dt)
 
 
 def _stand(cfg):

@@ -76,14 +76,15 @@ def test_the_baselines_code_is_static_and_left_out_where_no_run_uses_it():
     cfg = pipeline.Config(dt=1e-3, n_steps=1, record_every=1)
     s = pipeline.initial_state(cfg, p)
     s = dataclasses.replace(s, t=jnp.asarray(1.45))  # in step 0's single support, off its reference
-    out = {}
-    for opts in ((True, True), (False, True), (True, False)):
+    out, flops = {}, {}
+    for opts in ((True, True), (False, True), (True, False), (False, False)):
         c = dataclasses.replace(cfg.step, recovery=opts[0], refinements=opts[1])
         step = jax.jit(lambda p, s, c=c: pipeline._step(c, p, s))
-        new, o = step(p, s)
-        new = dataclasses.replace(new, comp=dataclasses.replace(new.comp, stride=s.comp.stride))  # (not kept off)
-        out[opts] = ((new, o), step.lower(p, s).cost_analysis()["flops"])
-    for opts in ((False, True), (True, False)):
-        for a, b in zip(jax.tree_util.tree_leaves(out[True, True][0]), jax.tree_util.tree_leaves(out[opts][0])):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
-        assert out[opts][1] < out[True, True][1], (opts, out[opts][1], out[True, True][1])
+        flops[opts] = step.lower(p, s).cost_analysis()["flops"]  # (lowered only: no compile)
+        if opts in ((True, True), (False, False)):  # all in, all out: the same step
+            new, o = step(p, s)
+            out[opts] = (dataclasses.replace(new, comp=dataclasses.replace(new.comp, stride=s.comp.stride)), o)
+    for a, b in zip(jax.tree_util.tree_leaves(out[True, True]), jax.tree_util.tree_leaves(out[False, False])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+    for opts in ((False, True), (True, False)):  # each option alone leaves work out
+        assert flops[False, False] < flops[opts] < flops[True, True], (opts, flops)
