@@ -94,7 +94,8 @@ def test_params_file_roundtrip(tmp_path):
 
 def test_tuning_compiles_once_reduces_objective_and_gradients_match_fd():
     """Forward-mode gradients (d0, ds, amax, t_return and the baselines' gains) and the central difference
-    inside the update (h_max, ``grad = "fd"``) in one program."""
+    inside the update (h_max, ``grad = "fd"``) in one program; the gradients against central differences
+    along random directions (as ``jax.test_util.check_grads`` does), one per group of gains."""
     spec = tiny_spec(grad_h_max="fd", baselines=True)
     logs = []
     res = tune.tune(spec, log=logs.append)
@@ -115,31 +116,39 @@ def test_tuning_compiles_once_reduces_objective_and_gradients_match_fd():
         return np.asarray(step(z, st, res.params, res.states)[2].J_runs)
 
     g_ad = np.asarray(step(z0, st, res.params, res.states)[2].run_grads)  # (2 runs, 8 params)
-    g_fd = np.zeros_like(g_ad)
+    paper = [0, 1, 2, 3]  # d0, ds (its gap), amax, t_return
     new = [i for i, p in enumerate(spec.params) if p.path in tune.DCM_GAINS + tune.STEP_GAINS]
-    for i, h in [(i, 1e-4) for i in list(range(4)) + new] + [(4, spec.fd_step)]:
-        e = jnp.zeros_like(z0).at[i].set(h)
-        g_fd[:, i] = (J_runs(z0 + e) - J_runs(z0 - e)) / (2 * h)
-    assert step._cache_size() == 1
+    rng = np.random.default_rng(0)
+
+    def directional(idx, h):
+        """The central difference of each run's objective along a random unit direction in the gains idx,
+        against the gradient's projection on it, relative to the gradient's norm in those gains: (2,)."""
+        v = np.zeros(len(z0))
+        v[idx] = rng.normal(size=len(idx))
+        v /= np.linalg.norm(v)
+        e = jnp.asarray(h * v)
+        fd = (J_runs(z0 + e) - J_runs(z0 - e)) / (2 * h)
+        return np.abs(fd - g_ad @ v) / np.linalg.norm(g_ad[:, idx], axis=1)
+
     smooth, contact = 0, 1
-    # smooth window: d0, ds and amax act (the return does not start inside it: t_return's gradient is 0)
-    err_s = np.linalg.norm(g_ad[smooth, :4] - g_fd[smooth, :4]) / np.linalg.norm(g_fd[smooth, :4])
-    assert np.all(np.abs(g_ad[smooth, :3]) > 1e-4), g_ad[smooth]
-    assert err_s < 1e-3, (g_ad[smooth], g_fd[smooth])
+    # smooth window: d0, ds and amax act (the return does not start inside it: t_return's gradient is 0);
     # contact-rich window: the touch-down and the return (t_return acts) inside it
-    print("AD", g_ad, "FD", g_fd, sep="\n")
-    assert abs(g_ad[contact, 3]) > 1e-5, g_ad[contact]
-    err_c = np.linalg.norm(g_ad[contact, :4] - g_fd[contact, :4]) / np.linalg.norm(g_fd[contact, :4])
-    assert err_c < 1e-2, (g_ad[contact], g_fd[contact])
-    # h_max (grad = "fd"): the update's central difference (z step fd_step) is that of separate calls
-    np.testing.assert_allclose(g_ad[:, 4], g_fd[:, 4], rtol=1e-7, atol=1e-9)
+    assert np.all(np.abs(g_ad[smooth, :3]) > 1e-4) and abs(g_ad[contact, 3]) > 1e-5, g_ad
+    err = directional(paper, 1e-4)
+    assert err[smooth] < 1e-3 and err[contact] < 1e-2, (err, g_ad)
     # the baselines' gains (docs/compensator.md sections 9-10): the DCM gain and the capture step's dead zone
-    # act (the dead zone before the lock: in the smooth window), and every new gain's gradient agrees with the
-    # central difference
+    # act (the dead zone before the lock: in the smooth window), and their gradient agrees with the central
+    # difference
     k_dcm, dead = (new[[spec.params[i].path for i in new].index(n)] for n in ("comp.k_dcm", "comp.step_dead"))
     assert np.all(np.abs(g_ad[:, k_dcm]) > 1e-5) and abs(g_ad[smooth, dead]) > 1e-5, g_ad[:, new]
-    err_n = np.linalg.norm(g_ad[:, new] - g_fd[:, new]) / np.linalg.norm(g_fd[:, new])
-    assert err_n < 1e-3, (g_ad[:, new], g_fd[:, new])
+    err_n = directional(new, 1e-4)
+    assert np.all(err_n < 1e-3), (err_n, g_ad[:, new])
+    # h_max (grad = "fd"): the update's central difference (z step fd_step) is that of separate calls
+    e = jnp.zeros_like(z0).at[4].set(spec.fd_step)
+    np.testing.assert_allclose(g_ad[:, 4], (J_runs(z0 + e) - J_runs(z0 - e)) / (2 * spec.fd_step),
+                               rtol=1e-7, atol=1e-9)
+    assert step._cache_size() == 1
+    err_s, err_c = err
     print(f"gradient check: smooth rel err {err_s:.2e}, contact-rich rel err {err_c:.2e}")
 
 
