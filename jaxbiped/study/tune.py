@@ -24,8 +24,9 @@ which its gradient vanishes exponentially. A run that falls (``metrics.fall_test
 in J, but no gradient comes from a robot lying on the ground (why: docs/design-notes.md section 8).
 
 What the gradient can and cannot see (measured; see docs/performance.md and the README's tuning section): J is piecewise smooth in
-the gains, with a jump (~0.17 for 24 runs) wherever a run starts or stops falling. Automatic differentiation
-gives the exact derivative of the smooth pieces (checked against central differences in float64); it does not see the jumps.
+the gains, with a jump (~0.17 for 24 runs) wherever a run starts or stops falling. Automatic
+differentiation gives the exact derivative of the smooth pieces (checked against central differences in
+float64); it does not see the jumps.
 
 Gradient handling:
 
@@ -38,7 +39,7 @@ Gradient handling:
   state is stored, so memory does not grow with the window. For the few gains a spec tunes (at most 8) it
   is cheaper than reverse mode in every way: on the paper compensator's spec (24 runs, 4 gains by AD, 0.8 s
   windows) an iteration takes 1.5 s against 6.3 s and the update compiles in about a third of the time,
-  with the same iterates to round-off (docs/performance.md section 6). The window's scan records the
+  with the same iterates to round-off (docs/performance.md section 5). The window's scan records the
   objective once per ``chunk`` steps.
 * Per-run gradients (vmapped over the runs) are norm-clipped at
   ``clip_run`` before the batch mean, so no single run near a fall (norms up to ~20 against a median ~0.05)
@@ -544,9 +545,10 @@ def make_train_step(spec: TuneSpec, opt):
     """The jitted update: (z, opt_state, params, states) -> (z, opt_state, StepInfo).
 
     Per-run gradients (vmapped over the runs), in forward mode for the "ad" parameters (one JVP per parameter,
-    vmapped over them, the primal walk computed once) and a central difference of the run's objective (z step ``fd_step``) for the "fd" ones; each
-    run's gradient norm is clipped at ``clip_run`` (a run through a fall's contact chaos has gradients ~30x the
-    others'), then averaged and handed to optax (which clips the mean's norm at ``clip_norm``)."""
+    vmapped over them, the primal walk computed once) and a central difference of the run's objective (z step
+    ``fd_step``) for the "fd" ones; each run's gradient norm is clipped at ``clip_run`` (a run through a
+    fall's contact chaos has gradients ~30x the others'), then averaged and handed to optax (which clips the
+    mean's norm at ``clip_norm``)."""
 
     Ji = make_run_objective(spec)
     fd_idx = [i for i, p in enumerate(spec.params) if p.grad == "fd"]
