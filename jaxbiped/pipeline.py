@@ -188,12 +188,12 @@ def _first(tree):
 
 
 def simulate(cfg: Config, params: Params, state: State, observer: Observer | None = None, record=None,
-             checkpoint=False, batch_last=False):
+             batch_last=False):
     """Run ``cfg.n_steps`` steps from ``state`` (not jitted here: jit or vmap the caller).
 
     observer: an ``Observer`` or None. record: None, or a function (state before the step, StepOut) -> pytree
-    recorded at the first step of every ``cfg.record_every`` steps. checkpoint: each window of
-    ``record_every`` steps runs under ``jax.checkpoint`` (reverse mode keeps one state per window).
+    recorded at the first step of every ``cfg.record_every`` steps (the steps run as a scan of windows of
+    ``record_every`` steps).
     batch_last: params and state carry a leading batch axis; the step runs on (..., batch) leaves directly
     (``_step`` with trailing=1, NumPy broadcasting of per-run scalars against per-run vectors allowed there)
     and the observer is vmapped over the batch. Returns (final State, observer's carry or None, recording or
@@ -233,12 +233,12 @@ def simulate(cfg: Config, params: Params, state: State, observer: Observer | Non
                 s_new = jax.tree_util.tree_map(lambda a, b: freeze(stop, a, b), s, s_new)
         return (s_new, acc), (record(s, out) if record is not None else None)
 
-    if k == 1 and not checkpoint:
+    if k == 1:
         (s, acc), rec = jax.lax.scan(one, (state, carry0), jnp.arange(cfg.n_steps))
     else:
         def window(carry, j):
             run = lambda c: jax.lax.scan(one, c, j * k + jnp.arange(k))  # noqa: E731
-            carry, rec = (jax.checkpoint(run) if checkpoint else run)(carry)
+            carry, rec = run(carry)
             return carry, jax.tree_util.tree_map(lambda x: x[0], rec)
 
         (s, acc), rec = jax.lax.scan(window, (state, carry0), jnp.arange(cfg.n_steps // k))
