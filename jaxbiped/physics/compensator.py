@@ -153,9 +153,9 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     # when the gate just closed (double support begins) a_cmd is 0 and the base was still accelerating at cs.udd
     coeffs_new = return_coeffs(u_a, ud_a, jnp.where(on, a_cmd, cs.udd), c.t_return, c.order)
     # the braking-aware height trigger (3): that path would peak at h_max or beyond
-    brake = return_peak(coeffs_new, c.t_return) >= c.h_max if brake else False
+    peaks = return_peak(coeffs_new, c.t_return) >= c.h_max if brake else False
     trig_kind = jnp.where(c.trigger < 0.5, back, jnp.where(c.trigger < 1.5, high, jnp.where(
-        c.trigger < 2.5, back | high, back | brake)))
+        c.trigger < 2.5, back | high, back | peaks)))
     trig = act & trig_kind & ~start
     # staged (jaxbiped.physics.algebra): the branch flags and the polynomial feed every output of the state machine
     u_a, ud_a, a_cmd, trig, act, coeffs_new = stage((u_a, ud_a, a_cmd, trig, act, coeffs_new))

@@ -554,20 +554,20 @@ def make_train_step(spec: TuneSpec, opt):
     fd_idx = [i for i, p in enumerate(spec.params) if p.grad == "fd"]
     ad_idx = [i for i, p in enumerate(spec.params) if p.grad == "ad"]
 
-    def value_and_grad(z, params, state):  # one tangent per "ad" parameter, vmapped; the primal walk runs once
-        E = jnp.zeros((len(ad_idx), z.shape[0]), z.dtype).at[jnp.arange(len(ad_idx)), jnp.asarray(ad_idx)].set(1.0)
+    E = np.eye(len(spec.params))[ad_idx]  # the tangents: one unit vector per "ad" parameter
+
+    def value_and_grad(z, params, state):  # the tangents vmapped; the primal walk runs once
         v, dv, aux = jax.vmap(lambda t: jax.jvp(lambda zz: Ji(zz, params, state), (z,), (t,), has_aux=True),
-                              out_axes=(None, 0, None))(E)
+                              out_axes=(None, 0, None))(jnp.asarray(E, z.dtype))
         return (v, aux), jnp.zeros(z.shape, z.dtype).at[jnp.asarray(ad_idx)].set(dv)
 
     vg = jax.vmap(value_and_grad, in_axes=(None, 0, 0))
     fwd = jax.vmap(Ji, in_axes=(None, 0, 0))
-    any_ad = len(fd_idx) < len(spec.params)
     h = spec.fd_step
     c = spec.clip_run
 
     def train_step(z, opt_state, params, states):
-        if any_ad:
+        if ad_idx:
             (v, (terms, fell)), g = vg(z, params, states)
         else:  # all by finite differences: no tangents
             v, (terms, fell) = fwd(z, params, states)
