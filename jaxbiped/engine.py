@@ -4,7 +4,7 @@
 * blocks and alignment: a batch is run in equal blocks of aligned rows (``block_shape``, ``block_map``,
   ``padded_batch``), padded by repeating its last run (``pad_rows``, the one padding);
 * sharding over the local devices (one XLA CPU device per core, ``cpu_devices_flag``) and ``Pieces``;
-* the sweep's compiled evaluator and its cache (``evaluator``);
+* the sweep's segment program and lane compaction (``lanes``, ``LanePool``), cached per static configuration;
 * JAX's persistent compilation cache (``compilation_cache_dir``, ``enable_compilation_cache``);
 * the float64 switch (``require_x64``).
 
@@ -76,7 +76,7 @@ def require_x64(dtype):
                          "(the CLI does so for --float64 and float64 sweeps)")
 
 
-# Runs per block of the evaluator's batch (per device): a device's share of a chunk is run as a sequence of
+# Runs per block of a sharded program's batch (per device): a device's share of a batch is run as a sequence of
 # blocks of at most this many runs, each block's whole rollout at once, so that the step's ~250 intermediate
 # arrays stay in cache. Measured, batch 4096 float32 on 2 devices: unblocked (2048 per device) 1.59 M
 # env-steps/s, blocks of 1024 1.68 M, of 512 1.74 M; batch 1024 unblocked (512 per device) 1.74 M.
@@ -132,20 +132,11 @@ def _block_rows(n_dev):
 
 
 def padded_batch(n, n_dev):
-    """The batch a chunk of n runs is padded to before the evaluator of ``n_dev`` devices runs it: a whole
+    """The batch n runs are padded to before a sharded program of ``n_dev`` devices runs them: a whole
     number of equal per-device shares, each a whole number of aligned blocks (``block_shape``), so that the
     program itself pads nothing (padding inside it cost ~0.2 s of compile)."""
     nb, bs = block_shape(-(-n // n_dev), _block_rows(n_dev))
     return n_dev * nb * bs
-
-
-def _evaluator(cfg, n_dev, warm=False):
-    """Build the evaluator (see ``evaluator``)."""
-    # The step runs batch-last (metrics.evaluate_batch: traced on per-run vectors, not through vmap).
-    if warm:  # (params, start states) -> metrics
-        return _sharded(lambda p, s: metrics.evaluate_batch(cfg, p, s), n_dev)
-    return _sharded(lambda p: metrics.evaluate_batch(cfg, p, jax.vmap(lambda q: pipeline.initial_state(cfg, q))(p)),
-                    n_dev)
 
 
 def _sharded(fn, n_dev):
@@ -163,13 +154,143 @@ def _sharded(fn, n_dev):
 
 def segment(cfg, n_dev=1):
     """(params, states) -> (states after ``cfg.n_steps`` steps, metrics accumulator), batch-last, blocked and
-    sharded like the evaluator, each run frozen at its first fall: the walks of a study that runs in
+    sharded like ``lanes``, each run frozen at its first fall: the walks of a study that runs in
     segments with new parameters between them (``study.mfpt``). Cached per (Config, device count)."""
     key = ("segment", cfg, n_dev)
     if key not in _EVAL_CACHE:
         _EVAL_CACHE[key] = _sharded(lambda p, s: pipeline.simulate(cfg, p, s, metrics.observer(),
                                                                    batch_last=True)[:2], n_dev)
     return _EVAL_CACHE[key]
+
+
+def lanes(cfg, horizon, n_dev=1):
+    """(params, states, carry, i) -> (states, carry): ``cfg.n_steps`` more steps of each lane's run, batch-last,
+    sharded over the local devices in blocks (``block_map``); i (lanes,) int32 is each lane's step index and carry its metrics observer's
+    carry (``metrics.observer``). A lane whose run fell, diverged or reached ``horizon`` steps is left as it
+    is. The sweep's program (``LanePool`` calls it in segments), so a sweep of any size compiles once per
+    static configuration. Cached per (Config, horizon, device count)."""
+    key = ("lanes", cfg, int(horizon), n_dev)
+    if key not in _EVAL_CACHE:
+        def fn(p, s, c, i):
+            s, c, _ = pipeline.simulate(cfg, p, s, metrics.observer(), batch_last=True, carry=c, start=i,
+                                        horizon=int(horizon))
+            return s, c
+
+        _EVAL_CACHE[key] = _sharded(fn, n_dev)
+    return _EVAL_CACHE[key]
+
+
+def lane_shape(n, n_dev):
+    """(lanes per call, calls in the pool) of lane compaction for chunks of n runs on n_dev devices: a call
+    runs one aligned block per device (``block_shape``), and the pool holds as many
+    blocks as one padded chunk (``padded_batch``). On one device (a single CPU device, or a GPU) a call is the
+    whole padded chunk."""
+    nb, bs = block_shape(-(-n // n_dev), _block_rows(n_dev))
+    return n_dev * bs, nb
+
+
+class LanePool:
+    """Lane compaction (docs/performance.md section 11): runs of ``horizon`` steps go through a compiled
+    program of ``piece`` lanes (``lanes``) in segments of ``seg_steps`` steps. Between segments the host
+    retires the lanes whose runs have ended (fell, diverged or reached ``horizon``: ``metrics.ended``), reports
+    their carries, refills the lanes with pending runs and packs the live lanes into the first of the pool's
+    ``n_pieces`` calls; calls without a live lane are skipped. A lane's arithmetic is elementwise, so a run's
+    result does not depend on its lane or its neighbours (tests/study/test_lanes.py).
+
+    program: the compiled segment ``(params, states, carry, i) -> (states, carry)`` for ``piece`` lanes.
+    init_carry(params, states) -> carry of fresh runs (batched). All trees are numpy with a leading lane
+    axis."""
+
+    def __init__(self, program, piece, n_pieces, horizon, seg_steps, init_carry):
+        self.program, self.piece, self.n_pieces = program, int(piece), int(n_pieces)
+        self.horizon, self.seg_steps, self.init_carry = int(horizon), int(seg_steps), init_carry
+        self.calls = self.lane_steps = 0
+
+    def run(self, feed, on_done):
+        """Run every run of ``feed`` (an iterable of (ids (k,) int, params, states): batches of runs, in order)
+        to its end; ``on_done(ids, carry)`` receives each batch of runs as they end (ids (m,), carry rows)."""
+        feed = iter(feed)
+        size = self.piece * self.n_pieces
+        pend = None  # (ids, params, states) not yet in a lane
+        pool = None  # (params, states, carry) of the lanes
+        ids = np.full(size, -1, np.int64)
+        step = np.zeros(size, np.int32)
+        while True:
+            free = np.flatnonzero(ids < 0)
+            while free.size and (pend is None or pend[0].size < free.size):
+                nxt = next(feed, None)
+                if nxt is None:
+                    break
+                nxt = (np.asarray(nxt[0], np.int64),) + tuple(_host(t) for t in nxt[1:])
+                pend = nxt if pend is None else _cat(pend, nxt)
+            if pend is not None and pend[0].size and free.size:
+                k = min(free.size, pend[0].size)
+                take, pend = _split(pend, k)
+                new = (take[1], take[2], _host(self.init_carry(take[1], take[2])))
+                if pool is None:  # the first fill: every lane a copy of the first run, ended before it starts
+                    pool = _tile(new, size)
+                    step[:] = self.horizon
+                slots = free[:k]
+                _put(pool, slots, new)
+                ids[slots], step[slots] = take[0], 0
+            live = ids >= 0
+            if not live.any():
+                return
+            busy = live.reshape(self.n_pieces, self.piece).any(1)
+            if busy.sum() > -(-live.sum() // self.piece):  # fewer calls would hold them
+                order = np.argsort(~live, kind="stable")  # live lanes first, in their order
+                pool = _take(pool, order)
+                ids, step = ids[order], step[order]
+                live = ids >= 0
+            for c in range(self.n_pieces):
+                sl = slice(c * self.piece, (c + 1) * self.piece)
+                if not live[sl].any():
+                    continue
+                p, s, carry = (_rows(t, sl) for t in pool)
+                s, carry = self.program(p, s, carry, step[sl])
+                _assign(pool[1], sl, _host(s))
+                _assign(pool[2], sl, _host(carry))
+                self.calls += 1
+                self.lane_steps += self.piece * self.seg_steps
+            step = np.where(live, np.minimum(step + self.seg_steps, self.horizon), step).astype(np.int32)
+            over = live & (np.asarray(metrics.ended(pool[2])) | (step >= self.horizon))
+            if over.any():
+                done = np.flatnonzero(over)
+                on_done(ids[done], _take(pool[2], done))
+                ids[done] = -1
+
+
+def _host(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def _rows(tree, idx):
+    return jax.tree_util.tree_map(lambda x: x[idx], tree)
+
+
+_take = _rows
+
+
+def _cat(a, b):
+    return jax.tree_util.tree_map(lambda x, y: np.concatenate([x, y]), a, b)
+
+
+def _split(tree, k):
+    return _rows(tree, slice(0, k)), _rows(tree, slice(k, None))
+
+
+def _tile(tree, n):
+    return jax.tree_util.tree_map(lambda x: np.repeat(x[:1], n, axis=0), tree)
+
+
+def _put(pool, idx, rows):
+    for dst, src in zip(pool, rows):
+        _assign(dst, idx, src)
+
+
+def _assign(dst, idx, src):
+    for d, v in zip(jax.tree_util.tree_leaves(dst), jax.tree_util.tree_leaves(src)):
+        d[idx] = v
 
 
 class Pieces:
@@ -238,15 +359,6 @@ class _PiecesCompiled:
 
 
 _EVAL_CACHE = {}
-
-
-def evaluator(cfg, n_dev=1, warm=False):
-    """The jitted, vmapped (and, with n_dev > 1, batch-sharded) per-run metrics function; cached per
-    (Config, device count, warm start), so a sweep of any size compiles once per static configuration."""
-    key = (cfg, n_dev, warm)
-    if key not in _EVAL_CACHE:
-        _EVAL_CACHE[key] = _evaluator(cfg, n_dev, warm)
-    return _EVAL_CACHE[key]
 
 
 MAX_CPU_DEVICES = 8

@@ -188,7 +188,7 @@ def _first(tree):
 
 
 def simulate(cfg: Config, params: Params, state: State, observer: Observer | None = None, record=None,
-             batch_last=False):
+             batch_last=False, carry=None, start=None, horizon=None):
     """Run ``cfg.n_steps`` steps from ``state`` (not jitted here: jit or vmap the caller).
 
     observer: an ``Observer`` or None. record: None, or a function (state before the step, StepOut) -> pytree
@@ -197,9 +197,18 @@ def simulate(cfg: Config, params: Params, state: State, observer: Observer | Non
     batch_last: params and state carry a leading batch axis; the step runs on (..., batch) leaves directly
     (``_step`` with trailing=1, NumPy broadcasting of per-run scalars against per-run vectors allowed there)
     and the observer is vmapped over the batch. Returns (final State, observer's carry or None, recording or
-    None); batch axes lead."""
+    None); batch axes lead.
+
+    A run continued in segments (``engine.lanes``): carry, the observer's carry to continue from (default
+    ``observer.init``); start, the index of the run's first step here (int32, () or (batch,) per run with
+    batch_last; default 0), which the observer sees as step start + j; horizon (static int or None), the run's
+    length in steps: from step index horizon on the run's state and carry stay as they are. A run of
+    ``horizon`` steps simulated as consecutive segments, each starting where the last ended, goes through the
+    same arithmetic as one call of ``horizon`` steps."""
     obs = observer
     k = cfg.record_every
+    if (carry is not None or start is not None or horizon is not None) and (obs is None or record is not None):
+        raise ValueError("simulate: carry, start and horizon continue an observed run without recording")
     if batch_last:
         if record is not None:
             raise ValueError("simulate: batch_last runs do not record")
@@ -209,10 +218,12 @@ def simulate(cfg: Config, params: Params, state: State, observer: Observer | Non
             with jax.numpy_rank_promotion("allow"):
                 return _step(cfg.step, P, s, trailing=1)
 
-        update = jax.vmap(obs.update, in_axes=(0, 0, 0, None)) if obs else None
+        per_run = start is not None and jnp.ndim(start) == 1
+        update = jax.vmap(obs.update, in_axes=(0, 0, 0, 0 if per_run else None)) if obs else None
         to_obs = _first
         freeze = lambda stop, a, b: jnp.where(jnp.broadcast_to(stop, a.shape), a, b)  # noqa: E731
-        carry0 = jax.vmap(obs.init)(params, state) if obs else None
+        keep = lambda live, a, b: jnp.where(jnp.reshape(live, live.shape + (1,) * (a.ndim - live.ndim)), a, b)  # noqa: E731
+        carry0 = jax.vmap(obs.init)(params, state) if obs and carry is None else carry
         state = _last(state)
     else:
         def advance(s):
@@ -220,16 +231,23 @@ def simulate(cfg: Config, params: Params, state: State, observer: Observer | Non
 
         update = obs.update if obs else None
         to_obs = lambda out: out  # noqa: E731
-        freeze = jnp.where
-        carry0 = obs.init(params, state) if obs else None
+        freeze = keep = jnp.where
+        carry0 = obs.init(params, state) if obs and carry is None else carry
+    i0 = None if start is None else jnp.asarray(start, jnp.int32)
 
-    def one(carry, i):
-        s, acc = carry
+    def one(c, j):
+        s, acc = c
+        i = j if i0 is None else i0 + j
         s_new, out = advance(s)
         if obs is not None:
-            acc = update(acc, params, to_obs(out), i)
-            if obs.stop is not None:
-                stop = obs.stop(acc)
+            acc_new = update(acc, params, to_obs(out), i)
+            stop = obs.stop(acc_new) if obs.stop is not None else None
+            if horizon is not None:  # past its last step a run is left as it is
+                live = i < horizon
+                acc_new = jax.tree_util.tree_map(lambda a, b: keep(live, a, b), acc_new, acc)
+                stop = ~live if stop is None else stop | ~live
+            acc = acc_new
+            if stop is not None:
                 s_new = jax.tree_util.tree_map(lambda a, b: freeze(stop, a, b), s, s_new)
         return (s_new, acc), (record(s, out) if record is not None else None)
 

@@ -2,8 +2,9 @@
 
 What is timed
 -------------
-* ``jaxbiped``: the sweep's evaluator (``metrics.evaluate`` vmapped in blocks, sharded over the local devices),
-  exactly what a sweep runs: per env and step the walking
+* ``jaxbiped``: the sweep's segment program (``engine.lanes``: the metrics-observed walk batch-last in blocks,
+  sharded over the local devices), exactly what a sweep runs, as one segment of the timed window (a sweep
+  calls it in segments with lane compaction between them): per env and step the walking
   controller (impedance control of the GCIPM walk), the ZMP compensator, the compliant ground with its
   tangential anchors, a push, the forward dynamics, semi-implicit Euler and the in-scan robustness metrics.
   The batch starts from one mid-walk state (single support of the first step, reached by a warm-up rollout) and
@@ -187,11 +188,12 @@ class _JaxbipedSession:
         return _cost(engine.jit(one).lower(self.params, self.s0, metrics.init(self.dtype)).compile(), 1)
 
     def build(self, n_steps, n_dev):
-        """The program timed: the sweep's own evaluator (every parameter runtime data, one value per env,
-        sharded over the devices in blocks of engine.BLOCK), or with constant parameters a plain vmap."""
+        """The program timed: the sweep's own segment program (``engine.lanes``: every parameter runtime data,
+        one value per env, sharded over the devices in blocks of engine.BLOCK), here one segment of the whole
+        window, or with constant parameters a plain vmap."""
         cfg = dataclasses.replace(self.cfg0, n_steps=n_steps)
         if not self.constant:
-            return engine.evaluator(cfg, n_dev, warm=True)
+            return engine.lanes(cfg, n_steps, n_dev)
         params, dtype = self.params, self.dtype
 
         def run_c(force, angle, start, s):  # the default parameters as compile-time constants
@@ -213,7 +215,9 @@ class _JaxbipedSession:
         pb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), self.params)
         pb = dataclasses.replace(pb, push=dataclasses.replace(pb.push, force=push[0], angle=push[1], start=push[2],
                                                                duration=jnp.full(batch, 0.1, self.dtype)))
-        return pb, jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), self.s0)
+        sb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), self.s0)
+        carry = jax.vmap(metrics.observer().init)(pb, sb)
+        return pb, sb, carry, jnp.zeros(batch, jnp.int32)
 
     def n_devices(self, batch):
         """The batch sharded over the local devices (the CLI makes one CPU device per core), as sweeps do; a
@@ -235,7 +239,7 @@ class _JaxbipedSession:
             compiled = self.build(n_steps, self.n_devices(batch)).lower(*args).compile()
             compile_s = time.perf_counter() - tc
             tf = time.perf_counter()
-            m = jax.block_until_ready(compiled(*args))
+            m = _metrics(jax.block_until_ready(compiled(*args)))
             first_s = time.perf_counter() - tf
             if fixed or attempt or 0.4 * spec["target_s"] <= first_s <= 2.5 * spec["target_s"]:
                 break
@@ -269,7 +273,7 @@ class _JaxbipedSession:
         # XLA's cost analysis counts a while loop's body once (not times its trip count): per env-step = / batch.
         # The program is sharded (the analysis is per device) and runs a device's share in blocks of at most
         # engine.BLOCK runs (a loop whose body, one block, is also counted once): per env-step = / block rows.
-        blocked = not self.constant and n_dev > 1  # as engine.evaluator
+        blocked = not self.constant and n_dev > 1  # as engine.lanes
         rows = engine.block_shape(batch // n_dev, engine.BLOCK if blocked else 1 << 62)[1]
         loop = " while(" in compiled.as_text()
         rec.update({f"hlo_{k}_per_env_step": v for k, v in _cost(compiled, rows * (1 if loop else n_steps)).items()})
@@ -279,6 +283,11 @@ class _JaxbipedSession:
 
     def extra(self):
         return {f"hlo_{k}_one_step": v for k, v in self.one_step_cost().items()}
+
+
+def _metrics(out):
+    """The ``Metrics`` of a timed call's result (the segment program returns (states, observer carry))."""
+    return out if isinstance(out, metrics.Metrics) else out[1].m
 
 
 def _jaxbiped_session(spec):

@@ -105,11 +105,9 @@ def _evaluator_probe(spec, ev, cols):
     def probe(values):
         cols[path] = np.repeat(values, m)
         res = {}
-        for i in range(0, spec.n_runs, spec.chunk_size):
-            part = ev(cols, slice(i, min(i + spec.chunk_size, spec.n_runs)))
-            for key, v in part.items():
-                res.setdefault(key, []).append(v)
-        fell, div = (np.concatenate(res[key]).reshape(-1, m) for key in ("fell", "diverged"))
+        ev.run(cols, [slice(i, min(i + spec.chunk_size, spec.n_runs)) for i in range(0, spec.n_runs, spec.chunk_size)],
+               lambda k, part: res.__setitem__(k, part))
+        fell, div = (np.concatenate([res[k][key] for k in sorted(res)]).reshape(-1, m) for key in ("fell", "diverged"))
         k, n = stats.cell_counts(~fell & ~div, div, axis=-1)
         return k.astype(float), n.astype(float)
 

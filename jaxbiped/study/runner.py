@@ -2,14 +2,16 @@
 -> the result store, resumable.
 
 ``run_sweep`` checks every input first (nothing is compiled for a bad sweep), compiles the evaluator once per
-static configuration (in a thread, beside the warm-start walk), then runs the chunks that are not done yet,
-writing each to the store as it finishes. With ``warm_start`` (only push and compensator parameters vary)
+static configuration (in a thread, beside the warm-start walk), then runs the chunks that are not done yet
+through lane compaction (``Evaluator.run``, ``engine.LanePool``: the lanes of ended walks take pending ones),
+writing each chunk to the store as soon as all its walks have ended. With ``warm_start`` (only push and compensator parameters vary)
 the undisturbed walk is simulated once and each run starts from its state ``warm_start`` seconds before its
 push. Several processes may share the chunks (``jax.distributed``); process 0 writes the labeled dataset.
 """
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import functools
 import sys
 import time
@@ -85,15 +87,21 @@ def _warm_states(spec, params, states):
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a[idx]), states)
 
 
-def _compile_evaluator(fn, spec, cols, pad_to, cfg, warm):
-    """(compiled evaluator for one padded chunk, seconds it took). Only shapes are needed: the start states'
-    shapes come from ``initial_state``, so this can run before the warm-start walk exists."""
+# Steps per segment of lane compaction (``engine.LanePool``): between segments the ended runs' lanes are
+# refilled. Shorter segments waste fewer steps of ended runs, longer ones make fewer calls; measured on the
+# default map (docs/performance.md section 11).
+SEGMENT_STEPS = 200
+
+
+def _compile_evaluator(fn, spec, cols, piece, cfg, warm):
+    """(compiled segment program for ``piece`` lanes, seconds it took). Only shapes are needed: the start
+    states' shapes come from ``initial_state``, so this can run before the warm-start walk exists."""
     t0 = time.time()
-    params = engine.pad_rows(build_params(spec, cols, slice(0, min(spec.chunk_size, spec.n_runs))), pad_to)
-    args = (params,)
-    if warm:
-        args = (params, jax.eval_shape(jax.vmap(lambda p: pipeline.initial_state(cfg, p)), params))
-    return fn.lower(*args).compile(), time.time() - t0
+    params = engine.pad_rows(build_params(spec, cols, slice(0, min(piece, spec.n_runs))), piece)
+    states = jax.eval_shape(jax.vmap(lambda p: pipeline.initial_state(cfg, p)), params)
+    carry = jax.eval_shape(jax.vmap(metrics.observer().init), params, states)
+    i = jax.ShapeDtypeStruct((piece,), jnp.int32)
+    return fn.lower(params, states, carry, i).compile(), time.time() - t0
 
 
 def check(spec: Spec, cols):
@@ -149,49 +157,61 @@ def _store_finished(out, spec, resume):
         return False  # reported when the store is opened
 
 
-def _run_chunks(spec, store, todo, evaluate, progress):
-    """Run and store the chunks ``todo`` (``evaluate(slice)`` -> {metric: (runs,)}); returns the number of
-    runs simulated."""
-    t_start, n_runs = time.time(), 0
-    for k, i in enumerate(todo):
-        sl = slice(i * spec.chunk_size, min((i + 1) * spec.chunk_size, spec.n_runs))
-        t0 = time.time()
-        store.write_chunk(i, evaluate(sl))
-        n = sl.stop - sl.start
-        n_runs += n
+def _run_chunks(spec, store, todo, ev, cols, progress):
+    """Run the chunks ``todo`` through the evaluator ``ev`` and store each as soon as all its runs have
+    ended (lane compaction runs several chunks at once); returns the number of runs simulated."""
+    t_start, state = time.time(), dict(runs=0, chunks=0)
+    slices = [slice(i * spec.chunk_size, min((i + 1) * spec.chunk_size, spec.n_runs)) for i in todo]
+
+    def write(k, res):
+        store.write_chunk(todo[k], res)
+        state["runs"] += slices[k].stop - slices[k].start
+        state["chunks"] += 1
         if progress:
-            rate = n_runs / (time.time() - t_start)
-            eta = (len(todo) - k - 1) * spec.chunk_size / rate if rate > 0 else float("nan")
-            print(f"\rchunk {k + 1}/{len(todo)} ({i + 1} of {store.n_chunks}): {rate:7.1f} runs/s, "
-                  f"last {time.time() - t0:.1f} s, ETA {eta:5.0f} s", end="", flush=True, file=sys.stderr)
+            rate = state["runs"] / max(time.time() - t_start, 1e-9)
+            left = sum(sl.stop - sl.start for sl in slices) - state["runs"]
+            print(f"\rchunk {state['chunks']}/{len(todo)} stored (chunk {todo[k] + 1} of {store.n_chunks}): "
+                  f"{rate:7.1f} walks/s, ETA {left / rate:5.0f} s", end="", flush=True, file=sys.stderr)
+
+    lane0, walk0 = ev.lane_steps, ev.walk_steps
+    ev.run(cols, slices, write)
     if progress and todo:
         el = max(time.time() - t_start, 1e-9)
-        print(f"\nsimulated {n_runs} walks in {el:.1f} s ({n_runs / el:.1f} walks/s, "
-              f"{n_runs * int(round(spec.duration / spec.dt)) / el / 1e6:.3f} M env-steps/s)", file=sys.stderr)
-    return n_runs
+        n = state["runs"]
+        lanes, walks = ev.lane_steps - lane0, ev.walk_steps - walk0
+        print(f"\nsimulated {n} walks in {el:.1f} s ({n / el:.1f} walks/s; {lanes / el / 1e6:.3f} M lane-steps/s, "
+              f"{lanes / max(walks, 1):.0%} of the steps of full-length walks)", file=sys.stderr)
+    return state["runs"]
 
 
 class Evaluator:
-    """The compiled evaluator of a spec's chunks and the inputs of any slice of runs: what the sweep runs,
-    and what the boundary search runs with other values of the searched parameter in ``cols``.
+    """The compiled evaluator of a spec's runs and the inputs of any slice of them: what the sweep runs, and
+    what the boundary search runs with other values of the searched parameter in ``cols``.
 
-    The evaluator is compiled (from the chunks' shapes alone) in a thread while the warm-start walk compiles
-    and runs: XLA compiles outside the GIL, and the two compilations are most of a small sweep's time."""
+    Runs go through lane compaction (``engine.LanePool``): a program of one aligned block per device runs
+    ``SEGMENT_STEPS`` steps of its lanes, and between segments the lanes of ended runs take pending runs. The
+    program is compiled (from shapes alone) in a thread while the warm-start walk compiles and runs: XLA
+    compiles outside the GIL, and the two compilations are most of a small sweep's time."""
 
     def __init__(self, spec: Spec, cols, all_p, n_devices=None, compile_now=True, progress=True):
         self.spec, self.progress = spec, progress
         self.n_dev = len(jax.local_devices()) if n_devices is None else n_devices
-        self.pad_to = engine.padded_batch(spec.chunk_size, self.n_dev)  # device count x aligned blocks
+        self.piece, self.n_pieces = engine.lane_shape(spec.chunk_size, self.n_dev)
         self.warm = spec.warm_start > 0
         cfg = config(spec, all_p)
-        fn = engine.evaluator(cfg, self.n_dev, self.warm)
+        self.horizon = cfg.n_steps
+        self.seg_cfg = dataclasses.replace(cfg, n_steps=min(SEGMENT_STEPS, cfg.n_steps))
+        fn = engine.lanes(self.seg_cfg, self.horizon, self.n_dev)
         self._compiling = None
         if compile_now:
             pool = concurrent.futures.ThreadPoolExecutor(1)
-            self._compiling = pool.submit(_compile_evaluator, fn, spec, cols, self.pad_to, cfg, self.warm)
+            self._compiling = pool.submit(_compile_evaluator, fn, spec, cols, self.piece, cfg, self.warm)
             pool.shutdown(wait=False)
         self.prefix = _warm_prefix(spec, all_p, progress) if self.warm else None
+        self._start = None if self.warm else engine.jit(jax.vmap(lambda p: pipeline.initial_state(cfg, p)),
+                                                         quick=True)
         self._compiled, self.compile_s = None, 0.0
+        self.lane_steps = self.walk_steps = 0
 
     def compiled(self):
         """The compiled program (waits for the compile)."""
@@ -200,18 +220,56 @@ class Evaluator:
         return self._compiled
 
     def inputs(self, cols, sl):
-        """The padded arguments of runs ``sl`` (a slice) of the point table ``cols``."""
-        params = build_params(self.spec, cols, sl)
-        if not self.warm:
-            return (engine.pad_rows(params, self.pad_to),)
-        return (engine.pad_rows(params, self.pad_to),
-                engine.pad_rows(_warm_states(self.spec, params, self.prefix), self.pad_to))
+        """(params, start states) of runs ``sl`` (a slice) of the point table ``cols``, numpy."""
+        params = jax.tree_util.tree_map(np.asarray, build_params(self.spec, cols, sl))
+        if self.warm:
+            states = _warm_states(self.spec, params, self.prefix)
+        else:  # padded to a whole chunk: one compile of the start states for every chunk
+            n = sl.stop - sl.start
+            states = jax.tree_util.tree_map(lambda a: a[:n], self._start(engine.pad_rows(params, self.spec.chunk_size)))
+        return params, jax.tree_util.tree_map(np.asarray, states)
+
+    def run(self, cols, slices, on_slice):
+        """Simulate the runs of every slice in ``slices`` (run ranges of ``cols``); ``on_slice(k, {metric:
+        (runs,) numpy})`` is called for slice k as soon as all its runs have ended."""
+        slices = list(slices)
+        sizes = np.array([sl.stop - sl.start for sl in slices], int)
+        first = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int)
+        owner = np.repeat(np.arange(len(slices)), sizes)  # the slice of each run id (ids count across slices)
+        left = sizes.copy()
+        got = [{name: np.empty(n, kind) for name, kind in FIELDS.items()} for n in sizes]
+
+        def feed():
+            for k, sl in enumerate(slices):
+                yield (first[k] + np.arange(sizes[k]),) + self.inputs(cols, sl)
+
+        def done(ids, carry):
+            for k in np.unique(owner[ids]):
+                mine = owner[ids] == k
+                for name in FIELDS:
+                    got[k][name][ids[mine] - first[k]] = np.asarray(getattr(carry.m, name))[mine]
+                left[k] -= int(mine.sum())
+                if left[k] == 0:
+                    on_slice(int(k), got[k])
+
+        pool = engine.LanePool(self.compiled(), self.piece, self.n_pieces, self.horizon, self.seg_cfg.n_steps,
+                               _fresh_carry)
+        pool.run(feed(), done)
+        self.lane_steps += pool.lane_steps
+        self.walk_steps += int(sizes.sum()) * self.horizon
 
     def __call__(self, cols, sl):
         """{metric: (runs,) numpy} of runs ``sl`` of ``cols``."""
-        m = jax.block_until_ready(self.compiled()(*self.inputs(cols, sl)))
-        n = sl.stop - sl.start
-        return {name: np.asarray(getattr(m, name))[:n] for name in FIELDS}
+        res = {}
+        self.run(cols, [sl], lambda k, m: res.update(m))
+        return res
+
+
+def _fresh_carry(params, states):
+    """The metrics observer's carry of fresh runs (numpy, batched)."""
+    n = jax.tree_util.tree_leaves(params)[0].shape[0]
+    one = metrics.observer().init(None, jax.tree_util.tree_map(lambda a: a[0], states))
+    return jax.tree_util.tree_map(lambda a: np.repeat(np.asarray(a)[None], n, axis=0), one)
 
 
 def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, process_index=0, process_count=1,
@@ -249,7 +307,7 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
             if progress:
                 print(f"compiled in {ev.compile_s:.1f} s" + (" (alongside the warm start)" if ev.warm else ""),
                       file=sys.stderr)
-        _run_chunks(spec, store, todo, lambda sl: ev(cols, sl), progress)
+        _run_chunks(spec, store, todo, ev, cols, progress)
         if process_count > 1:  # every process has written its chunks before process 0 assembles the dataset
             multihost_utils.sync_global_devices("jaxbiped-sweep-chunks-done")
         if process_index == 0 and store.done().all():

@@ -70,3 +70,58 @@ def test_cpu_devices_flag():
     for bad in ("0", "two", "-1"):
         with pytest.raises(UsageError, match="JAXBIPED_CPU_DEVICES"):
             engine.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": bad})
+
+
+class _Toy:
+    """A stand-in segment program for ``engine.LanePool``: a lane's state counts its steps, and its run
+    falls after ``life`` steps (its parameter); the carry is ``metrics``' accumulator, so ``metrics.ended``
+    reads it. Records every call's live lanes."""
+
+    def __init__(self, seg):
+        self.seg, self.calls = seg, []
+
+    def __call__(self, p, s, carry, i):
+        from jaxbiped import metrics
+        live = ~np.asarray(metrics.ended(carry))
+        n = np.where(live, np.minimum(self.seg, np.maximum(p["life"] - s["n"], 0)), 0)
+        s = {"n": s["n"] + n}
+        fell = carry.m.fell | (s["n"] >= p["life"])
+        self.calls.append(int(live.sum()))
+        return s, carry._replace(m=carry.m._replace(fell=fell, t_fall=np.where(fell & ~carry.m.fell, s["n"],
+                                                                               carry.m.t_fall)))
+
+
+def _toy_carry(p, s):
+    from jaxbiped import metrics
+    one = metrics.init(np.float64)
+    n = len(p["life"])
+    return jax.tree_util.tree_map(lambda a: np.repeat(np.asarray(a)[None], n, 0), one)
+
+
+def test_lane_pool_refills_and_packs_lanes():
+    """Every run ends once with its own result; ended lanes take pending runs, live lanes are packed into
+    the fewest calls and calls without a live lane are skipped, so the lane-steps run are close to the runs'
+    own lengths."""
+    rng = np.random.default_rng(0)
+    horizon, seg, piece, n_pieces = 300, 50, 4, 3
+    life = rng.integers(20, 600, 41)  # lives beyond the horizon: the run reaches its end
+    toy = _Toy(seg)
+    pool = engine.LanePool(toy, piece, n_pieces, horizon, seg, _toy_carry)
+    got = {}
+
+    def done(ids, carry):
+        for r, f, t in zip(ids, carry.m.fell, carry.m.t_fall):
+            assert r not in got
+            got[int(r)] = (bool(f), float(t))
+
+    feed = ((np.arange(k, min(k + 5, 41)), {"life": life[k:k + 5]}, {"n": np.zeros(len(life[k:k + 5]), int)})
+            for k in range(0, 41, 5))
+    pool.run(feed, done)
+    assert sorted(got) == list(range(41))
+    for r in range(41):
+        assert got[r] == ((True, float(life[r])) if life[r] <= horizon else (False, np.inf)), r
+    used = -(-np.minimum(life, horizon) // seg) * seg  # each run occupies its lane in whole segments
+    assert pool.lane_steps == piece * seg * len(toy.calls) == piece * seg * pool.calls
+    assert used.sum() <= pool.lane_steps <= used.sum() + n_pieces * piece * horizon // 2
+    assert pool.lane_steps < 41 * horizon  # against every run taking its lane to the horizon
+    assert min(toy.calls) >= 1  # no call without a live lane

@@ -1,0 +1,88 @@
+"""Lane compaction (engine.LanePool through the sweep's Evaluator): a walk's result does not depend on the
+lane it runs in, its neighbours, the segment at which it entered the pool or the segment length: bit for bit
+the same as the walk run alone through the same program (tests/study/test_sweep.py compares sweeps with
+one-run programs; tests/pipeline/test_engine.py has the pool's scheduling)."""
+import dataclasses
+
+import jax
+import numpy as np
+
+from jaxbiped import engine
+from jaxbiped.study import runner
+from jaxbiped.study import spec as specs
+
+SPEC = """
+[sweep]
+name = "lanes"
+dtype = "float32"
+seed = 1
+chunk_size = 12
+cycle_step = 2
+warm_start = 0.05
+duration = 0.55
+[defaults]
+walk_steps = 6
+"push.duration" = 0.2
+[[axis]]
+name = "comp.variant"
+values = ["none", "quintic"]
+[[axis]]
+name = "push.force"
+values = [20.0, 160.0, 300.0]
+[[axis]]
+name = "push.phase"
+values = [0.1, 0.6]
+[ensemble]
+n = 2
+[ensemble.perturb]
+"push.force" = {cell = 1.0}
+"""
+
+
+def _pool_run(ev, program, params, states, order, batch, piece, n_pieces, seg):
+    pool = engine.LanePool(program, piece, n_pieces, ev.horizon, seg, runner._fresh_carry)
+    got = {}
+
+    def done(ids, carry):
+        for j, r in enumerate(ids):
+            got[int(r)] = tuple(np.asarray(getattr(carry.m, n))[j] for n in runner.FIELDS)
+
+    rows = lambda t, idx: jax.tree_util.tree_map(lambda a: a[idx], t)  # noqa: E731
+    pool.run(((order[k:k + batch], rows(params, order[k:k + batch]), rows(states, order[k:k + batch]))
+              for k in range(0, len(order), batch)), done)
+    return np.array([got[int(r)] for r in np.sort(order)], dtype=object), pool  # by run id
+
+
+def test_a_walk_in_the_pool_is_bit_identical_to_the_walk_alone(tmp_path):
+    (tmp_path / "l.toml").write_text(SPEC)
+    spec = specs.load_spec(tmp_path / "l.toml")
+    cols = specs.point_table(spec)
+    runner.SEGMENT_STEPS, seg0 = 200, runner.SEGMENT_STEPS  # 550 steps: segments of 200, 200 and 150
+    try:
+        ev = runner.Evaluator(spec, cols, runner.check(spec, cols), progress=False)
+    finally:
+        runner.SEGMENT_STEPS = seg0
+    assert (ev.piece, ev.n_pieces, ev.horizon, ev.seg_cfg.n_steps) == (12, 1, 550, 200)
+    n = spec.n_runs  # 24: two chunks of 12 through a pool of 12 lanes
+    swept = {}
+    ev.run(cols, [slice(0, 12), slice(12, 24)], lambda k, m: swept.update({k: m}))
+    res = {m: np.concatenate([swept[0][m], swept[1][m]]) for m in runner.FIELDS}
+    assert res["fell"].any() and not res["fell"].all() and not res["diverged"].any()
+    assert ev.lane_steps < n * ev.horizon  # the falls' lanes were refilled
+    params, states = ev.inputs(cols, slice(0, n))
+    program = ev.compiled()
+    ref = np.array([[res[m][r] for m in runner.FIELDS] for r in range(n)], dtype=object)
+    # shuffled and fed 5 at a time: other lanes, other neighbours, other entry segments
+    order = np.random.default_rng(0).permutation(n)
+    shuffled, pool = _pool_run(ev, program, params, states, order, 5, 12, 1, 200)
+    np.testing.assert_array_equal(shuffled.astype(float), ref.astype(float))
+    # alone: the only live lane of its pool
+    for r in (0, 7, 19):
+        alone, _ = _pool_run(ev, program, params, states, np.array([r]), 1, 12, 1, 200)
+        np.testing.assert_array_equal(alone[0].astype(float), ref[r].astype(float), err_msg=f"run {r}")
+    # one segment of the whole horizon: the same arithmetic as 200 + 200 + 150
+    whole = dataclasses.replace(ev.seg_cfg, n_steps=ev.horizon)
+    once = runner._compile_evaluator(engine.lanes(whole, ev.horizon, 1), spec, cols, 12, runner.config(spec),
+                                     True)[0]
+    one, _ = _pool_run(ev, once, params, states, np.arange(n), 12, 12, 1, ev.horizon)
+    np.testing.assert_array_equal(one.astype(float), ref.astype(float))
