@@ -291,8 +291,17 @@ def cmd_bench(args):
             raise UsageError(f"--json: cannot write {str(path)!r}: {e.strerror}")
         if not existed:
             path.unlink()
+    studies = None
+    if args.studies is not None:
+        studies = [Path(x) for x in args.studies.split(",") if x.strip() and x.strip() != "none"]
+        from jaxbiped.study import spec as specs
+        for p in studies:
+            if not p.is_file():
+                raise UsageError(f"--studies: no such file {str(p)!r}")
+            specs.load_spec(p)  # a bad file fails now, not after the benchmark
     records, errors = bench.run(batches=args.batches, dtypes=args.dtypes or bench.DTYPES, quick=args.quick,
-                                flags=False if args.no_flags else None, log=lambda m: print(m, file=sys.stderr))
+                                flags=False if args.no_flags else None, log=lambda m: print(m, file=sys.stderr),
+                                studies=studies)
     print(bench.format_table(records))
     if path is not None:
         clean = [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()}
@@ -516,6 +525,9 @@ def _add_bench(sub):
                    help="comma-separated batch sizes (default 1,64,256,1024,4096,16384)")
     s.add_argument("--dtypes", type=_dtype_list, default=None, help="float32,float64 (default both)")
     s.add_argument("--no-flags", action="store_true", help="skip the variants at batch 4096")
+    s.add_argument("--studies", default=None, metavar="FILES",
+                   help="comma-separated sweep or boundary files whose walks/s to time (default, unless --quick: "
+                        "sweeps/default.toml and sweeps/boundary.toml; 'none' for none)")
     s.set_defaults(func=cmd_bench)
 
 

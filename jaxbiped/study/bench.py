@@ -60,6 +60,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -74,6 +75,9 @@ QUICK_STEPS = 20
 TARGET_S = 1.0
 REPEATS = 3
 FLAG_BATCH = 4096
+# The study files a full run times for walks/s (in the repository's sweeps/): the README's main job and the
+# critical-push search.
+STUDIES = ("default.toml", "boundary.toml")
 FLAG_ROUNDS = 3
 VWIDTH = "--xla_cpu_prefer_vector_width=512"
 # Variants of the jaxbiped float32 measurement at FLAG_BATCH, each in its own process: (name, extra environment,
@@ -290,6 +294,50 @@ def _metrics(out):
     return out if isinstance(out, metrics.Metrics) else out[1].m
 
 
+def _study_session(spec):
+    """A study's throughput (``--study``): the sweep or boundary file run as the CLI runs it, its program
+    compiled first (``compile_s``) and its simulation timed apart: walks per second, and the lane-steps that
+    lane compaction ran (``lane_steps_fraction``: of the steps of full-length walks)."""
+    from jaxbiped.study import boundary, runner
+    from jaxbiped.study.spec import load_spec, point_table
+
+    def measure(request):
+        path = Path(request["study"])
+        study = load_spec(path)
+        if study.dtype == "float64":
+            jax.config.update("jax_enable_x64", True)
+        cols = point_table(study)
+        if study.boundary is not None:
+            cols[study.boundary.path] = np.full(study.n_runs, study.boundary.lo)
+        t0 = time.perf_counter()
+        ev = runner.Evaluator(study, cols, runner.check(study, cols), progress=False)
+        ev.compiled()
+        setup_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if study.boundary is None:
+            ev.run(cols, [slice(i, min(i + study.chunk_size, study.n_runs))
+                          for i in range(0, study.n_runs, study.chunk_size)], lambda k, m: None)
+            kind, extra = "sweep", {}
+        else:
+            res = boundary.search(study, boundary._evaluator_probe(study, ev, cols), progress=False)
+            kind, extra = "boundary", dict(points=study.n_runs // study.ensemble_n,
+                                           iterations=int(res["probes"].shape[1]))
+        sim_s = time.perf_counter() - t0
+        walks = ev.walk_steps // ev.horizon
+        rec = dict(engine="jaxbiped", dtype=study.dtype, batch=int(walks), n_steps=int(ev.horizon),
+                   env_steps_per_s=ev.lane_steps / sim_s, compile_s=ev.compile_s, peak_rss_mb=_peak_rss_mb(),
+                   experiment=f"study:{path.stem}", study=str(path), study_kind=kind, walks=int(walks),
+                   walks_per_s=walks / sim_s, simulate_s=sim_s, setup_s=setup_s,
+                   lane_steps_fraction=ev.lane_steps / max(ev.walk_steps, 1), lanes_per_call=ev.piece,
+                   n_devices=ev.n_dev, backend=jax.default_backend(), jax_version=jax.__version__,
+                   xla_flags=os.environ.get("XLA_FLAGS", ""), loadavg_1m=_loadavg(), **extra)
+        _log(f"  study {path.name} ({kind}): {walks} walks in {sim_s:.1f} s = {rec['walks_per_s']:.1f} walks/s "
+             f"(compile {ev.compile_s:.1f} s; lane-steps {rec['lane_steps_fraction']:.0%} of full-length walks)")
+        return rec
+
+    return measure, lambda: {}
+
+
 def _jaxbiped_session(spec):
     """(measure(batch) -> record, extra() -> dict of HLO costs of one unbatched step), see ``_JaxbipedSession``."""
     session = _JaxbipedSession(spec)
@@ -458,6 +506,26 @@ def _flag_experiment(base, state_file, log, rounds=FLAG_ROUNDS):
     return [recs[e] for e, _ in workers if e in recs], errors
 
 
+def cpu_model():
+    """The CPU's model name (from /proc/cpuinfo, else ``platform.processor()``)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+    return platform.processor() or "unknown"
+
+
+def _mujoco_version():
+    try:
+        import mujoco
+    except ImportError:
+        return None
+    return mujoco.__version__
+
+
 def mujoco_available():
     try:
         import mujoco  # noqa: F401
@@ -467,13 +535,23 @@ def mujoco_available():
     return True
 
 
+def default_studies():
+    """The study files a full run times (``STUDIES`` in the repository's ``sweeps/``), those that exist."""
+    root = Path(__file__).resolve().parents[2] / "sweeps"
+    return [root / name for name in STUDIES if (root / name).is_file()]
+
+
 def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, target_s=TARGET_S,
-        repeats=REPEATS, log=print):
+        repeats=REPEATS, log=print, studies=None):
     """Run the benchmark; returns (records, errors): the list of records (see the module docstring and
     ``RECORD_FIELDS``) and a list of one-line messages of workers that failed (their records are missing).
 
     quick: ``QUICK_BATCHES``, ``QUICK_STEPS`` steps per call, from the initial pose, no variants.
-    flags: run the variants (``VARIANTS``) at batch ``FLAG_BATCH`` float32 (default: not quick)."""
+    flags: run the variants (``VARIANTS``) at batch ``FLAG_BATCH`` float32 (default: not quick).
+    studies: sweep or boundary files whose throughput (walks/s) is timed in a worker of their own (default:
+    ``default_studies()`` unless quick; [] for none)."""
+    if studies is None:
+        studies = [] if quick else default_studies()
     if batches is None:
         batches = QUICK_BATCHES if quick else BATCHES
     batches = sorted(set(int(b) for b in batches))
@@ -509,11 +587,24 @@ def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, t
             recs, errs = _flag_experiment(base, state_file, log)
             records += recs
             errors += errs
+        if studies:
+            log("studies: " + ", ".join(str(p) for p in studies))
+            w = _Worker("study", {})
+            try:
+                for path in studies:
+                    rec = w.ask({"study": str(path)})
+                    records += [rec] if rec else []
+            finally:
+                w.close()
+                errors += [w.error] if w.error else []
+    machine = dict(cpu_model=cpu_model(), mujoco_version=_mujoco_version())
+    for r in records:
+        r.update(machine)
     mj = {r["batch"]: r["env_steps_per_s"] for r in records if r["engine"] == "mujoco"}
     mj_cpu = {r["batch"]: r["env_steps_per_cpu_s"] for r in records if r["engine"] == "mujoco"}
     default = next((r for r in records if r["experiment"] == "variant:package"), None)
     for r in records:
-        if r["engine"] == "jaxbiped":
+        if r["engine"] == "jaxbiped" and not r["experiment"].startswith("study:"):
             r["ratio"] = r["env_steps_per_s"] / mj[r["batch"]] if r["batch"] in mj else None
             r["ratio_per_cpu_s"] = r["env_steps_per_cpu_s"] / mj_cpu[r["batch"]] if r["batch"] in mj_cpu else None
             if r["experiment"].startswith("variant:") and default:
@@ -572,6 +663,18 @@ def format_table(records):
                          f"{r['env_steps_per_s']:.3g} | {f'{sp:.2f}x' if sp else ''} | {best} | "
                          f"{r.get('cpu_util', float('nan')):.2f} | {r.get('env_steps_per_cpu_s', float('nan')):.3g} | "
                          f"{f'{sp_cpu:.2f}x' if sp_cpu else ''} | {r['compile_s']:.2f} | {f'{flops:.0f}' if flops else ''} |")
+    st = [r for r in records if r["experiment"].startswith("study:")]
+    if st:
+        lines.append("")
+        lines.append("Studies (simulation timed apart from compile; lane compaction's lane-steps as a fraction of "
+                     "full-length walks):")
+        lines.append("")
+        lines.append("| study | kind | walks | walks/s | simulate s | lane-steps | M lane-steps/s | compile s |")
+        lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+        for r in st:
+            lines.append(f"| {r['study']} | {r['study_kind']} | {r['walks']} | {r['walks_per_s']:.1f} | "
+                         f"{r['simulate_s']:.1f} | {r['lane_steps_fraction']:.0%} | {r['env_steps_per_s'] / 1e6:.3f} | "
+                         f"{r['compile_s']:.1f} |")
     cost = {}
     for r in main:
         if r["engine"] == "jaxbiped" and "hlo_flops_one_step" in r:
@@ -588,11 +691,12 @@ def format_table(records):
 def _worker_main(kind, spec_json):
     """Worker loop: one JSON request per stdin line ({"batch": B} or {"extra": true}), one answer per line."""
     spec = json.loads(spec_json)
-    measure, extra = _jaxbiped_session(spec) if kind == "jaxbiped" else _mujoco_session(spec)
+    session = {"jaxbiped": _jaxbiped_session, "mujoco": _mujoco_session, "study": _study_session}[kind]
+    measure, extra = session(spec)
     print(_RESULT + json.dumps("ready"), flush=True)
     for line in sys.stdin:
         req = json.loads(line)
-        ans = extra() if req.get("extra") else measure(int(req["batch"]))
+        ans = extra() if req.get("extra") else measure(req if kind == "study" else int(req["batch"]))
         print(_RESULT + json.dumps(ans), flush=True)
 
 
