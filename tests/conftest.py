@@ -104,3 +104,43 @@ def run_cli(capsys):
 
     return run
 
+
+
+# A warm-started float32 map whose strong pushes fall within its 0.55 s walks: lane compaction refills lanes.
+# tests/study/test_lanes.py and the bench's study row run it through the same compiled program (shared
+# through the compilation cache).
+LANES_SPEC = """
+[sweep]
+name = "lanes"
+dtype = "float32"
+seed = 1
+chunk_size = 12
+cycle_step = 2
+warm_start = 0.05
+duration = 0.55
+[defaults]
+walk_steps = 6
+"push.duration" = 0.2
+[[axis]]
+name = "comp.variant"
+values = ["none", "quintic"]
+[[axis]]
+name = "push.force"
+values = [20.0, 160.0, 300.0]
+[[axis]]
+name = "push.phase"
+values = [0.1, 0.6]
+[ensemble]
+n = 2
+[ensemble.perturb]
+"push.force" = {cell = 1.0}
+"""
+
+
+@pytest.fixture
+def lanes_spec(tmp_path):
+    """Path of a 24-run warm-started float32 sweep file (chunks of 12, 0.55 s walks; most of its pushes fall
+    within them)."""
+    p = tmp_path / "lanes.toml"
+    p.write_text(LANES_SPEC)
+    return p

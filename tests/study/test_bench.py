@@ -69,15 +69,17 @@ def test_format_table_and_ratio_columns():
     assert "| package | `-` | 3e+05 | 1.00x |" in text
 
 
-def test_study_row_times_a_sweep_through_lane_compaction(tiny_spec):
+def test_study_row_times_a_sweep_through_lane_compaction(lanes_spec):
     """The study row (``--studies``): a sweep file's walks, timed apart from its compile, with the lane-steps
-    lane compaction ran; and its line in the table."""
+    lane compaction ran (fewer than full-length walks: most of these pushes fall); and its line in the
+    table."""
     measure, _ = bench._study_session({})
-    rec = measure({"study": str(tiny_spec)})
-    assert rec["walks"] == 4 and rec["study_kind"] == "sweep" and rec["experiment"] == "study:tiny"
-    assert rec["walks_per_s"] == pytest.approx(4 / rec["simulate_s"])
-    assert 0.0 < rec["lane_steps_fraction"] <= 1.0 and rec["compile_s"] > 0.0
-    assert rec["env_steps_per_s"] == pytest.approx(rec["lane_steps_fraction"] * 4 * rec["n_steps"] / rec["simulate_s"])
+    rec = measure({"study": str(lanes_spec)})
+    assert rec["walks"] == 24 and rec["study_kind"] == "sweep" and rec["experiment"] == "study:lanes"
+    assert rec["walks_per_s"] == pytest.approx(24 / rec["simulate_s"])
+    assert 0.0 < rec["lane_steps_fraction"] < 1.0 and rec["compile_s"] > 0.0
+    assert rec["env_steps_per_s"] == pytest.approx(rec["lane_steps_fraction"] * 24 * rec["n_steps"]
+                                                   / rec["simulate_s"])
     for k in bench.RECORD_FIELDS:
         assert k in rec
-    assert f"| {tiny_spec} | sweep | 4 | {rec['walks_per_s']:.1f} |" in bench.format_table([rec])
+    assert f"| {lanes_spec} | sweep | 24 | {rec['walks_per_s']:.1f} |" in bench.format_table([rec])

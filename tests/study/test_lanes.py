@@ -11,33 +11,6 @@ from jaxbiped import engine
 from jaxbiped.study import runner
 from jaxbiped.study import spec as specs
 
-SPEC = """
-[sweep]
-name = "lanes"
-dtype = "float32"
-seed = 1
-chunk_size = 12
-cycle_step = 2
-warm_start = 0.05
-duration = 0.55
-[defaults]
-walk_steps = 6
-"push.duration" = 0.2
-[[axis]]
-name = "comp.variant"
-values = ["none", "quintic"]
-[[axis]]
-name = "push.force"
-values = [20.0, 160.0, 300.0]
-[[axis]]
-name = "push.phase"
-values = [0.1, 0.6]
-[ensemble]
-n = 2
-[ensemble.perturb]
-"push.force" = {cell = 1.0}
-"""
-
 
 def _pool_run(ev, program, params, states, order, batch, piece, n_pieces, seg):
     pool = engine.LanePool(program, piece, n_pieces, ev.horizon, seg, runner._fresh_carry)
@@ -53,15 +26,11 @@ def _pool_run(ev, program, params, states, order, batch, piece, n_pieces, seg):
     return np.array([got[int(r)] for r in np.sort(order)], dtype=object), pool  # by run id
 
 
-def test_a_walk_in_the_pool_is_bit_identical_to_the_walk_alone(tmp_path):
-    (tmp_path / "l.toml").write_text(SPEC)
-    spec = specs.load_spec(tmp_path / "l.toml")
+def test_a_walk_in_the_pool_is_bit_identical_to_the_walk_alone(lanes_spec):
+    spec = specs.load_spec(lanes_spec)
     cols = specs.point_table(spec)
-    runner.SEGMENT_STEPS, seg0 = 200, runner.SEGMENT_STEPS  # 550 steps: segments of 200, 200 and 150
-    try:
-        ev = runner.Evaluator(spec, cols, runner.check(spec, cols), progress=False)
-    finally:
-        runner.SEGMENT_STEPS = seg0
+    ev = runner.Evaluator(spec, cols, runner.check(spec, cols), progress=False)
+    # 550 steps: segments of 200, 200 and 150
     assert (ev.piece, ev.n_pieces, ev.horizon, ev.seg_cfg.n_steps) == (12, 1, 550, 200)
     n = spec.n_runs  # 24: two chunks of 12 through a pool of 12 lanes
     swept = {}

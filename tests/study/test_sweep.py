@@ -144,32 +144,9 @@ def test_resume_equals_uninterrupted_and_compiles_once(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_sharded_over_two_devices_equals_unsharded(tmp_path):
-    spec = _spec(tmp_path, chunk=4)
-    ref = _arrays(runner.run_sweep(spec, tmp_path / "one.zarr", progress=False, n_devices=1))
-    code = textwrap.dedent(f"""
-        import json, jax, numpy as np
-        jax.config.update("jax_enable_x64", True)  # the spec is float64 (a process-wide switch the CLI sets)
-        from jaxbiped.study import runner, spec as specs
-        assert len(jax.devices()) == 2
-        spec = specs.load_spec({str(tmp_path / 'tiny.toml')!r})
-        ds = runner.run_sweep(spec, {str(tmp_path / 'two.zarr')!r}, progress=False)
-        print(json.dumps({{m: np.asarray(ds[m].values, float).tolist() for m in runner.FIELDS}}))
-    """)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
-    two = json.loads(r.stdout.strip().splitlines()[-1])
-    # the outcomes are identical; the float metrics agree within _tol (the sharded program is compiled for a
-    # per-device batch of 2 and XLA may fuse it differently)
-    for m in ("fell", "diverged"):
-        np.testing.assert_array_equal(np.asarray(two[m]), ref[m].astype(float), err_msg=m)
-    for m in runner.FIELDS:
-        np.testing.assert_allclose(np.asarray(two[m]), ref[m].astype(float), **_tol(m), err_msg=m)
-
-
-@pytest.mark.slow
 def test_cli_sweep_and_plot_end_to_end(tmp_path):
+    """The CLI's sweep, its plots and the labeled store; a second sweep to an existing output is a one-line
+    error; a rerun loads its programs from the compilation cache with identical results."""
     spec_file = tmp_path / "map.toml"
     spec_file.write_text(textwrap.dedent("""
         [sweep]
@@ -190,8 +167,12 @@ def test_cli_sweep_and_plot_end_to_end(tmp_path):
     """))
     out = tmp_path / "res" / "map.zarr"
     cmd = [sys.executable, "-m", "jaxbiped", "sweep", str(spec_file), "--out", str(out), "--quiet"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    cache = tmp_path / "cache"  # the CLI stores its compiled programs (JAX's persistent cache)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAXBIPED_CACHE_DIR=str(cache))
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
+    entries = sorted(p.name for p in cache.glob("*-cache"))
+    assert any(e.startswith("jit_run") for e in entries), entries  # the sweep's program (compiles > 1 s)
     assert "success" in r.stdout
     for f in ("stability_map.png", "stability_map.pdf", "margin_map.png", "survivable_push.png"):
         assert (tmp_path / "res" / f).stat().st_size > 1000, f
@@ -214,14 +195,23 @@ def test_cli_sweep_and_plot_end_to_end(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert (tmp_path / "p" / "stability_map.png").exists()
     # existing output without --resume: one line, exit 2, no traceback
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "--resume" in r.stderr
+    # a rerun loads the compiled programs from the cache (nothing new compiled and stored) and gives the same
+    # results bit for bit
+    r = subprocess.run(cmd[:-3] + ["--out", str(tmp_path / "again.zarr"), "--no-plot", "--quiet"],
+                       capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert sorted(p.name for p in cache.glob("*-cache")) == entries
+    a, b = _arrays(ds), _arrays(store.open_results(tmp_path / "again.zarr"))
+    for m in runner.FIELDS:
+        np.testing.assert_array_equal(a[m], b[m], err_msg=m)
 
 
 @pytest.mark.slow
 def test_two_processes_jax_distributed_equal_one(tmp_path):
     """Two processes on loopback (jax.distributed) split the chunks of one store; the result equals a
-    single-process run."""
+    single-process run, whose chunks are sharded over two devices, and that equals an unsharded run."""
     import socket
 
     spec_file = tmp_path / "tiny.toml"
@@ -246,6 +236,15 @@ def test_two_processes_jax_distributed_equal_one(tmp_path):
     two = _arrays(store.open_results(out))
     for m in runner.FIELDS:
         np.testing.assert_array_equal(two[m], ref[m], err_msg=m)
+    # the CLI's chunks are sharded over its 2 CPU devices; this process has one: the outcomes are identical
+    # and the float metrics agree within _tol (the sharded program is compiled for a per-device batch of 1 and
+    # XLA may fuse it differently)
+    assert len(jax.devices()) == 1
+    one = _arrays(runner.run_sweep(specs.load_spec(spec_file), tmp_path / "in_process.zarr", progress=False))
+    for m in ("fell", "diverged"):
+        np.testing.assert_array_equal(one[m], ref[m], err_msg=m)
+    for m in runner.FIELDS:
+        np.testing.assert_allclose(one[m].astype(float), ref[m].astype(float), **_tol(m), err_msg=m)
 
 
 def test_random_mode_is_seeded_and_labeled(tmp_path):
@@ -329,29 +328,6 @@ def test_compilation_cache_dir_from_environment(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("")
     assert not engine.enable_compilation_cache(blocker / "sub")  # cannot be created: no cache, no error
-
-
-@pytest.mark.slow
-def test_rerun_loads_compiled_programs_from_cache_with_identical_results(tmp_path):
-    """The CLI stores its compiled programs (JAX's persistent cache); a rerun loads them and gives the same
-    results bit for bit."""
-    spec_file = tmp_path / "tiny.toml"
-    spec_file.write_text(TINY.format(chunk=4))
-    cache = tmp_path / "cache"
-    env = dict(os.environ, JAX_PLATFORMS="cpu", JAXBIPED_CACHE_DIR=str(cache))
-    runs = []
-    for name in ("a.zarr", "b.zarr"):
-        r = subprocess.run([sys.executable, "-m", "jaxbiped", "sweep", str(spec_file), "--out", str(tmp_path / name),
-                            "--no-plot"], capture_output=True, text=True, env=env, timeout=400)
-        assert r.returncode == 0, r.stderr[-2000:]
-        runs.append(r.stderr)
-        if name == "a.zarr":
-            entries = sorted(p.name for p in cache.glob("*-cache"))
-            assert any(e.startswith("jit_run") for e in entries), entries  # the evaluator (compiles > 1 s)
-    assert sorted(p.name for p in cache.glob("*-cache")) == entries  # nothing new compiled and stored
-    a, b = _arrays(store.open_results(tmp_path / "a.zarr")), _arrays(store.open_results(tmp_path / "b.zarr"))
-    for m in runner.FIELDS:
-        np.testing.assert_array_equal(a[m], b[m], err_msg=m)
 
 
 def test_tiny_spec_points_and_params(tiny_spec):
