@@ -506,6 +506,36 @@ def _flag_experiment(base, state_file, log, rounds=FLAG_ROUNDS):
     return [recs[e] for e, _ in workers if e in recs], errors
 
 
+def proc_cpu_s(pid):
+    """CPU seconds (user + system) that process ``pid`` has used so far, from /proc (None where there is no
+    /proc or the process is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _ask_alone(w, workers, request, log):
+    """``w.ask(request)``, with the CPU seconds the other workers used meanwhile in the record
+    (``other_workers_cpu_s``): they should be idle. A harness whose idle workers compete with the measured
+    one would measure itself (issue 17 saw float32 at 1.29 M env-steps/s beside a float64 worker and 2.27 M
+    alone), so more than 5 % of the call's time is reported as a warning."""
+    others = [o for o in workers if o is not w and o.proc.poll() is None]
+    before = [proc_cpu_s(o.proc.pid) for o in others]
+    t0 = time.perf_counter()
+    rec = w.ask(request)
+    wall = time.perf_counter() - t0
+    after = [proc_cpu_s(o.proc.pid) for o in others]
+    used = [a - b for a, b in zip(after, before) if a is not None and b is not None]
+    if rec is not None and used:
+        rec["other_workers_cpu_s"] = sum(used)
+        if sum(used) > 0.05 * wall:
+            log(f"warning: while {w.name} measured batch {request.get('batch')}, the other workers used "
+                f"{sum(used):.1f} CPU-s of its {wall:.1f} s: the measurement is disturbed")
+    return rec
+
+
 def cpu_model():
     """The CPU's model name (from /proc/cpuinfo, else ``platform.processor()``)."""
     try:
@@ -571,7 +601,7 @@ def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, t
             for batch in batches:
                 log(f"batch {batch}: " + ", ".join(w.name for w in workers))
                 for w in workers:
-                    rec = w.ask({"batch": batch})
+                    rec = _ask_alone(w, workers, {"batch": batch}, log)
                     records += [rec] if rec else []
             if not quick:
                 for w, d in zip(workers, dtypes):

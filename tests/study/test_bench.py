@@ -38,6 +38,10 @@ def test_quick_bench_writes_valid_json(tmp_path):
             if r["engine"] == "jaxbiped":
                 assert r["ratio"] == pytest.approx(
                     r["env_steps_per_s"] / next(m["env_steps_per_s"] for m in mj if m["batch"] == r["batch"]))
+    # the other workers were idle while each one measured (the harness does not measure itself)
+    for r in records:
+        assert 0.0 <= r["other_workers_cpu_s"] < 1.0, r
+    assert r["cpu_model"] and "warning" not in p.stderr
     # the table printed on stdout has one row per record
     assert p.stdout.count("\n| jaxbiped |") + p.stdout.count("\n| mujoco |") == len(records)
 
