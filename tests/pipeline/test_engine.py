@@ -98,7 +98,8 @@ def _toy_carry(p, s):
     return jax.tree_util.tree_map(lambda a: np.repeat(np.asarray(a)[None], n, 0), one)
 
 
-def test_lane_pool_refills_and_packs_lanes():
+@pytest.mark.parametrize("batch", [5, 17])  # feed batches smaller and larger than the pool's 12 lanes
+def test_lane_pool_refills_and_packs_lanes(batch):
     """Every run ends once with its own result; ended lanes take pending runs, live lanes are packed into
     the fewest calls and calls without a live lane are skipped, so the lane-steps run are close to the runs'
     own lengths."""
@@ -114,8 +115,8 @@ def test_lane_pool_refills_and_packs_lanes():
             assert r not in got
             got[int(r)] = (bool(f), float(t))
 
-    feed = ((np.arange(k, min(k + 5, 41)), {"life": life[k:k + 5]}, {"n": np.zeros(len(life[k:k + 5]), int)})
-            for k in range(0, 41, 5))
+    feed = ((np.arange(k, min(k + batch, 41)), {"life": life[k:k + batch]},
+             {"n": np.zeros(len(life[k:k + batch]), int)}) for k in range(0, 41, batch))
     pool.run(feed, done)
     assert sorted(got) == list(range(41))
     for r in range(41):
