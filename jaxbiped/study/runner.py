@@ -5,9 +5,9 @@
 static configuration (in a thread, beside the warm-start walk), then runs the chunks that are not done yet
 through lane compaction (``Evaluator.run``, ``engine.LanePool``: the lanes of ended walks take pending ones),
 writing each chunk to the store as soon as all its walks have ended (an interrupted sweep loses only the
-chunks that still had walks running: the pool holds one chunk's worth of walks). With ``warm_start`` (only push and compensator parameters vary)
-the undisturbed walk is simulated once and each run starts from its state ``warm_start`` seconds before its
-push. Several processes may share the chunks (``jax.distributed``); process 0 writes the labeled dataset.
+chunks that still had walks running: the pool holds one chunk's worth of walks). With ``warm_start`` (only
+push and compensator parameters vary) the undisturbed walk is simulated once and each run starts from its
+state ``warm_start`` seconds before its push. Several processes may share the chunks (``jax.distributed``); process 0 writes the labeled dataset.
 """
 from __future__ import annotations
 
