@@ -164,11 +164,11 @@ def segment(cfg, n_dev=1):
 
 
 def lanes(cfg, horizon, n_dev=1):
-    """(params, states, carry, i) -> (states, carry): ``cfg.n_steps`` more steps of each lane's run, batch-last,
-    sharded over the local devices in blocks (``block_map``); i (lanes,) int32 is each lane's step index and carry its metrics observer's
-    carry (``metrics.observer``). A lane whose run fell, diverged or reached ``horizon`` steps is left as it
-    is. The sweep's program (``LanePool`` calls it in segments), so a sweep of any size compiles once per
-    static configuration. Cached per (Config, horizon, device count)."""
+    """(params, states, carry, i) -> (states, carry): ``cfg.n_steps`` more steps of each lane's run,
+    batch-last, sharded over the local devices in blocks (``block_map``); i (lanes,) int32 is each lane's step
+    index and carry its metrics observer's carry (``metrics.observer``). A lane whose run fell, diverged or
+    reached ``horizon`` steps is left as it is. The sweep's program (``LanePool`` calls it in segments), so a
+    sweep of any size compiles once per static configuration. Cached per (Config, horizon, device count)."""
     key = ("lanes", cfg, int(horizon), n_dev)
     if key not in _EVAL_CACHE:
         def fn(p, s, c, i):

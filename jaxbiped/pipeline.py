@@ -222,7 +222,9 @@ def simulate(cfg: Config, params: Params, state: State, observer: Observer | Non
         update = jax.vmap(obs.update, in_axes=(0, 0, 0, 0 if per_run else None)) if obs else None
         to_obs = _first
         freeze = lambda stop, a, b: jnp.where(jnp.broadcast_to(stop, a.shape), a, b)  # noqa: E731
-        keep = lambda live, a, b: jnp.where(jnp.reshape(live, live.shape + (1,) * (a.ndim - live.ndim)), a, b)  # noqa: E731
+        # a per-run flag against a batch-first carry leaf (batch, ...)
+        keep = lambda live, a, b: jnp.where(jnp.reshape(live, live.shape + (1,) * (a.ndim - live.ndim)),  # noqa: E731
+                                            a, b)
         carry0 = jax.vmap(obs.init)(params, state) if obs and carry is None else carry
         state = _last(state)
     else:
