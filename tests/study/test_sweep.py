@@ -1,5 +1,5 @@
-"""Sweep runner: equals a Python loop, chunking and sharding do not change results, resume is exact, the CLI
-runs end to end, and a sweep compiles once."""
+"""Sweep runner: equals a Python loop, sharding does not change results, resume is exact, the CLI runs end
+to end, and a sweep compiles once."""
 import json
 import os
 import subprocess
@@ -86,23 +86,17 @@ def test_spec_points_and_units(tmp_path):
     np.testing.assert_array_equal(start[:4], start[4:])  # ... shared by both variants (paired)
 
 
-def test_sweep_equals_python_loop_and_chunking(tmp_path):
+def test_sweep_equals_python_loop(tmp_path):
+    """A sweep (its 8 runs through a pool of 4 lanes) equals a Python loop over its points, one run at a time,
+    within _tol. (Other lane counts, through sharding: test_two_processes_jax_distributed_equal_one; a run's
+    independence of its lane and neighbours: tests/study/test_lanes.py.)"""
     spec4 = _spec(tmp_path, chunk=4)
     ds4 = runner.run_sweep(spec4, tmp_path / "a.zarr", progress=False)
-    spec3 = _spec(tmp_path, chunk=3, name="tiny3.toml")
-    ds3 = runner.run_sweep(spec3, tmp_path / "b.zarr", progress=False)
-    a4, a3 = _arrays(ds4), _arrays(ds3)
+    a4 = _arrays(ds4)
     # the paired design, on the stored draws: both variants' members met the same phase jitter
     j = ds4["jitter_push.phase"]
     np.testing.assert_array_equal(j.sel({"comp.variant": "none"}).values, j.sel({"comp.variant": "quintic"}).values)
     assert len(np.unique(j.values)) == 4 and json.loads(ds4.attrs["paired_axes"]) == ["comp.variant"]
-    # The chunk size changes the compiled program's batch shape, so XLA may fuse and vectorize it differently
-    # (a run's lane position decides whether it goes through the vectorized or the scalar remainder loop):
-    # outcomes are the same and floats agree within _tol.
-    for m in runner.FIELDS:
-        np.testing.assert_allclose(a4[m].astype(float), a3[m].astype(float), **_tol(m), err_msg=m)
-    for m in ("fell", "diverged"):
-        np.testing.assert_array_equal(a4[m], a3[m], err_msg=m)
     # a Python loop over the same points, one run at a time
     cols = specs.point_table(spec4)
     cfg = pipeline.Config(dt=spec4.dt, n_steps=int(round(spec4.duration / spec4.dt)), record_every=1)
