@@ -7,7 +7,8 @@ through lane compaction (``Evaluator.run``, ``engine.LanePool``: the lanes of en
 writing each chunk to the store as soon as all its walks have ended (an interrupted sweep loses only the
 chunks that still had walks running: the pool holds one chunk's worth of walks). With ``warm_start`` (only
 push and compensator parameters vary) the undisturbed walk is simulated once and each run starts from its
-state ``warm_start`` seconds before its push. Several processes may share the chunks (``jax.distributed``); process 0 writes the labeled dataset.
+state ``warm_start`` seconds before its push. Several processes may share the chunks (``jax.distributed``);
+process 0 writes the labeled dataset.
 """
 from __future__ import annotations
 
@@ -94,7 +95,7 @@ def _warm_states(spec, params, states):
 SEGMENT_STEPS = 200
 
 
-def _compile_evaluator(fn, spec, cols, piece, cfg, warm):
+def _compile_evaluator(fn, spec, cols, piece, cfg):
     """(compiled segment program for ``piece`` lanes, seconds it took). Only shapes are needed: the start
     states' shapes come from ``initial_state``, so this can run before the warm-start walk exists."""
     t0 = time.time()
@@ -206,7 +207,7 @@ class Evaluator:
         self._compiling = None
         if compile_now:
             pool = concurrent.futures.ThreadPoolExecutor(1)
-            self._compiling = pool.submit(_compile_evaluator, fn, spec, cols, self.piece, cfg, self.warm)
+            self._compiling = pool.submit(_compile_evaluator, fn, spec, cols, self.piece, cfg)
             pool.shutdown(wait=False)
         self.prefix = _warm_prefix(spec, all_p, progress) if self.warm else None
         self._start = None if self.warm else engine.jit(jax.vmap(lambda p: pipeline.initial_state(cfg, p)),
@@ -227,7 +228,8 @@ class Evaluator:
             states = _warm_states(self.spec, params, self.prefix)
         else:  # padded to a whole chunk: one compile of the start states for every chunk
             n = sl.stop - sl.start
-            states = jax.tree_util.tree_map(lambda a: a[:n], self._start(engine.pad_rows(params, self.spec.chunk_size)))
+            start = self._start(engine.pad_rows(params, max(n, self.spec.chunk_size)))
+            states = jax.tree_util.tree_map(lambda a: a[:n], start)
         return params, jax.tree_util.tree_map(np.asarray, states)
 
     def run(self, cols, slices, on_slice):

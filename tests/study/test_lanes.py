@@ -51,7 +51,6 @@ def test_a_walk_in_the_pool_is_bit_identical_to_the_walk_alone(lanes_spec):
         np.testing.assert_array_equal(alone[0].astype(float), ref[r].astype(float), err_msg=f"run {r}")
     # one segment of the whole horizon: the same arithmetic as 200 + 200 + 150
     whole = dataclasses.replace(ev.seg_cfg, n_steps=ev.horizon)
-    once = runner._compile_evaluator(engine.lanes(whole, ev.horizon, 1), spec, cols, 12, runner.config(spec),
-                                     True)[0]
+    once = runner._compile_evaluator(engine.lanes(whole, ev.horizon, 1), spec, cols, 12, runner.config(spec))[0]
     one, _ = _pool_run(ev, once, params, states, np.arange(n), 12, 12, 1, ev.horizon)
     np.testing.assert_array_equal(one.astype(float), ref.astype(float))
