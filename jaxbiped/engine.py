@@ -208,18 +208,23 @@ class LanePool:
 
     def run(self, feed, on_done):
         """Run every run of ``feed`` (an iterable of (ids (k,) int, params, states): batches of runs, in order)
-        to its end; ``on_done(ids, carry)`` receives each batch of runs as they end (ids (m,), carry rows)."""
+        to its end; ``on_done(ids, carry)`` receives each batch of runs as they end (ids (m,), carry rows).
+        The feed may yield None for "nothing ready yet": the pool goes on with its live lanes and asks again
+        after the next segment, so a feed can make new runs from the results of ended ones (a run's next
+        probe, a sequential search)."""
         feed = iter(feed)
         size = self.piece * self.n_pieces
         pend = None  # (ids, params, states) not yet in a lane
         pool = None  # (params, states, carry) of the lanes
         ids = np.full(size, -1, np.int64)
         step = np.zeros(size, np.int32)
+        exhausted = False
         while True:
             free = np.flatnonzero(ids < 0)
-            while free.size and (pend is None or pend[0].size < free.size):
-                nxt = next(feed, None)
-                if nxt is None:
+            while free.size and not exhausted and (pend is None or pend[0].size < free.size):
+                nxt = next(feed, _END)
+                exhausted = nxt is _END
+                if nxt is None or exhausted:
                     break
                 nxt = (np.asarray(nxt[0], np.int64),) + tuple(_host(t) for t in nxt[1:])
                 pend = nxt if pend is None else _cat(pend, nxt)
@@ -235,7 +240,10 @@ class LanePool:
                 ids[slots], step[slots] = take[0], 0
             live = ids >= 0
             if not live.any():
-                return
+                if exhausted:
+                    return
+                # the feed waits for results (it yielded None), but no run is left to give one
+                raise RuntimeError("LanePool.run: the feed has nothing ready and no run is in flight")
             busy = live.reshape(self.n_pieces, self.piece).any(1)
             if busy.sum() > -(-live.sum() // self.piece):  # fewer calls would hold them
                 order = np.argsort(~live, kind="stable")  # live lanes first, in their order
@@ -258,6 +266,9 @@ class LanePool:
                 done = np.flatnonzero(over)
                 on_done(ids[done], _take(pool[2], done))
                 ids[done] = -1
+
+
+_END = object()
 
 
 def _host(tree):

@@ -126,3 +126,38 @@ def test_lane_pool_refills_and_packs_lanes(batch):
     assert used.sum() <= pool.lane_steps <= used.sum() + n_pieces * piece * horizon // 2
     assert pool.lane_steps < 41 * horizon  # against every run taking its lane to the horizon
     assert min(toy.calls) >= 1  # no call without a live lane
+
+
+def test_lane_pool_feed_makes_runs_from_ended_ones():
+    """A feed that yields None ("nothing ready") and makes each chain's next run from its last one's result
+    (as a per-point search would): every chain runs to its end, its runs one after the other, while the
+    other chains use the free lanes; a feed that waits with nothing in flight is an error."""
+    horizon, seg = 300, 50
+    chains = {c: [] for c in range(3)}  # chain c: runs of lives 60, 120, 180, ... (c + 2 runs)
+    ready, next_id = [], [0]
+    owner = {}
+
+    def start(c):
+        life = 60 * (len(chains[c]) + 1)
+        owner[next_id[0]] = c
+        ready.append((np.array([next_id[0]]), {"life": np.array([life])}, {"n": np.zeros(1, int)}))
+        next_id[0] += 1
+
+    def feed():
+        for c in chains:
+            start(c)
+        while any(len(chains[c]) < c + 2 for c in chains) or ready:
+            yield ready.pop(0) if ready else None
+
+    def done(ids, carry):
+        for r, t in zip(ids, carry.m.t_fall):
+            c = owner[int(r)]
+            chains[c].append(float(t))
+            if len(chains[c]) < c + 2:
+                start(c)
+
+    pool = engine.LanePool(_Toy(seg), 2, 2, horizon, seg, _toy_carry)
+    pool.run(feed(), done)
+    assert chains == {c: [60.0 * (k + 1) for k in range(c + 2)] for c in chains}
+    with pytest.raises(RuntimeError, match="nothing ready"):
+        engine.LanePool(_Toy(seg), 2, 2, horizon, seg, _toy_carry).run(iter([None]), done)
