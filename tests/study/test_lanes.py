@@ -43,7 +43,7 @@ def test_a_walk_in_the_pool_is_bit_identical_to_the_walk_alone(lanes_spec):
     ref = np.array([[res[m][r] for m in runner.FIELDS] for r in range(n)], dtype=object)
     # shuffled and fed 5 at a time: other lanes, other neighbours, other entry segments
     order = np.random.default_rng(0).permutation(n)
-    shuffled, pool = _pool_run(ev, program, params, states, order, 5, 12, 1, 200)
+    shuffled, _ = _pool_run(ev, program, params, states, order, 5, 12, 1, 200)
     np.testing.assert_array_equal(shuffled.astype(float), ref.astype(float))
     # alone: the only live lane of its pool
     for r in (0, 7, 19):
