@@ -319,9 +319,9 @@ def _study_session(spec):
                           for i in range(0, study.n_runs, study.chunk_size)], lambda k, m: None)
             kind, extra = "sweep", {}
         else:
-            res = boundary.search(study, boundary._evaluator_probe(study, ev, cols), progress=False)
+            res = boundary.search_lanes(study, ev, cols, progress=False)
             kind, extra = "boundary", dict(points=study.n_runs // study.ensemble_n,
-                                           iterations=int(res["probes"].shape[1]))
+                                           iterations=max(len(p) for p in res["probes"]))
         sim_s = time.perf_counter() - t0
         walks = ev.walk_steps // ev.horizon
         rec = dict(engine="jaxbiped", dtype=study.dtype, batch=int(walks), n_steps=int(ev.horizon),

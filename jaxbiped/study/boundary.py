@@ -35,18 +35,13 @@ from jaxbiped import engine
 from jaxbiped.errors import SpecError
 from jaxbiped.study import stats
 from jaxbiped.study.runner import Evaluator, check
-from jaxbiped.study.spec import Spec, point_table, resolved_defaults
+from jaxbiped.study.paths import set_path
+from jaxbiped.study.spec import Spec, build_params, point_table, resolved_defaults
 
 
 def n_iterations(lo, hi, tolerance):
     """Bisection steps after the two bracket probes until the bracket is at most ``tolerance`` wide."""
     return max(int(math.ceil(math.log2((hi - lo) / tolerance) - 1e-12)), 0)
-
-
-def update_bracket(lo, hi, value, rate):
-    """One bisection step per point: (lo, hi) after probing ``value`` with success ``rate`` (arrays)."""
-    ok = rate >= 0.5
-    return np.where(ok, value, lo), np.where(ok, hi, value)
 
 
 def interval(values, k, n, lo, hi):
@@ -62,44 +57,200 @@ def interval(values, k, n, lo, hi):
     return np.minimum(ci_lo, ci_hi), np.maximum(ci_lo, ci_hi), monotone
 
 
-def search(spec: Spec, probe, progress=True):
-    """The bisection of ``spec.boundary`` over the spec's points. probe(values) -> (k, n) per point: the
-    success count and non-diverged runs of each point's ensemble at the searched value ``values`` (points,).
-    Returns a dict of (points,) arrays: force_50, ci_low, ci_high, bracket ("ok" | "below" | "above"),
-    monotone, n_runs, and probes (points, iterations, 3) of (value, k, n)."""
+class Bisection:
+    """The search of every point, each on its own: a point's next probe is asked for as soon as its last one
+    is decided, so that a point never waits for the others (``search_lanes`` keeps the compiled batch full).
+
+    A probe is (point, j, value): j = 0 and 1 are the bracket's ends, j >= 2 the bisection's midpoints. What
+    the search follows is each probe's decision, whether its success rate is at least 50 % (``decide``); its
+    result, k successes of n non-diverged runs, goes to ``done``, which decides it too if it was not yet.
+    A decision can come before the probe's last run ends (most of its runs have fallen already: see
+    ``certain_fall``), so a point may have a probe's last runs and its next probe in flight at once. A
+    point's probes depend only on its own decisions, so they are the same in any order of completion. With
+    a ``Journal``, a probe it already holds is answered from it at once and never reaches ``take``."""
+
+    def __init__(self, n_points, lo, hi, tolerance, journal=None):
+        self.lo, self.hi, self.n_it, self.journal = float(lo), float(hi), n_iterations(lo, hi, tolerance), journal
+        self.l, self.h = np.full(n_points, self.lo), np.full(n_points, self.hi)
+        self.bracket = np.full(n_points, "", dtype=object)
+        self.hist = [dict() for _ in range(n_points)]  # j -> (value, k, n) of the finished probes
+        self.ok = [dict() for _ in range(n_points)]  # j -> decision (rate >= 50 %)
+        self.queue, self.in_flight = [], 0
+        for p in range(n_points):
+            self._ask(p, 0, self.lo)
+            self._ask(p, 1, self.hi)
+
+    def _ask(self, p, j, v):
+        hit = self.journal.get(p, j, v) if self.journal is not None else None
+        if hit is None:
+            self.queue.append((p, j, v))
+            self.in_flight += 1
+        else:
+            self.hist[p][j] = (float(v), float(hit[0]), float(hit[1]))
+            self.decide(p, j, v, _ok(*hit))
+
+    def take(self):
+        """The probes asked for and not yet handed out: [(point, j, value)]."""
+        out, self.queue = self.queue, []
+        return out
+
+    def done(self, p, j, v, k, n):
+        """Probe j of point p at value v finished with k successes of n runs."""
+        self.in_flight -= 1
+        if self.journal is not None:
+            self.journal.add(p, j, v, k, n)
+        self.hist[p][j] = (float(v), float(k), float(n))
+        if self.ok[p].get(j, _ok(k, n)) != _ok(k, n):
+            raise RuntimeError(f"boundary: probe {j} of point {p} was decided before it ended, wrongly")
+        self.decide(p, j, v, _ok(k, n))
+
+    def decide(self, p, j, v, ok):
+        """Probe j of point p at value v has (ok) or has not a success rate of 50 %: the point's next probe."""
+        if j in self.ok[p]:
+            return
+        self.ok[p][j] = bool(ok)
+        if j < 2:  # the bracket: "below" as soon as lo fails; else "above" or "ok" once hi is decided too
+            o_lo, o_hi = self.ok[p].get(0), self.ok[p].get(1)
+            if self.bracket[p] or o_lo is None or (o_lo and o_hi is None):
+                return
+            self.bracket[p] = "below" if not o_lo else "above" if o_hi else "ok"
+        elif ok:  # the crossing lies above v
+            self.l[p] = v
+        else:
+            self.h[p] = v
+        if self.bracket[p] == "ok" and max(j, 1) < self.n_it + 1:
+            self._ask(p, max(j, 1) + 1, 0.5 * (self.l[p] + self.h[p]))
+
+    def finished(self):
+        return self.in_flight == 0 and not self.queue
+
+    def result(self):
+        """A dict of (points,) arrays: force_50, ci_low, ci_high, bracket ("ok" | "below" | "above"), monotone,
+        n_runs; and probes, a list of (probes, 3) arrays of (value, k, n) per point, in probe order."""
+        probes = [np.array([h[j] for j in sorted(h)], float) for h in self.hist]
+        ci = [interval(pr[None, :, 0], pr[None, :, 1], pr[None, :, 2], self.lo, self.hi) for pr in probes]
+        ci_lo, ci_hi, monotone = (np.array([c[i][0] for c in ci]) for i in range(3))
+        b = self.bracket.astype(str)
+        f50 = np.where(b == "ok", 0.5 * (self.l + self.h), np.where(b == "below", self.lo, self.hi))
+        return dict(force_50=f50, ci_low=np.where(b == "below", -np.inf, ci_lo),
+                    ci_high=np.where(b == "above", np.inf, ci_hi), bracket=b, monotone=monotone.astype(bool),
+                    n_runs=np.array([pr[:, 2].sum() for pr in probes]).astype(int), probes=probes)
+
+
+def _ok(k, n):
+    """A probe's decision: success rate k / n at least 50 % (no run left: not)."""
+    return bool(n > 0 and 2 * k >= n)
+
+
+def certain_fall(m, fell, diverged):
+    """Whether a probe of m runs, of which ``fell`` have fallen and ``diverged`` diverged so far, is sure to
+    end below 50 % success: even if every run still going survives (k = m - fell - diverged of n = m -
+    diverged), 2 k < n; a run that diverges later lowers k and n alike, which keeps it so."""
+    return 2 * (m - fell - diverged) < m - diverged
+
+
+def search(spec: Spec, probe, journal=None, progress=True):
+    """The bisection of ``spec.boundary`` over the spec's points in rounds: each round calls probe(values) ->
+    (k, n) per point, with ``values`` (points,) the value of each point's next probe (NaN for a point with
+    none left; its k and n are ignored). The simple driver, for a probe of all points at once (tests, a
+    synthetic evaluator); the simulator goes through ``search_lanes``. Returns ``Bisection.result``."""
     b = spec.boundary
     n_pts = spec.n_runs // spec.ensemble_n
-    lo, hi = np.full(n_pts, b.lo), np.full(n_pts, b.hi)
-    hist = []
-
-    def run(v, what):
+    bis = Bisection(n_pts, b.lo, b.hi, b.tolerance, journal)
+    rnd = 0
+    while not bis.finished():
+        pending, later = {}, []
+        for job in bis.take():  # a point's first queued probe goes in this round, the rest wait
+            if job[0] in pending:
+                later.append(job)
+            else:
+                pending[job[0]] = job
+        bis.queue = later + bis.queue
+        values = np.full(n_pts, np.nan)
+        for p, (_, _, v) in pending.items():
+            values[p] = v
         t0 = time.time()
-        k, n = probe(v)
-        hist.append(np.stack([v, k, n], -1))
+        k, n = probe(values)
+        for p, (_, j, v) in pending.items():
+            bis.done(p, j, v, k[p], n[p])
+        if journal is not None:
+            journal.flush()
+        rnd += 1
         if progress:
-            print(f"{what}: {n_pts} points x {spec.ensemble_n} members in {time.time() - t0:.1f} s",
+            print(f"round {rnd}: {len(pending)} points x {spec.ensemble_n} members in {time.time() - t0:.1f} s",
                   file=sys.stderr)
-        return np.where(n > 0, k / np.maximum(n, 1), 0.0)
+    return bis.result()
 
-    r_lo = run(lo.copy(), f"bracket low {b.lo:g}")
-    r_hi = run(hi.copy(), f"bracket high {b.hi:g}")
-    bracket = np.where(r_lo < 0.5, "below", np.where(r_hi >= 0.5, "above", "ok"))
-    search_pts = bracket == "ok"
-    for it in range(n_iterations(b.lo, b.hi, b.tolerance)):
-        mid = 0.5 * (lo + hi)
-        rate = run(mid, f"bisection {it + 1}")
-        new_lo, new_hi = update_bracket(lo, hi, mid, rate)
-        lo, hi = np.where(search_pts, new_lo, lo), np.where(search_pts, new_hi, hi)
-    probes = np.stack(hist, 1)  # (points, probes, 3)
-    ci_lo, ci_hi, monotone = interval(probes[..., 0], probes[..., 1], probes[..., 2], b.lo, b.hi)
-    f50 = np.where(bracket == "ok", 0.5 * (lo + hi), np.where(bracket == "below", b.lo, b.hi))
-    return dict(force_50=f50, ci_low=np.where(bracket == "below", -np.inf, ci_lo),
-                ci_high=np.where(bracket == "above", np.inf, ci_hi), bracket=bracket, monotone=monotone,
-                n_runs=probes[..., 2].sum(-1).astype(int), probes=probes)
+
+def search_lanes(spec: Spec, ev, cols, journal=None, progress=True):
+    """The bisection of ``spec.boundary`` through the sweep's evaluator ``ev`` (``runner.Evaluator``), every
+    point on its own (``Bisection``): a probe's runs (the point's ensemble at the probe's value, the draws of
+    a sweep of the same file) enter the lane pool as soon as the point's last probe has ended, and ended
+    lanes take them at once. Returns ``Bisection.result``."""
+    b, m = spec.boundary, spec.ensemble_n
+    n_pts = spec.n_runs // m
+    bis = Bisection(n_pts, b.lo, b.hi, b.tolerance, journal)
+    jobs, got = [], {}  # probe id -> (point, j, value); probe id -> [fell (m,), diverged (m,), ended count]
+    t0, n_done = time.time(), [0]
+    members = np.arange(m)
+    # Every run's parameters, built once with the searched value 0 (building them per batch of probes costs
+    # ~75 ms a call); a batch takes its rows and sets the searched value, as ``build_params`` would (the value
+    # plus the run's own jitter of that parameter, if any, cast to the spec's dtype).
+    table = dict(cols)
+    table[b.path] = np.zeros(spec.n_runs)
+    every = jax.tree_util.tree_map(np.asarray, build_params(spec, table, slice(None)))
+    jitter = cols.get("__perturb__", {}).get(b.path, np.zeros(spec.n_runs))
+
+    def feed():
+        queue = []
+        while True:
+            queue += bis.take()
+            if not queue:
+                if bis.finished():
+                    return
+                yield None  # every probe asked for is in flight: wait for one to end
+                continue
+            batch, queue = queue[:max(spec.chunk_size // m, 1)], queue[max(spec.chunk_size // m, 1):]
+            ids = np.concatenate([(len(jobs) + q) * m + members for q in range(len(batch))])
+            for job in batch:
+                got[len(jobs)] = [np.zeros(m, bool), np.zeros(m, bool), 0]
+                jobs.append(job)
+            runs = np.concatenate([p * m + members for p, _, _ in batch])
+            params = jax.tree_util.tree_map(lambda a: a[runs], every)
+            values = np.repeat(np.array([v for _, _, v in batch], float), m) + jitter[runs]
+            params = jax.tree_util.tree_map(np.asarray, set_path(params, b.path, values))
+            yield ids, params, ev.start_states(params)
+
+    def done(ids, carry):
+        fell, div = (np.asarray(getattr(carry.m, key)) for key in ("fell", "diverged"))
+        for r, q in enumerate(ids // m):
+            g = got[q]
+            g[0][ids[r] % m], g[1][ids[r] % m] = fell[r], div[r]
+            g[2] += 1
+        for q in np.unique(ids // m):
+            g = got[q]
+            if g[2] == m:
+                k, n = stats.cell_counts(~g[0] & ~g[1], g[1], axis=-1)
+                bis.done(*jobs[q], float(k), float(n))
+                del got[q]
+                n_done[0] += 1
+            elif certain_fall(m, int(g[0].sum()), int(g[1].sum())):  # decided: the point's next probe can start
+                bis.decide(*jobs[q], False)
+        if journal is not None:
+            journal.flush()
+        if progress:
+            print(f"\rprobes done {n_done[0]} ({n_done[0] * m} walks, {time.time() - t0:.0f} s)", end="",
+                  file=sys.stderr)
+
+    ev.run_lanes(feed(), done)
+    if progress:
+        print(file=sys.stderr)
+    return bis.result()
 
 
 def _evaluator_probe(spec, ev, cols):
-    """probe(values) for ``search``: every point's members at its value, through the sweep's evaluator."""
+    """probe(values) for ``search``: every point's members at its value (points,), through the sweep's
+    evaluator in one pass (the grid of the tests, through the search's own compiled program)."""
     path, m = spec.boundary.path, spec.ensemble_n
 
     def probe(values):
@@ -115,41 +266,52 @@ def _evaluator_probe(spec, ev, cols):
 
 
 class Journal:
-    """The probes of a search, kept in ``path`` (npz: the spec's text and every probe's values, k, n) as each
-    finishes, so that an interrupted search loses at most the probe in flight: run again on the same folder,
-    the search replays the journal's probes (bisection is deterministic given them) and simulates only the
-    rest. A journal of another spec is set aside (renamed ``*.old.npz``)."""
+    """The finished probes of a search, kept in ``path`` (npz: the spec's text and every probe's point, index,
+    value, k and n) as they finish, so that an interrupted search loses at most the probes in flight: run
+    again on the same folder, the search answers the probes it holds from it (a point's probes are
+    deterministic given its results) and simulates only the rest. A journal of another spec (or of an older
+    format) is set aside (renamed ``*.old.npz``)."""
 
-    def __init__(self, path, text, probe, progress=True):
-        self.path, self.text, self.probe = Path(path), text, probe
-        self.done = []
+    FORMAT = "per-point probes, v2"
+
+    def __init__(self, path, text, progress=True):
+        self.path, self.text = Path(path), self.FORMAT + "\n" + text
+        self.rows, self.dirty = [], False
         if self.path.exists():
             try:
                 z = np.load(self.path, allow_pickle=False)
-                same = str(z["text"]) == text
-                entries = [tuple(np.asarray(z[f"p{i}_{k}"]) for k in "vkn") for i in range(int(z["count"]))]
+                same = str(z["text"]) == self.text
+                rows = [tuple(r) for r in np.asarray(z["rows"], float).reshape(-1, 5)]
             except (OSError, KeyError, ValueError):
-                same, entries = False, []
+                same, rows = False, []
             if same:
-                self.done = entries
-                if progress and entries:
-                    print(f"resuming: {len(entries)} probes from {self.path}", file=sys.stderr)
+                self.rows = rows
+                if progress and rows:
+                    print(f"resuming: {len(rows)} probes from {self.path}", file=sys.stderr)
             else:
                 self.path.replace(self.path.with_suffix(".old.npz"))
-        self.i = 0
+        self.index = {(int(p), int(j)): (v, k, n) for p, j, v, k, n in self.rows}
 
-    def __call__(self, values):
-        i, self.i = self.i, self.i + 1
-        if i < len(self.done) and np.array_equal(self.done[i][0], values):
-            return self.done[i][1], self.done[i][2]
-        self.done = self.done[:i]
-        k, n = self.probe(values)
-        self.done.append((np.asarray(values, float), np.asarray(k, float), np.asarray(n, float)))
-        arrays = {f"p{j}_{key}": a for j, e in enumerate(self.done) for key, a in zip("vkn", e)}
+    def get(self, p, j, v):
+        """(k, n) of probe j of point p if the journal holds it at value v, else None."""
+        e = self.index.get((int(p), int(j)))
+        return None if e is None or e[0] != float(v) else (e[1], e[2])
+
+    def add(self, p, j, v, k, n):
+        row = (float(p), float(j), float(v), float(k), float(n))
+        self.rows.append(row)
+        self.index[(int(p), int(j))] = row[2:]
+        self.dirty = True
+
+    def flush(self):
+        """Write the journal if a probe was added since the last write (atomically: a kill mid-write leaves
+        the previous journal)."""
+        if not self.dirty:
+            return
         tmp = self.path.with_suffix(".tmp.npz")
-        np.savez(tmp, text=np.asarray(self.text), count=np.asarray(len(self.done)), **arrays)
-        tmp.replace(self.path)  # atomic: a kill mid-write leaves the previous journal
-        return k, n
+        np.savez(tmp, text=np.asarray(self.text), rows=np.asarray(self.rows, float).reshape(-1, 5))
+        tmp.replace(self.path)
+        self.dirty = False
 
 
 def lip_bound(params, duration):
@@ -203,9 +365,8 @@ def run_boundary(spec: Spec, out_dir, progress=True, n_devices=None):
         all_p = check(spec, cols)
     ev = Evaluator(spec, cols, all_p, n_devices, progress=progress)
     out = Path(out_dir)
-    journal = Journal(out / "boundary_probes.npz", spec.text + repr(sorted(spec.defaults.items())),
-                      _evaluator_probe(spec, ev, cols), progress)
-    res = search(spec, journal, progress)
+    journal = Journal(out / "boundary_probes.npz", spec.text + repr(sorted(spec.defaults.items())), progress)
+    res = search_lanes(spec, ev, cols, journal, progress)
     wall = time.time() - t0
     recs = _records(spec, cols, res)
     base = resolved_defaults(spec)
@@ -214,7 +375,7 @@ def run_boundary(spec: Spec, out_dir, progress=True, n_devices=None):
     n_grid_values = int(math.floor((b.hi - b.lo) / b.tolerance)) + 1
     meta = dict(name=spec.name, searched=b.path, range=[b.lo, b.hi], tolerance=b.tolerance,
                 points=spec.n_runs // spec.ensemble_n, members=spec.ensemble_n,
-                iterations=int(res["probes"].shape[1]), walks=int(res["n_runs"].sum()),
+                iterations=max(len(p) for p in res["probes"]), walks=int(res["n_runs"].sum()),
                 grid_walks_same_resolution=int(n_grid_values * spec.n_runs), wall_s=wall,
                 compile_s=ev.compile_s, push_duration_s=duration, lip_bound_N=lip, impulse_scale_Ns=imp,
                 ts_ratio=float(base.gait.Ts) / float(base.gait.T), dtype=spec.dtype, jax_version=jax.__version__)

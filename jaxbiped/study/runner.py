@@ -17,6 +17,7 @@ import dataclasses
 import functools
 import sys
 import time
+import types
 from pathlib import Path
 
 import jax
@@ -222,15 +223,21 @@ class Evaluator:
         return self._compiled
 
     def inputs(self, cols, sl):
-        """(params, start states) of runs ``sl`` (a slice) of the point table ``cols``, numpy."""
+        """(params, start states) of runs ``sl`` (a slice, or an array of run indices) of the point table
+        ``cols``, numpy."""
         params = jax.tree_util.tree_map(np.asarray, build_params(self.spec, cols, sl))
+        return params, self.start_states(params)
+
+    def start_states(self, params):
+        """The start states (numpy, batched) of the runs of the batched ``params`` (numpy): the warm-start
+        walk's state before each push, or the state at rest at t = 0."""
         if self.warm:
             states = _warm_states(self.spec, params, self.prefix)
         else:  # padded to a whole chunk: one compile of the start states for every chunk
-            n = sl.stop - sl.start
+            n = len(params.push.start)
             start = self._start(engine.pad_rows(params, max(n, self.spec.chunk_size)))
             states = jax.tree_util.tree_map(lambda a: a[:n], start)
-        return params, jax.tree_util.tree_map(np.asarray, states)
+        return jax.tree_util.tree_map(np.asarray, states)
 
     def run(self, cols, slices, on_slice):
         """Simulate the runs of every slice in ``slices`` (run ranges of ``cols``); ``on_slice(k, {metric:
@@ -255,11 +262,23 @@ class Evaluator:
                 if left[k] == 0:
                     on_slice(int(k), got[k])
 
+        self.run_lanes(feed(), done)
+
+    def run_lanes(self, feed, on_done):
+        """Run every run of ``feed`` through lane compaction (``engine.LanePool.run``: batches of (ids,
+        params, states), numpy, from ``inputs``; it may yield None for "nothing ready yet");
+        ``on_done(ids, carry)`` receives the runs as they end."""
         pool = engine.LanePool(self.compiled(), self.piece, self.n_pieces, self.horizon, self.seg_cfg.n_steps,
                                _fresh_carry)
-        pool.run(feed(), done)
+        ended = [0]
+
+        def done(ids, carry):
+            ended[0] += len(ids)
+            on_done(ids, carry)
+
+        pool.run(feed, done)
         self.lane_steps += pool.lane_steps
-        self.walk_steps += int(sizes.sum()) * self.horizon
+        self.walk_steps += ended[0] * self.horizon
 
     def __call__(self, cols, sl):
         """{metric: (runs,) numpy} of runs ``sl`` of ``cols``."""
@@ -269,10 +288,17 @@ class Evaluator:
 
 
 def _fresh_carry(params, states):
-    """The metrics observer's carry of fresh runs (numpy, batched)."""
+    """The metrics observer's carry of fresh runs (numpy, batched). It depends on the dtype alone
+    (``metrics.init``), so it is computed once per dtype: the lane pool asks for it at every refill."""
     n = jax.tree_util.tree_leaves(params)[0].shape[0]
-    one = metrics.observer().init(None, jax.tree_util.tree_map(lambda a: a[0], states))
-    return jax.tree_util.tree_map(lambda a: np.repeat(np.asarray(a)[None], n, axis=0), one)
+    one = _fresh_one(np.asarray(states.q).dtype.name)
+    return jax.tree_util.tree_map(lambda a: np.repeat(a[None], n, axis=0), one)
+
+
+@functools.lru_cache(maxsize=None)
+def _fresh_one(dtype):
+    state = types.SimpleNamespace(q=np.zeros(9, dtype))  # what the observer's init reads: the state's dtype
+    return jax.tree_util.tree_map(np.asarray, metrics.observer().init(None, state))
 
 
 def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, process_index=0, process_count=1,

@@ -51,13 +51,56 @@ def test_bisection_finds_known_thresholds_to_the_tolerance(tmp_path):
     assert np.all(res["ci_low"] <= true) and np.all(true <= res["ci_high"])
     assert np.all(res["ci_low"] <= res["force_50"]) and np.all(res["force_50"] <= res["ci_high"])
     for i in range(4):
-        assert res["ci_low"][i] in res["probes"][i, :, 0] and res["ci_high"][i] in res["probes"][i, :, 0]
-    # outside the range: reported, not searched
+        assert res["ci_low"][i] in res["probes"][i][:, 0] and res["ci_high"][i] in res["probes"][i][:, 0]
+    # outside the range: reported, not searched (only the two bracket probes)
     thresholds = np.array([3.0, 20.0, 50.0, 20.0])
     out = boundary.search(spec, lambda v: (np.where(v < thresholds, 40.0, 0.0), np.full(4, 40.0)), progress=False)
     assert out["bracket"].tolist() == ["below", "ok", "above", "ok"]
     assert out["force_50"][0] == 5.0 and out["ci_low"][0] == -math.inf
     assert out["force_50"][2] == 45.0 and out["ci_high"][2] == math.inf
+    assert out["n_runs"].tolist() == [80, 40 * (2 + n_it), 80, 40 * (2 + n_it)]
+
+
+def test_bisection_is_the_same_in_any_order_of_completion():
+    """Each point's probes depend only on its own decisions: probes finished one at a time in a random order
+    (as lane compaction finishes them), some decided before they end (most runs fallen), give the rounds'
+    result exactly."""
+    true = np.array([12.3, 20.0, 31.7, 44.0, 3.0, 50.0])
+    thr = true[:, None] + np.linspace(-1.0, 1.0, 10)[None, :]
+
+    def result(p, v):
+        return float((v < thr[p]).sum()), 10.0
+
+    ref = boundary.Bisection(6, 5.0, 45.0, 0.25)
+    while not ref.finished():  # in rounds: every queued probe, then the next ones
+        for p, j, v in ref.take():
+            ref.done(p, j, v, *result(p, v))
+    rng = np.random.default_rng(1)
+    bis, flying, decided = boundary.Bisection(6, 5.0, 45.0, 0.25), [], set()
+    while not bis.finished():
+        flying += bis.take()
+        p, j, v = job = flying.pop(int(rng.integers(len(flying))))
+        k, n = result(p, v)
+        if 2 * k < n and job not in decided and rng.random() < 0.7:  # decided early, its last runs still going
+            bis.decide(p, j, v, False)
+            decided.add(job)
+            flying.append(job)
+        else:
+            bis.done(p, j, v, k, n)
+    a, b = ref.result(), bis.result()
+    for key in ("force_50", "ci_low", "ci_high", "n_runs", "monotone"):
+        np.testing.assert_array_equal(a[key], b[key])
+    assert a["bracket"].tolist() == ["ok"] * 4 + ["below", "above"]
+    for pa, pb in zip(a["probes"], b["probes"]):
+        np.testing.assert_array_equal(pa, pb)
+
+
+def test_certain_fall():
+    # 8 runs: 5 falls decide it (even if the 3 left survive, 3 / 8 < 50 %); 4 do not (4 / 8)
+    assert boundary.certain_fall(8, 5, 0) and not boundary.certain_fall(8, 4, 0)
+    # a diverged run leaves n = 7: 4 falls with 3 left decide it (3 / 7); 3 falls with 4 left do not
+    assert boundary.certain_fall(8, 4, 1) and not boundary.certain_fall(8, 3, 1)
+    assert not boundary.certain_fall(8, 0, 8)  # every run diverged: not decided by falls (n = 0)
 
 
 def test_interval_and_monotonicity_flag():
@@ -102,6 +145,12 @@ def test_simulator_boundary_agrees_with_a_fine_grid_and_compiles_once(tmp_path, 
     ev = runner.Evaluator(spec, cols, runner.check(spec, cols), progress=False)
     probe = boundary._evaluator_probe(spec, ev, cols)
     res = boundary.search(spec, probe, progress=False)
+    # every point on its own through the lane pool (the CLI's search): the same probes, bit for bit
+    lanes = boundary.search_lanes(spec, ev, cols, progress=False)
+    for key in ("force_50", "ci_low", "ci_high", "n_runs"):
+        np.testing.assert_array_equal(lanes[key], res[key])
+    for a, b in zip(lanes["probes"], res["probes"]):
+        np.testing.assert_array_equal(a, b)
     grid = np.arange(6.0, 56.0 + 1e-9, 1.0)  # a grid at the tolerance, through the same compiled program
     ok = np.stack([probe(np.full(3, f))[0] > 0.5 for f in grid], 1)  # (points, forces)
     assert len(compiles) == 1
@@ -155,13 +204,13 @@ def test_interrupted_search_resumes_from_its_journal(tmp_path):
     path = tmp_path / "j" / "boundary_probes.npz"
     path.parent.mkdir()
     with pytest.raises(KeyboardInterrupt):
-        boundary.search(spec, boundary.Journal(path, "spec A", lambda v: probe(v, stop_at=4), False), False)
+        boundary.search(spec, lambda v: probe(v, stop_at=4), boundary.Journal(path, "spec A", False), False)
     assert len(calls) == 4
     calls.clear()
-    res = boundary.search(spec, boundary.Journal(path, "spec A", probe, False), progress=False)
+    res = boundary.search(spec, probe, boundary.Journal(path, "spec A", False), progress=False)
     assert len(calls) == n_total - 4  # only the unfinished probes are simulated
     for k in ("force_50", "ci_low", "ci_high", "n_runs"):
         np.testing.assert_array_equal(res[k], ref[k])
     calls.clear()
-    boundary.search(spec, boundary.Journal(path, "spec B", probe, False), progress=False)
+    boundary.search(spec, probe, boundary.Journal(path, "spec B", False), progress=False)
     assert len(calls) == n_total and (path.parent / "boundary_probes.old.npz").exists()
