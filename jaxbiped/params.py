@@ -477,13 +477,16 @@ class StepConfig:
     ``study.runner.config``); refinements: the step carries the compensator's optional refinements (the
     braking-aware return trigger, ``comp.trigger`` 3, and the whole-body sign rule, ``comp.sign_rule`` 1);
     False leaves them out the same way (a run with trigger 3 then triggers on the ZMP alone, as with 0, and
-    one with sign_rule 1 as with 0)."""
+    one with sign_rule 1 as with 0); terrain: the contact evaluates the ground's shape (``Ground``'s slope, step
+    and bump) under every sole point; False takes the ground as flat, h = 0 (for batches in which every run's
+    ground is flat: the same forces, without the shape's work per point)."""
 
     dt: float = 1e-3
     n_contacts: int = 4
     controller: str = "walk"
     recovery: bool = True
     refinements: bool = True
+    terrain: bool = True
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -503,6 +506,7 @@ class Config:
     controller: str = "walk"
     recovery: bool = True
     refinements: bool = True
+    terrain: bool = True
 
     def __post_init__(self):
         self.step  # validates the step's fields
@@ -511,7 +515,7 @@ class Config:
 
     @property
     def step(self) -> StepConfig:
-        return StepConfig(self.dt, self.n_contacts, self.controller, self.recovery, self.refinements)
+        return StepConfig(self.dt, self.n_contacts, self.controller, self.recovery, self.refinements, self.terrain)
 
 
 @pytree_dataclass

@@ -99,7 +99,7 @@ def _step(cfg: StepConfig, params: Params, state: State, trailing=0):
     p, s, robot = params, state, params.robot
     legs, blk, feet = _bodies(robot, s)
     with jax.named_scope("contact"):  # 1. ground forces, the measured foot wrenches, the ZMP
-        ground = contact.measure(p.ground, robot, s.q, legs, feet, s.anchor, cfg.n_contacts)
+        ground = contact.measure(p.ground, robot, s.q, legs, feet, s.anchor, cfg.n_contacts, cfg.terrain)
     cs, ctl = _control(cfg, p, s, legs, blk, feet, ground, trailing)  # 2.-3.
     with jax.named_scope("push"):  # 4. the disturbance
         Q_push, f_push = push.push_force(p.push, s.q, s.t, legs[0]["cs"][0])

@@ -140,6 +140,8 @@ def comp_update(c: Compensator, cs: CompState, t, dt, d, valid, x_c, x0, SF, SM,
     a9 = jnp.where(a > c.d_boundary, a9, 0.0)
     a_cmd = jnp.where(on, jnp.where(is9, a9, a_paper), 0.0)
     dead = jnp.where(is9, c.d_boundary, c.d0)
+    # staged: the command and its gate feed every output below, which a later stage would each recompute them for
+    a_cmd, on, a, dead = stage((a_cmd, on, a, dead))
 
     idle, acting, returning = cs.mode < 0.5, (cs.mode > 0.5) & (cs.mode < 1.5), cs.mode > 1.5
     start = idle & on & (a > dead)

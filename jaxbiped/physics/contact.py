@@ -130,33 +130,40 @@ class ContactForces(NamedTuple):
     C: jnp.ndarray
 
 
-def forces_s(ground: Ground, pts: ContactPoints, anchor) -> ContactForces:
+def forces_s(ground: Ground, pts: ContactPoints, anchor, terrain=True) -> ContactForces:
     """Contact forces at the points and the anchors' update (see module docstring), point by point, as nested
-    lists of scalars (``jaxbiped.physics.algebra``). pts and anchor: arrays or nested lists."""
+    lists of scalars (``jaxbiped.physics.algebra``). pts and anchor: arrays or nested lists. terrain
+    (static): the ground's height and slope under each point (``ground_height``); False: a flat ground at
+    h = 0, the slope's terms structural zeros (the same arithmetic where the ground is flat, without the
+    shape's sines, cosines and square roots)."""
     n_pts = len(pts.p[0])
     # Staged in layers (jaxbiped.physics.algebra), each quantity for all points together (a stacked group then holds
     # the same quantity of 8 points, whose rows share nothing): the ground under each point, then the
     # penetration and its power, then the forces.
     P = [(leg, i) for leg in range(2) for i in range(n_pts)]
-    ground_at = [ground_height(ground, pts.p[leg][i][0]) for leg, i in P]
-    h = alg.stage([g[0] for g in ground_at])
-    dh = alg.stage([g[1] for g in ground_at])
-    inv = alg.stage([1.0 / jnp.sqrt(1.0 + d * d) for d in dh])
-    delta = alg.stage([(h[k] - pts.p[leg][i][1]) * inv[k] for k, (leg, i) in enumerate(P)])  # below the
-    # tangent line, along the normal
+    if terrain:
+        ground_at = [ground_height(ground, pts.p[leg][i][0]) for leg, i in P]
+        h = alg.stage([g[0] for g in ground_at])
+        dh = alg.stage([g[1] for g in ground_at])
+        inv = alg.stage([1.0 / jnp.sqrt(1.0 + d * d) for d in dh])
+        # below the tangent line, along the normal
+        delta = alg.stage([(h[k] - pts.p[leg][i][1]) * inv[k] for k, (leg, i) in enumerate(P)])
+    else:
+        dh, inv = [0.0] * len(P), [1.0] * len(P)
+        delta = alg.stage([-pts.p[leg][i][1] for leg, i in P])
     dp = alg.stage([safe_pow(d, ground.p) for d in delta])
     per = []
     for k, (leg, i) in enumerate(P):
         x, z = pts.p[leg][i][0], pts.p[leg][i][1]
         vx, vz = pts.v[leg][i][0], pts.v[leg][i][1]
         ax0, az0 = anchor[leg][i][0], anchor[leg][i][1]
-        nx, nz = -dh[k] * inv[k], inv[k]  # ground normal and tangent
-        tx, tz = inv[k], dh[k] * inv[k]
-        delta_dot = -(vx * nx + vz * nz)
+        nx, nz = -alg.mul(dh[k], inv[k]), inv[k]  # ground normal and tangent
+        tx, tz = inv[k], alg.mul(dh[k], inv[k])
+        delta_dot = -alg.add(alg.mul(vx, nx), alg.mul(vz, nz))
         f_n = jnp.maximum(dp[k] * (ground.k_n + ground.c_n * delta_dot), 0.0)
         active = delta[k] > 0.0
-        s_t = (x - ax0) * tx + (z - az0) * tz
-        v_t = vx * tx + vz * tz
+        s_t = alg.add(alg.mul(x - ax0, tx), alg.mul(z - az0, tz))
+        v_t = alg.add(alg.mul(vx, tx), alg.mul(vz, tz))
         f_trial = -ground.k_t * s_t - ground.c_t * v_t
         limit = ground.mu * f_n
         f_t = jnp.where(active, jnp.clip(f_trial, -limit, limit), 0.0)
@@ -175,24 +182,28 @@ def forces_s(ground: Ground, pts: ContactPoints, anchor) -> ContactForces:
         for i in range(n_pts):
             k = leg * n_pts + i
             f_n, f_t, c_nn, c_tt, stick, active = per[k]
-            nx, nz, tx, tz = -dh[k] * inv[k], inv[k], inv[k], dh[k] * inv[k]
+            nx, nz = -alg.mul(dh[k], inv[k]), inv[k]
+            tx, tz = inv[k], alg.mul(dh[k], inv[k])
             x, z = pts.p[leg][i][0], pts.p[leg][i][1]
             # Slip: move the anchor so that the spring alone carries the friction force (s = -f_t / k_t).
             back = f_t / ground.k_t
             sticks = stick > 0.5
-            anc = [jnp.where(sticks, anchor[leg][i][0], x + back * tx), jnp.where(sticks, anchor[leg][i][1], z + back * tz)]
-            cxz = c_nn * nx * nz + c_tt * tx * tz
-            out["f"][leg][i] = [f_n * nx + f_t * tx, f_n * nz + f_t * tz]
+            anc = [jnp.where(sticks, anchor[leg][i][0], alg.add(x, alg.mul(back, tx))),
+                   jnp.where(sticks, anchor[leg][i][1], alg.add(z, alg.mul(back, tz)))]
+            m = alg.mul
+            cxz = alg.add(m(m(c_nn, nx), nz), m(m(c_tt, tx), tz))
+            out["f"][leg][i] = [alg.add(m(f_n, nx), m(f_t, tx)), alg.add(m(f_n, nz), m(f_t, tz))]
             out["f_n"][leg][i] = f_n
             out["anchor"][leg][i] = anc
             out["active"][leg][i] = active
-            out["C"][leg][i] = [[c_nn * nx * nx + c_tt * tx * tx, cxz], [cxz, c_nn * nz * nz + c_tt * tz * tz]]
+            out["C"][leg][i] = [[alg.add(m(m(c_nn, nx), nx), m(m(c_tt, tx), tx)), cxz],
+                                [cxz, alg.add(m(m(c_nn, nz), nz), m(m(c_tt, tz), tz))]]
     return ContactForces(*(out[k] for k in ("f", "f_n", "anchor", "active", "C")))
 
 
-def forces(ground: Ground, pts: ContactPoints, anchor) -> ContactForces:
+def forces(ground: Ground, pts: ContactPoints, anchor, terrain=True) -> ContactForces:
     """``forces_s`` as arrays (shapes in ``ContactForces``)."""
-    return alg.stack_fields(forces_s(ground, pts, anchor), pts.p[0][0][0])
+    return alg.stack_fields(forces_s(ground, pts, anchor, terrain), pts.p[0][0][0])
 
 
 def foot_wrench_s(pts: ContactPoints, f, p_ref):
@@ -314,13 +325,14 @@ class ContactMeasurement(NamedTuple):
     sole_angle: jnp.ndarray
 
 
-def measure(ground: Ground, robot: Robot, q, legs, feet, anchor, n: int) -> ContactMeasurement:
+def measure(ground: Ground, robot: Robot, q, legs, feet, anchor, n: int, terrain=True) -> ContactMeasurement:
     """Contact forces of the n points per sole (``forces_s``), the foot wrenches and their generalized forces
     (through the feet's frames: no per-point Jacobian, ``sole_frame_s``), the ZMP and the soles' poses, at the
     pose q with ``legs``/``feet`` from ``kinematics.leg_scalars``/``feet_s``; anchor: (2, n, 2) or nested
-    lists [m]. Staged where many consumers share a value (``jaxbiped.physics.algebra.stage``)."""
+    lists [m]; terrain (static): the ground's shape is evaluated (False: flat, see ``forces_s``). Staged where
+    many consumers share a value (``jaxbiped.physics.algebra.stage``)."""
     pts, R = alg.stage(sole_frame_s(robot, q, legs, feet, n))
-    cf = alg.stage(forces_s(ground, pts, anchor))
+    cf = alg.stage(forces_s(ground, pts, anchor, terrain))
     m = readings(q, pts, R, cf.f)
     return m._replace(forces=cf, Q=wrench_generalized_forces_s(feet.J, m.W))
 

@@ -166,10 +166,10 @@ class _JaxbipedSession:
         params = pipeline.default_params()
         # A walk long enough for every call (batch 1 runs ~30 s of simulated time): no stop transition in the window.
         self.params = pipeline.canonical(dataclasses.replace(params, walk_steps=jnp.asarray(WALK_STEPS)), self.dtype)
-        # the step of a sweep without the push-recovery baselines and the compensator's refinements (the default
-        # map's): StepConfig.recovery and .refinements off
+        # the step of a sweep without the push-recovery baselines and the compensator's refinements, on flat
+        # ground (the default map's): StepConfig.recovery, .refinements and .terrain off
         self.cfg0 = pipeline.Config(dt=DT, n_steps=1, record_every=1, n_contacts=N_CONTACTS, controller=self.controller,
-                                    recovery=False, refinements=False)
+                                    recovery=False, refinements=False, terrain=False)
         template = jax.eval_shape(lambda p: pipeline.initial_state(self.cfg0, p), self.params)
         with np.load(spec["state_file"]) as z:
             leaves = [z[f"arr_{i}"] for i in range(len(z.files))]

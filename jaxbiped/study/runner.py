@@ -47,16 +47,24 @@ def config(spec: Spec, params=None) -> pipeline.Config:
 def step_options(params) -> dict:
     """The static code options of the step (``StepConfig``) that the runs of the batched ``params`` need:
     the baselines' code (``recovery``) only if a run uses comp.dcm or comp.footstep, the compensator's
-    refinements (``refinements``) only if a run uses comp.trigger 3 or comp.sign_rule 1 (static where it must
-    be: a sweep of none and quintic does not pay for them). params None: everything on."""
+    refinements (``refinements``) only if a run uses comp.trigger 3 or comp.sign_rule 1, the ground's shape
+    (``terrain``) only if a run's ground has one (static where it must be: a sweep of none and quintic on
+    flat ground does not pay for them). params None: everything on."""
     if params is None:
-        return dict(recovery=True, refinements=True)
-    return dict(recovery=uses_recovery(params), refinements=uses_refinements(params))
+        return dict(recovery=True, refinements=True, terrain=True)
+    return dict(recovery=uses_recovery(params), refinements=uses_refinements(params), terrain=uses_terrain(params))
 
 
 def uses_recovery(params) -> bool:
     """Whether any run of the batched ``params`` uses a push-recovery baseline (comp.dcm or comp.footstep)."""
     return bool(np.any(np.asarray(params.comp.dcm) > 0.5) or np.any(np.asarray(params.comp.footstep) > 0.5))
+
+
+def uses_terrain(params) -> bool:
+    """Whether the ground of any run of the batched ``params`` has a shape (slope, step or bump): otherwise
+    the contact takes it as flat (``StepConfig.terrain``)."""
+    g = params.ground
+    return bool(any(np.any(np.asarray(x) != 0.0) for x in (g.slope, g.step_height, g.bump_height)))
 
 
 def uses_refinements(params) -> bool:

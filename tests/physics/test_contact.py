@@ -81,6 +81,32 @@ def test_contact_force_gradient_is_finite_at_zero_penetration():
         assert bool(jnp.all(jnp.isfinite(gr)))
 
 
+def test_flat_ground_option_gives_the_full_models_forces():
+    """``StepConfig.terrain`` False takes the ground as flat (h = 0, no shape evaluated): on flat ground its
+    forces, anchors and dampers equal the full ground model's, value for value, over penetrating, lifted,
+    sticking and sliding points; ``runner.uses_terrain`` says when a batch may use it."""
+    from jaxbiped.study import runner
+    rng = np.random.default_rng(3)
+    g = jparams.default_ground()
+    n = 256
+    pts = contact.ContactPoints(jnp.asarray(np.stack([rng.uniform(-0.2, 0.2, (n, 2, 4)),
+                                                      rng.uniform(-2e-3, 1e-3, (n, 2, 4))], -1)),
+                                jnp.asarray(rng.normal(0.0, 0.3, (n, 2, 4, 2))), jnp.zeros((n, 2, 4, 2, 6)))
+    anchor = pts.p + jnp.asarray(rng.normal(0.0, 2e-4, (n, 2, 4, 2)))
+    full, flat = (jax.jit(jax.vmap(lambda p, v, a, t=t: contact.forces(
+        g, contact.ContactPoints(p, v, jnp.zeros((2, 4, 2, 6))), a, terrain=t)))(pts.p, pts.v, anchor)
+        for t in (True, False))
+    for a, b in zip(full, flat):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert 0.2 < float(jnp.mean(full.active)) < 0.9 and float(jnp.max(full.f_n)) > 10.0
+    p = pipeline.default_params()
+    assert not runner.uses_terrain(p)
+    for field in ("slope", "step_height", "bump_height"):
+        shaped = dataclasses.replace(p, ground=dataclasses.replace(p.ground, **{field: jnp.asarray(0.01)}))
+        assert runner.uses_terrain(shaped)
+    assert runner.step_options(p)["terrain"] is False
+
+
 def test_ground_profile_slope_step_and_bump():
     g = dataclasses.replace(jparams.default_ground(), slope=jnp.array(0.1), step_height=jnp.array(0.02),
                             step_x=jnp.array(1.0), step_width=jnp.array(0.02), bump_height=jnp.array(0.01),
