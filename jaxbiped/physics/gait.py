@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxbiped.params import GaitParams, Stride
+from jaxbiped.physics.algebra import stage
 from jaxbiped.physics.polynomials import return_coeffs, return_eval
 
 
@@ -221,16 +222,18 @@ def walk_reference(gp: GaitParams, t, n_steps, stride: Stride | None = None, t_l
     t0 = gp.t_hold + gp.t_start
     t_end = t0 + n * gp.T
     before, after = t < t0, t >= t_end
-    walking = ~(before | after)
     k = jnp.clip(jnp.floor((t - t0) / gp.T), 0.0, jnp.maximum(n - 1.0, 0.0))
     tau_end = jnp.where(n > 0, gp.T, 0.0)
     tau = jnp.where(before, 0.0, jnp.where(after, tau_end, t - t0 - k * gp.T))
     tau = jnp.clip(tau, 0.0, gp.T)  # rounding guard at step boundaries (both sides agree there)
+    # staged (jaxbiped.physics.algebra): the step's index and time feed every output below
+    k, tau, before, after = stage((k, tau, before, after))
+    walking = ~(before | after)
 
     # Steps: closed form of docs/gait.md sections 1-3 about support foot k S.  Outside the walk (k, tau) are clipped to the
     # first/last instant, so these are also the boundary states of the start/stop transitions.
-    X0, V0 = periodic_state(gp)
-    X, Xd, Xdd = base_in_step(gp, tau, X0, V0)
+    X0, V0 = stage(periodic_state(gp))
+    X, Xd, Xdd = stage(base_in_step(gp, tau, X0, V0))
     zero = jnp.zeros_like(t)
     sh, de, pv = (zero, zero, zero) if stride is None else stride_at(stride, k)
     # the base's path moves by delta over t_shift from the lock on (C2: zero rate and curvature at both ends),

@@ -67,16 +67,24 @@ def leg_scalars(robot: Robot, q, qd):
     (4) [rad/s], joint positions ``joints`` [(x, z)] * 4 (base origin, hip, knee, ankle) relative to the base
     origin [m], and ``qd`` (6) the leg's local velocities over [x, z, pitch, hip, knee, ankle]."""
     pitch = q[2]
-    cb, sb = jnp.cos(pitch), jnp.sin(pitch)
+    phis = []
+    for sl in LEG_SLICES:
+        phi = [pitch]
+        for k in range(sl.start, sl.stop):
+            phi.append(phi[-1] + q[k])
+        phis.append(phi)
+    # the 7 absolute angles' cosines and sines, staged (jaxbiped.physics.algebra): every position, Jacobian
+    # and mass-matrix entry reads them, and a stage holding those would compute them again for each
+    trig = alg.stage([[jnp.cos(f), jnp.sin(f)] for f in [pitch] + phis[0][1:] + phis[1][1:]])
+    cb, sb = trig[0]
     hip = alg.rot(cb, sb, robot.p_hip[0], robot.p_hip[1])
     out = []
-    for sl in LEG_SLICES:
-        qa, qda = [q[i] for i in range(sl.start, sl.stop)], [qd[i] for i in range(sl.start, sl.stop)]
-        phi, om = [pitch], [qd[2]]
+    for leg, sl in enumerate(LEG_SLICES):
+        qda = [qd[i] for i in range(sl.start, sl.stop)]
+        phi, om = phis[leg], [qd[2]]
         for k in range(3):
-            phi.append(phi[-1] + qa[k])
             om.append(om[-1] + qda[k])
-        cs = [(cb, sb)] + [(jnp.cos(f), jnp.sin(f)) for f in phi[1:]]
+        cs = [(cb, sb)] + [tuple(trig[1 + 3 * leg + j]) for j in range(3)]
         dk = alg.rot(*cs[1], 0.0, -robot.l_thigh)
         knee = (hip[0] + dk[0], hip[1] + dk[1])
         da = alg.rot(*cs[2], 0.0, -robot.l_shank)
