@@ -250,6 +250,9 @@ def simulate(cfg: Config, params: Params, state: State, observer: Observer | Non
                 stop = ~live if stop is None else stop | ~live
             acc = acc_new
             if stop is not None:
+                # staged: computed once, not again in the select of every state leaf (paired with its negation:
+                # a stage of one leaf would not be kept apart, ``algebra.stage``)
+                stop = stage((stop, ~stop))[0] if batch_last else stop
                 s_new = jax.tree_util.tree_map(lambda a, b: freeze(stop, a, b), s, s_new)
         return (s_new, acc), (record(s, out) if record is not None else None)
 
