@@ -29,8 +29,11 @@ def stage(tree):
     through) here, computing each once: they are stacked into one array per shape and dtype behind an
     ``optimization_barrier``, which XLA does not fuse across, and read back as slices. (A barrier on the
     separate leaves is not enough: XLA's CPU pipeline drops it and fuses through.) Groups hold at most
-    ``STAGE_GROUP`` leaves. Differentiable,
-    vmappable, numerically the identity."""
+    ``STAGE_GROUP`` leaves. A leaf alone in its group is not kept apart (a stack of one is a reshape, and XLA
+    fuses through its barrier); a caller that needs it materialized stages it with a partner (``pipeline.simulate``
+    pairs its stop flag with the flag's negation). Doing that for every lone leaf was measured: +5 kernels and
+    slower compiles, no clear gain (docs/performance.md section 13). Differentiable, vmappable, numerically
+    the identity."""
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     groups = {}
     for i, x in enumerate(leaves):

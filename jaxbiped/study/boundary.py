@@ -201,6 +201,8 @@ def search_lanes(spec: Spec, ev, cols, journal=None, progress=True):
     every = jax.tree_util.tree_map(np.asarray, build_params(spec, table, slice(None)))
     jitter = cols.get("__perturb__", {}).get(b.path, np.zeros(spec.n_runs))
 
+    per_batch = max(spec.chunk_size // m, 1)  # probes per batch of new runs: at most a chunk
+
     def feed():
         queue = []
         while True:
@@ -210,7 +212,7 @@ def search_lanes(spec: Spec, ev, cols, journal=None, progress=True):
                     return
                 yield None  # every probe asked for is in flight: wait for one to end
                 continue
-            batch, queue = queue[:max(spec.chunk_size // m, 1)], queue[max(spec.chunk_size // m, 1):]
+            batch, queue = queue[:per_batch], queue[per_batch:]
             ids = np.concatenate([(len(jobs) + q) * m + members for q in range(len(batch))])
             for job in batch:
                 got[len(jobs)] = [np.zeros(m, bool), np.zeros(m, bool), 0]

@@ -231,8 +231,7 @@ class Evaluator:
         return self._compiled
 
     def inputs(self, cols, sl):
-        """(params, start states) of runs ``sl`` (a slice, or an array of run indices) of the point table
-        ``cols``, numpy."""
+        """(params, start states) of runs ``sl`` (a slice) of the point table ``cols``, numpy."""
         params = jax.tree_util.tree_map(np.asarray, build_params(self.spec, cols, sl))
         return params, self.start_states(params)
 

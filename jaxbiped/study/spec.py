@@ -348,11 +348,10 @@ def point_table(spec: Spec):
 
 
 def build_params(spec: Spec, cols, sl):
-    """Batched ``Params`` for runs ``sl`` of the table (a slice, or an array of run indices into its columns),
-    in the spec's dtype."""
+    """Batched ``Params`` for runs ``sl`` (a slice) of the table, in the spec's dtype."""
     dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
     base = resolved_defaults(spec)
-    idx = np.arange(spec.n_runs)[sl] if isinstance(sl, slice) else np.asarray(sl, int)
+    idx = np.arange(spec.n_runs)[sl]
     n = len(idx)
     batched = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, dtype), (n,) + jnp.shape(x)),
                                      base)
@@ -366,10 +365,10 @@ def build_params(spec: Spec, cols, sl):
             for field in VARIANTS["none"]:
                 batched = set_path(batched, f"comp.{field}", np.array([VARIANTS[x][field] for x in v]))
         elif p == "push.phase":
-            ph = v.astype(float) + (perturb["push.phase"][idx] if "push.phase" in perturb else 0.0)
+            ph = v.astype(float) + perturb.get("push.phase", np.zeros(spec.n_runs))[idx]
             batched = set_path(batched, "push.start", phase_start(gp, spec.cycle_step, ph))
         else:
-            batched = set_path(batched, p, v.astype(float) + (perturb[p][idx] if p in perturb else 0.0))
+            batched = set_path(batched, p, v.astype(float) + perturb.get(p, np.zeros(spec.n_runs))[idx])
     for p, noise in perturb.items():
         if p == "push.phase" and p not in cols:  # phase jitter without a phase axis: shift the start
             batched = set_path(batched, "push.start",
