@@ -196,7 +196,11 @@ def test_cli_sweep_and_plot_end_to_end(tmp_path):
     r = subprocess.run(cmd[:-3] + ["--out", str(tmp_path / "again.zarr"), "--no-plot", "--quiet"],
                        capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert sorted(p.name for p in cache.glob("*-cache")) == entries
+    # JAX stores only programs that took over 1 s to compile, so a small program near that line may be stored by
+    # either run; the sweep's own program must come from the cache, not be compiled and stored again
+    again = sorted(p.name for p in cache.glob("*-cache"))
+    assert set(entries) <= set(again), (entries, again)
+    assert [e for e in again if e.startswith("jit_run")] == [e for e in entries if e.startswith("jit_run")]
     a, b = _arrays(ds), _arrays(store.open_results(tmp_path / "again.zarr"))
     for m in runner.FIELDS:
         np.testing.assert_array_equal(a[m], b[m], err_msg=m)
