@@ -107,13 +107,14 @@ def cmd_sweep(args):
     if args.params:  # package defaults <- parameter file <- the sweep file's [defaults] <- axes
         spec.defaults = {**_params_file(args.params), **spec.defaults}
     _x64(spec.dtype)
-    from jaxbiped.plots import maps
     from jaxbiped.study import runner
 
     ds = runner.run_sweep(spec, args.out, resume=args.resume, progress=not args.quiet, process_index=pi,
                           process_count=pc)
     print(f"done in {time.time() - t0:.1f} s", file=sys.stderr)
     if ds is not None and pi == 0:
+        from jaxbiped.plots import maps  # matplotlib: imported after the sweep, not before its compile starts
+
         print(maps.summary(args.out))
         if not args.no_plot:
             try:

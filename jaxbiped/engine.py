@@ -206,9 +206,12 @@ class LanePool:
         self.horizon, self.seg_steps, self.init_carry = int(horizon), int(seg_steps), init_carry
         self.calls = self.lane_steps = 0
 
-    def run(self, feed, on_done):
-        """Run every run of ``feed`` (an iterable of (ids (k,) int, params, states): batches of runs, in order)
-        to its end; ``on_done(ids, carry)`` receives each batch of runs as they end (ids (m,), carry rows).
+    def run(self, feed, on_done, with_states=False):
+        """Run every run of ``feed`` (an iterable of (ids (k,) int, params, states) or (ids, params, states,
+        first): batches of runs, in order) to its end; ``on_done(ids, carry)`` receives each batch of runs as
+        they end (ids (m,), carry rows), and with ``with_states`` ``on_done(ids, carry, states)`` also their
+        final states. first (k,) int: the step index each run starts at (default 0); a run ends at step index
+        ``horizon``, so first = horizon - n runs n steps (n may exceed the horizon: first < 0).
         The feed may yield None for "nothing ready yet": the pool goes on with its live lanes and asks again
         after the next segment, so a feed can make new runs from the results of ended ones (a run's next
         probe, a sequential search)."""
@@ -226,7 +229,8 @@ class LanePool:
                 exhausted = nxt is _END
                 if nxt is None or exhausted:
                     break
-                nxt = (np.asarray(nxt[0], np.int64),) + tuple(_host(t) for t in nxt[1:])
+                first = np.asarray(nxt[3] if len(nxt) > 3 else np.zeros(len(nxt[0])), np.int32)
+                nxt = (np.asarray(nxt[0], np.int64), _host(nxt[1]), _host(nxt[2]), first)
                 pend = nxt if pend is None else _cat(pend, nxt)
             if pend is not None and pend[0].size and free.size:
                 k = min(free.size, pend[0].size)
@@ -237,7 +241,7 @@ class LanePool:
                     step[:] = self.horizon
                 slots = free[:k]
                 _put(pool, slots, new)
-                ids[slots], step[slots] = take[0], 0
+                ids[slots], step[slots] = take[0], take[3]
             live = ids >= 0
             if not live.any():
                 if exhausted:
@@ -264,7 +268,10 @@ class LanePool:
             over = live & (np.asarray(metrics.ended(pool[2])) | (step >= self.horizon))
             if over.any():
                 done = np.flatnonzero(over)
-                on_done(ids[done], _take(pool[2], done))
+                if with_states:
+                    on_done(ids[done], _take(pool[2], done), _take(pool[1], done))
+                else:
+                    on_done(ids[done], _take(pool[2], done))
                 ids[done] = -1
 
 

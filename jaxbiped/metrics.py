@@ -73,13 +73,16 @@ def success(fell, diverged):
 class _Acc(NamedTuple):
     m: Metrics
     udd_prev: jax.Array
+    # the largest |d| inside the compensator's single-support gate over the whole run (not only the window): a
+    # warm-started sweep checks with it that no compensator would act in the undisturbed walk before a push
+    d_gate_max: jax.Array
 
 
 def init(dtype) -> _Acc:
     z = jnp.zeros((), dtype)
     inf = jnp.full((), jnp.inf, dtype)
     f = jnp.zeros((), bool)
-    return _Acc(Metrics(f, f, inf, inf, -inf, -inf, z, z, z), z)
+    return _Acc(Metrics(f, f, inf, inf, -inf, -inf, z, z, z), z, z)
 
 
 def weight(robot):
@@ -129,6 +132,12 @@ def fall_test(params, out, scale=1.0):
     return fell & ~diverged, diverged
 
 
+def gate_deviation(out):
+    """|d| [m], the support foot's ZMP deviation the compensator reads, inside its single-support gate (0
+    outside): a compensator acts only where this exceeds its dead zone."""
+    return jnp.where(out.cmd.ss > 0.5, jnp.abs(out.cmd.d), 0.0)
+
+
 def update(acc: _Acc, params, out, i) -> _Acc:
     """Fold step i's ``StepOut`` into the accumulator (i: 0-based step index; step 0 has no previous udd)."""
     m = acc.m
@@ -155,7 +164,8 @@ def update(acc: _Acc, params, out, i) -> _Acc:
         footstep_max_m=jnp.where(in_win, jnp.maximum(m.footstep_max_m, jnp.abs(out.cmd.footstep)), m.footstep_max_m),
         tau_max_Nm=jnp.where(in_win, jnp.maximum(m.tau_max_Nm, jnp.max(jnp.abs(out.tau))), m.tau_max_Nm),
     )
-    return _Acc(m, jnp.where(done, acc.udd_prev, udd))
+    return _Acc(m, jnp.where(done, acc.udd_prev, udd),
+                jnp.where(done, acc.d_gate_max, jnp.maximum(acc.d_gate_max, gate_deviation(out))))
 
 
 def ended(acc: _Acc):
@@ -202,7 +212,7 @@ def deviation_observer(n_steps=None) -> pipeline.Observer:
         return _Deviation(jnp.zeros((), state.q.dtype), jnp.zeros((), jnp.int32))
 
     def update(acc, params, out, i):
-        d = jnp.where(out.cmd.ss > 0.5, jnp.abs(out.cmd.d), 0.0)
+        d = gate_deviation(out)
         d_max = jnp.maximum(acc.d_max, d) if n_steps is None else jnp.where(i < n_steps, jnp.maximum(acc.d_max, d),
                                                                              acc.d_max)
         return _Deviation(d_max, jnp.asarray(i, jnp.int32))

@@ -38,9 +38,13 @@ def default_params() -> Params:
     """The package's defaults: ``default_robot``, flat ``default_ground``, no push, the PD servo holding the
     standing pose, the nominal gait, the impedance gains, 10 walking steps, no compensator."""
     robot = default_robot()
-    q0 = kinematics.standing_pose(robot)
+    q0 = _standing_pose(robot)
     return Params(robot, default_ground(), no_push(), PDGains(as_float([300.0] * 6), as_float([5.0] * 6), q0[3:]),
                   default_gait(), default_impedance(), as_float(10.0), default_compensator("none"))
+
+
+# jitted: one small compile, where eager evaluation compiles ~40 single-operation programs (~1.5 s at startup)
+_standing_pose = jax.jit(kinematics.standing_pose)
 
 
 def walk_initial_pose(params: Params):

@@ -106,7 +106,7 @@ def run_cli(capsys):
 
 
 
-# A warm-started float32 map whose strong pushes fall within its 0.55 s walks: lane compaction refills lanes.
+# A warm-started float32 map whose strong pushes fall within its 0.65 s walks: lane compaction refills lanes.
 # tests/study/test_lanes.py and the bench's study row run it through the same compiled program (shared
 # through the compilation cache).
 LANES_SPEC = """
@@ -117,7 +117,7 @@ seed = 1
 chunk_size = 12
 cycle_step = 2
 warm_start = 0.05
-duration = 0.55
+duration = 0.65
 [defaults]
 walk_steps = 6
 "push.duration" = 0.2
@@ -139,7 +139,7 @@ n = 2
 
 @pytest.fixture
 def lanes_spec(tmp_path):
-    """Path of a 24-run warm-started float32 sweep file (chunks of 12, 0.55 s walks; most of its pushes fall
+    """Path of a 24-run warm-started float32 sweep file (chunks of 12, 0.65 s walks; most of its pushes fall
     within them)."""
     p = tmp_path / "lanes.toml"
     p.write_text(LANES_SPEC)

@@ -164,13 +164,18 @@ def _heatmap(m: _Map, var, fname, title, cmap, vmin, vmax, cbar, contour50=False
     width = int(9 * fig.get_size_inches()[0])
     fig.suptitle(textwrap.fill(f"{title}  ({m.n_runs} walks; shaded: double support; hatched: diverged)", width),
                  fontsize=10)
-    written = []
-    for ext in ("png", "pdf") if pdf else ("png",):
-        p = m.out_dir / f"{fname}.{ext}"
+    return _save(fig, [m.out_dir / f"{fname}.{ext}" for ext in (("png", "pdf") if pdf else ("png",))])
+
+
+def _save(fig, paths):
+    """Save ``fig`` to each path and close it. The constrained layout is computed once (a draw without
+    rendering) and then frozen, so that each format is drawn once, not laid out and drawn again."""
+    fig.draw_without_rendering()
+    fig.set_layout_engine("none")
+    for p in paths:
         fig.savefig(p, dpi=110)
-        written.append(p)
     plt.close(fig)
-    return written
+    return list(paths)
 
 
 def _survivable(m: _Map, succ):
@@ -195,9 +200,7 @@ def _survivable(m: _Map, succ):
     ax.set_title(f"largest {label(m.y)} with success >= 50% (and at all smaller values)", fontsize=10)
     if m.facet:
         ax.legend(title=label(m.facet), fontsize=8)
-    p = m.out_dir / "survivable_push.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    p, = _save(fig, [m.out_dir / "survivable_push.png"])
     return p
 
 

@@ -359,6 +359,9 @@ def run_boundary(spec: Spec, out_dir, progress=True, n_devices=None):
     b = spec.boundary
     if spec.warm_start and not b.path.startswith(("push.", "comp.")):
         raise SpecError(f"sweep.warm_start needs the searched parameter to be push.* or comp.*; {b.path!r} is not")
+    if spec.warm_start and b.path == "push.start":
+        raise SpecError("sweep.warm_start: the search cannot move push.start (the start states are simulated for the "
+                        "runs' push starts before it); use warm_start = 0")
     t0 = time.time()
     cols = point_table(spec)
     all_p = None

@@ -16,6 +16,7 @@ import concurrent.futures
 import dataclasses
 import functools
 import sys
+import threading
 import time
 import types
 from pathlib import Path
@@ -73,29 +74,37 @@ def uses_refinements(params) -> bool:
     return bool(np.any(np.asarray(params.comp.trigger) > 2.5) or np.any(np.asarray(params.comp.sign_rule) > 0.5))
 
 
-def nominal_prefix(spec: Spec, n_steps):
-    """The walk without push and compensator, from standing: (states, d_max) with states a State whose leaves
-    have a leading axis of n_steps (the state at t = i dt, before step i) and d_max the largest |d| in the
-    compensator's gate (``metrics.deviation_observer``)."""
+def nominal_params(spec: Spec):
+    """The parameters (numpy, unbatched) of the undisturbed walk that a warm-started sweep's runs share up to
+    their start: the spec's defaults without push and compensator."""
     dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
     base = set_path(set_path(resolved_defaults(spec), "push.force", 0.0), "comp.kind", 0.0)
-    base = pipeline.canonical(base, dtype)
-    cfg = pipeline.Config(dt=spec.dt, n_steps=max(int(n_steps), 1), record_every=1, **step_options(base))
-
-    @functools.partial(engine.jit, quick=True)  # one walk, run once: compile time is what it costs
-    def run(p):
-        _, dev, states = pipeline.simulate(cfg, p, pipeline.initial_state(cfg, p), metrics.deviation_observer(),
-                                           record=lambda s, out: s)
-        return states, dev.d_max
-
-    states, d_max = run(base)
-    return jax.tree_util.tree_map(np.asarray, states), float(d_max)
+    return jax.tree_util.tree_map(np.asarray, pipeline.canonical(base, dtype))
 
 
-def _warm_states(spec, params, states):
-    """Start states (batched) of the runs in ``params``: the nominal walk's state warm_start before each push."""
-    idx = np.rint((np.asarray(params.push.start, float) - spec.warm_start) / spec.dt).astype(int)
-    return jax.tree_util.tree_map(lambda a: jnp.asarray(a[idx]), states)
+def warm_steps(spec: Spec, params, grid):
+    """(runs,) int: the step index of each run's start on the undisturbed walk (params batched, numpy): the
+    last multiple of ``grid`` steps at least ``warm_start`` before its push."""
+    lead = np.rint((np.asarray(params.push.start, float) - spec.warm_start) / spec.dt).astype(int)
+    return lead // grid * grid
+
+
+class WarmStarts:
+    """The start states of a warm-started sweep: the undisturbed walk's state every ``grid`` steps, simulated
+    in the sweep's own compiled program (no second program is compiled). The walk is a chain of runs of one
+    segment each (``engine.LanePool`` with first = horizon - grid), each from the last one's final state: the
+    same arithmetic as one run from standing (docs/performance.md section 14).
+
+    states: a State, numpy, leading axis k (the state at step j grid, j < k); d_max: the largest |d| in the
+    compensator's gate on the walk (``metrics.gate_deviation``)."""
+
+    def __init__(self, grid, states, d_max):
+        self.grid, self.states, self.d_max = grid, states, d_max
+
+    def of(self, spec: Spec, params):
+        """Start states (numpy, batched) of the runs of the batched ``params``."""
+        j = warm_steps(spec, params, self.grid) // self.grid
+        return jax.tree_util.tree_map(lambda a: a[j], self.states)
 
 
 # Steps per segment of lane compaction (``engine.LanePool``): between segments the ended runs' lanes are
@@ -104,15 +113,22 @@ def _warm_states(spec, params, states):
 SEGMENT_STEPS = 200
 
 
-def _compile_evaluator(fn, spec, cols, piece, cfg):
+def _compile_evaluator(fn, spec, cols, piece, cfg, lowered=None):
     """(compiled segment program for ``piece`` lanes, seconds it took). Only shapes are needed: the start
-    states' shapes come from ``initial_state``, so this can run before the warm-start walk exists."""
+    states' shapes come from ``initial_state``, so this can run before the warm-start walk exists. Sets the
+    event ``lowered`` (if given) when the Python part (trace and lowering) is done and XLA's compile (outside the GIL)
+    begins."""
     t0 = time.time()
-    params = engine.pad_rows(build_params(spec, cols, slice(0, min(piece, spec.n_runs))), piece)
-    states = jax.eval_shape(jax.vmap(lambda p: pipeline.initial_state(cfg, p)), params)
-    carry = jax.eval_shape(jax.vmap(metrics.observer().init), params, states)
-    i = jax.ShapeDtypeStruct((piece,), jnp.int32)
-    return fn.lower(params, states, carry, i).compile(), time.time() - t0
+    try:
+        params = engine.pad_rows(build_params(spec, cols, slice(0, min(piece, spec.n_runs))), piece)
+        states = jax.eval_shape(jax.vmap(lambda p: pipeline.initial_state(cfg, p)), params)
+        carry = jax.eval_shape(jax.vmap(metrics.observer().init), params, states)
+        i = jax.ShapeDtypeStruct((piece,), jnp.int32)
+        low = fn.lower(params, states, carry, i)
+    finally:
+        if lowered is not None:
+            lowered.set()
+    return low.compile(), time.time() - t0
 
 
 def check(spec: Spec, cols):
@@ -128,22 +144,48 @@ def check(spec: Spec, cols):
     return all_p
 
 
-def _warm_prefix(spec: Spec, all_p, progress):
-    """The undisturbed walk to the latest warm start, with the check that no compensator acts in it."""
-    starts = np.asarray(all_p.push.start, float) - spec.warm_start
+def _warm_starts(spec: Spec, all_p, ev, one, progress):
+    """``WarmStarts`` of every run of ``all_p`` through the evaluator ``ev`` (``Evaluator.pool_run``) from the
+    state at rest ``one`` (numpy), with the checks that the undisturbed walk stands and that no compensator
+    would act in it before a push."""
     t_p = time.time()
-    prefix, d_max = nominal_prefix(spec, int(np.rint(starts.max() / spec.dt)) + 1)
+    grid = ev.seg_cfg.n_steps
+    k = int(warm_steps(spec, all_p, grid).max()) // grid + 1  # the states at steps 0, grid, ..., (k - 1) grid
+    p1 = jax.tree_util.tree_map(lambda a: a[None], nominal_params(spec))
+    states, carries = [jax.tree_util.tree_map(lambda a: a[None], one)], []
+    first = np.array([ev.horizon - grid], np.int32)  # each link of the chain runs one segment
+
+    def feed():
+        for j in range(k - 1):
+            while len(states) <= j:
+                yield None
+            yield np.array([j]), p1, states[j], first
+
+    def done(ids, carry, s):
+        carries.append(carry)
+        states.append(s)
+
+    ev.pool_run(feed(), done, with_states=True)
+    cat = lambda trees: jax.tree_util.tree_map(lambda *a: np.concatenate(a), *trees)  # noqa: E731
+    out = WarmStarts(grid, cat(states), float(max((np.max(c.d_gate_max) for c in carries), default=0.0)))
     if progress:
-        print(f"warm start: the undisturbed walk to {starts.max():.2f} s simulated in {time.time() - t_p:.1f} s "
-              f"(compile included)", file=sys.stderr)
+        print(f"warm start: the undisturbed walk to {(k - 1) * grid * spec.dt:.2f} s simulated in "
+              f"{time.time() - t_p:.1f} s", file=sys.stderr)
+    if carries:
+        carry = cat(carries)
+        bad = np.asarray(metrics.ended(carry))
+        if bad.any():
+            t = float(np.min(np.asarray(carry.m.t_fall)[bad]))
+            raise SpecError(f"sweep.warm_start: the undisturbed walk falls or diverges at t = {t:.3f} s, before a "
+                            f"push starts; use warm_start = 0 to see it in the results")
     c = all_p.comp
     dead = np.where(np.asarray(c.kind) > 1.5, np.asarray(c.d_boundary), np.asarray(c.d0))
     active = np.asarray(c.kind) > 0.5
-    if active.any() and dead[active].min() <= d_max:
-        raise SpecError(f"sweep.warm_start: the undisturbed walk reaches |d| = {d_max:.4f} m, inside which a "
+    if active.any() and dead[active].min() <= out.d_max:
+        raise SpecError(f"sweep.warm_start: the undisturbed walk reaches |d| = {out.d_max:.4f} m, inside which a "
                         f"compensator dead zone of {dead[active].min():g} m would already act before the "
                         f"push; use warm_start = 0")
-    return prefix
+    return out
 
 
 def _open_store(out, spec, resume, process_index, process_count):
@@ -201,8 +243,9 @@ class Evaluator:
 
     Runs go through lane compaction (``engine.LanePool``): a program of one aligned block per device runs
     ``SEGMENT_STEPS`` steps of its lanes, and between segments the lanes of ended runs take pending runs. The
-    program is compiled (from shapes alone) in a thread while the warm-start walk compiles and runs: XLA
-    compiles outside the GIL, and the two compilations are most of a small sweep's time."""
+    program is compiled (from shapes alone) in a thread while the inputs are prepared (XLA compiles outside
+    the GIL). With ``warm_start``, the undisturbed walk to every run's start is then simulated in the same
+    program (``WarmStarts``, ``prepare``), so a sweep compiles one simulation program."""
 
     def __init__(self, spec: Spec, cols, all_p, n_devices=None, compile_now=True, progress=True):
         self.spec, self.progress = spec, progress
@@ -216,13 +259,30 @@ class Evaluator:
         self._compiling = None
         if compile_now:
             pool = concurrent.futures.ThreadPoolExecutor(1)
-            self._compiling = pool.submit(_compile_evaluator, fn, spec, cols, self.piece, cfg)
+            lowered = threading.Event()
+            self._compiling = pool.submit(_compile_evaluator, fn, spec, cols, self.piece, cfg, lowered)
             pool.shutdown(wait=False)
-        self.prefix = _warm_prefix(spec, all_p, progress) if self.warm else None
-        self._start = None if self.warm else engine.jit(jax.vmap(lambda p: pipeline.initial_state(cfg, p)),
-                                                         quick=True)
+            # the caller's Python work (the start state, the store) waits for the lowering: both need the GIL,
+            # and sharing it slowed each several times over (the store's creation 0.08 -> 2.4 s)
+            lowered.wait()
+        self._start = engine.jit(jax.vmap(lambda p: pipeline.initial_state(cfg, p)), quick=True)
+        self._all_p, self.starts, self.warm_s = all_p, None, 0.0
+        self._nominal = self.initial_state(nominal_params(spec)) if self.warm else None  # beside the compile
         self._compiled, self.compile_s = None, 0.0
         self.lane_steps = self.walk_steps = 0
+
+    def initial_state(self, p1):
+        """The state at rest at t = 0 (numpy) of one run's parameters ``p1`` (numpy, unbatched)."""
+        one = jax.tree_util.tree_map(lambda a: np.asarray(a)[None], p1)
+        return jax.tree_util.tree_map(lambda a: np.asarray(a)[0], self._start(one))
+
+    def prepare(self):
+        """Wait for the compile and, with ``warm_start``, simulate the start states (``WarmStarts``; once)."""
+        self.compiled()
+        if self.warm and self.starts is None:
+            t = time.time()
+            self.starts = _warm_starts(self.spec, self._all_p, self, self._nominal, self.progress)
+            self.warm_s = time.time() - t
 
     def compiled(self):
         """The compiled program (waits for the compile)."""
@@ -239,7 +299,8 @@ class Evaluator:
         """The start states (numpy, batched) of the runs of the batched ``params`` (numpy): the warm-start
         walk's state before each push, or the state at rest at t = 0."""
         if self.warm:
-            states = _warm_states(self.spec, params, self.prefix)
+            self.prepare()
+            states = self.starts.of(self.spec, params)
         else:  # padded to a whole chunk: one compile of the start states for every chunk
             n = len(params.push.start)
             start = self._start(engine.pad_rows(params, max(n, self.spec.chunk_size)))
@@ -271,21 +332,29 @@ class Evaluator:
 
         self.run_lanes(feed(), done)
 
-    def run_lanes(self, feed, on_done):
+    def run_lanes(self, feed, on_done, with_states=False):
         """Run every run of ``feed`` through lane compaction (``engine.LanePool.run``: batches of (ids,
-        params, states), numpy, from ``inputs``; it may yield None for "nothing ready yet");
-        ``on_done(ids, carry)`` receives the runs as they end."""
-        pool = engine.LanePool(self.compiled(), self.piece, self.n_pieces, self.horizon, self.seg_cfg.n_steps,
-                               _fresh_carry)
+        params, states[, first]), numpy, from ``inputs``; it may yield None for "nothing ready yet");
+        ``on_done(ids, carry[, states])`` receives the runs as they end. The walks' lane-steps are counted in
+        ``lane_steps`` and ``walk_steps`` (the warm start's are not)."""
+        self.prepare()
         ended = [0]
 
-        def done(ids, carry):
+        def done(ids, *res):
             ended[0] += len(ids)
-            on_done(ids, carry)
+            on_done(ids, *res)
 
-        pool.run(feed, done)
+        pool = self.pool_run(feed, done, with_states)
         self.lane_steps += pool.lane_steps
         self.walk_steps += ended[0] * self.horizon
+
+    def pool_run(self, feed, on_done, with_states=False):
+        """``engine.LanePool.run`` of the compiled program (waits for the compile, not for the warm start);
+        returns the pool."""
+        pool = engine.LanePool(self.compiled(), self.piece, self.n_pieces, self.horizon, self.seg_cfg.n_steps,
+                               _fresh_carry)
+        pool.run(feed, on_done, with_states=with_states)
+        return pool
 
     def __call__(self, cols, sl):
         """{metric: (runs,) numpy} of runs ``sl`` of ``cols``."""
@@ -341,8 +410,8 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
         if todo:
             ev.compiled()
             if progress:
-                print(f"compiled in {ev.compile_s:.1f} s" + (" (alongside the warm start)" if ev.warm else ""),
-                      file=sys.stderr)
+                print(f"compiled in {ev.compile_s:.1f} s", file=sys.stderr)
+            ev.prepare()
         _run_chunks(spec, store, todo, ev, cols, progress)
         if process_count > 1:  # every process has written its chunks before process 0 assembles the dataset
             multihost_utils.sync_global_devices("jaxbiped-sweep-chunks-done")

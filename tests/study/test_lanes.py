@@ -30,8 +30,8 @@ def test_a_walk_in_the_pool_is_bit_identical_to_the_walk_alone(lanes_spec):
     spec = specs.load_spec(lanes_spec)
     cols = specs.point_table(spec)
     ev = runner.Evaluator(spec, cols, runner.check(spec, cols), progress=False)
-    # 550 steps: segments of 200, 200 and 150
-    assert (ev.piece, ev.n_pieces, ev.horizon, ev.seg_cfg.n_steps) == (12, 1, 550, 200)
+    # 650 steps: segments of 200, 200, 200 and 50
+    assert (ev.piece, ev.n_pieces, ev.horizon, ev.seg_cfg.n_steps) == (12, 1, 650, 200)
     n = spec.n_runs  # 24: two chunks of 12 through a pool of 12 lanes
     swept = {}
     ev.run(cols, [slice(0, 12), slice(12, 24)], lambda k, m: swept.update({k: m}))
@@ -49,7 +49,7 @@ def test_a_walk_in_the_pool_is_bit_identical_to_the_walk_alone(lanes_spec):
     for r in (0, 7, 19):
         alone, _ = _pool_run(ev, program, params, states, np.array([r]), 1, 12, 1, 200)
         np.testing.assert_array_equal(alone[0].astype(float), ref[r].astype(float), err_msg=f"run {r}")
-    # one segment of the whole horizon: the same arithmetic as 200 + 200 + 150
+    # one segment of the whole horizon: the same arithmetic as 200 + 200 + 200 + 50
     whole = dataclasses.replace(ev.seg_cfg, n_steps=ev.horizon)
     once = runner._compile_evaluator(engine.lanes(whole, ev.horizon, 1), spec, cols, 12, runner.config(spec))[0]
     one, _ = _pool_run(ev, once, params, states, np.arange(n), 12, 12, 1, ev.horizon)

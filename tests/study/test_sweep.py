@@ -299,16 +299,20 @@ def test_warm_start_equals_runs_from_standing(tmp_path):
     """Starting each run from the undisturbed walk's state 0.05 s before its push gives the metrics of
     simulating it from standing (same end time), for every compensator variant."""
     (tmp_path / "full.toml").write_text(WARM.format(duration=2.6, warm=0.0))
-    (tmp_path / "warm.toml").write_text(WARM.format(duration=round(2.6 - 1.85, 6), warm=0.05))
+    # the runs start at 1.8 s: the last 0.2 s grid point (SEGMENT_STEPS) at least 0.05 s before the push
+    (tmp_path / "warm.toml").write_text(WARM.format(duration=round(2.6 - 1.8, 6), warm=0.05))
     full = _arrays(runner.run_sweep(specs.load_spec(tmp_path / "full.toml"), tmp_path / "f.zarr", progress=False))
     warm = _arrays(runner.run_sweep(specs.load_spec(tmp_path / "warm.toml"), tmp_path / "w.zarr", progress=False))
-    # same outcomes; the float metrics agree within _tol (the prefix is one differently fused program: the
-    # start states differ from the from-standing runs' states in the last bits)
-    for m in ("fell", "diverged"):
-        np.testing.assert_array_equal(warm[m], full[m], err_msg=m)
+    # bit for bit: the undisturbed walk is simulated in the sweep's own program, one segment per link of its
+    # chain, the same arithmetic as the from-standing runs
     for m in runner.FIELDS:
-        np.testing.assert_allclose(warm[m].astype(float), full[m].astype(float), **_tol(m), err_msg=m)
+        np.testing.assert_array_equal(warm[m], full[m], err_msg=m)
     assert full["fell"][:, 1].any() and not full["fell"][:, 0].any()  # not vacuous
+    # a compensator whose dead zone the undisturbed walk already crosses is refused (it would act before the push)
+    (tmp_path / "dz.toml").write_text(WARM.format(duration=0.8, warm=0.05).replace("[defaults]\n",
+                                                                                  '[defaults]\n"comp.d0" = 1e-4\n'))
+    with pytest.raises(SpecError, match="would already act before the push"):
+        runner.run_sweep(specs.load_spec(tmp_path / "dz.toml"), tmp_path / "dz.zarr", progress=False)
     # a warm start is refused where the walk before the push differs between runs
     bad = WARM.format(duration=1.0, warm=0.05) + '[[axis]]\nname = "robot.m_base"\nvalues = [9.0, 11.0]\n'
     (tmp_path / "bad.toml").write_text(bad)
