@@ -32,6 +32,9 @@ os.environ.setdefault("JAXBIPED_CACHE_DIR", os.path.join(tempfile.gettempdir(), 
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+# The backend is created now, with the flags above (one CPU device): a CLI run in process later sets its own
+# XLA_FLAGS (a device per core), which would otherwise decide the device count of every test after it
+jax.devices()
 
 from jaxbiped import cli, engine, pipeline  # noqa: E402
 

@@ -6,8 +6,9 @@ static configuration (in a thread, beside the warm-start walk), then runs the ch
 through lane compaction (``Evaluator.run``, ``engine.LanePool``: the lanes of ended walks take pending ones),
 writing each chunk to the store as soon as all its walks have ended (an interrupted sweep loses only the
 chunks that still had walks running: the pool holds one chunk's worth of walks). With ``warm_start`` (only
-push and compensator parameters vary) the undisturbed walk is simulated once and each run starts from its
-state ``warm_start`` seconds before its push. Several processes may share the chunks (``jax.distributed``);
+push and compensator parameters vary) the undisturbed walk is simulated once, in the same program
+(``WarmStarts``), and each run starts from its state at the last segment boundary at least ``warm_start``
+seconds before its push. Several processes may share the chunks (``jax.distributed``);
 process 0 writes the labeled dataset.
 """
 from __future__ import annotations
@@ -31,7 +32,7 @@ from jaxbiped.errors import SpecError
 from jaxbiped.study import validate
 from jaxbiped.study.paths import set_path
 from jaxbiped.study.spec import Spec, build_params, point_table, resolved_defaults
-from jaxbiped.study.store import Store, open_results
+from jaxbiped.study.store import Store, check_writable, open_results
 
 # The per-run results stored (bool or float) and what the labeled dataset derives from them.
 FIELDS = {m: (bool if m in metrics.BOOLEAN else "f8") for m in metrics.FIELDS}
@@ -395,23 +396,29 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
     all_p = check(spec, cols)
     if process_index == 0 and not resume and Path(out).exists():  # before the compile starts: fail at once
         raise SpecError(f"output {str(out)!r} exists; pass --resume to continue it or choose another path")
-    ev = Evaluator(spec, cols, all_p, n_devices, compile_now=not _store_finished(out, spec, resume),
-                   progress=progress)
+    if process_index == 0 and not Path(out).exists():
+        check_writable(out)
+    work = not _store_finished(out, spec, resume)
+    if progress:
+        n_dev = len(jax.local_devices()) if n_devices is None else n_devices
+        print(f"sweep {spec.name!r}: {spec.n_runs} walks of {spec.duration:g} s ({spec.dtype}, {n_dev} "
+              f"device(s)) -> {out}" + ("; compiling its program" if work else ""), file=sys.stderr)
+    ev = Evaluator(spec, cols, all_p, n_devices, compile_now=work, progress=progress)
+    if work:
+        # compiled and warm-started ahead of the first chunk, so that compile time and simulation speed are
+        # reported apart, and so that a warm start the checks refuse leaves no store behind
+        ev.compiled()
+        if progress:
+            print(f"compiled in {ev.compile_s:.1f} s", file=sys.stderr)
+        ev.prepare()
     store = _open_store(out, spec, resume, process_index, process_count)
     try:
         done = store.done()
         todo = [i for i in range(store.n_chunks) if not done[i] and i % process_count == process_index]
         if progress:
-            print(f"sweep {spec.name!r}: {spec.n_runs} walks of {spec.duration:g} s in {store.n_chunks} chunks of "
-                  f"{spec.chunk_size} ({spec.dtype}, {ev.n_dev} device(s)) -> {out}; {int(done.sum())} chunks "
-                  f"done before, {len(todo)} to run here", file=sys.stderr)
+            print(f"{store.n_chunks} chunks of {spec.chunk_size}: {int(done.sum())} done before, {len(todo)} to run "
+                  f"here", file=sys.stderr)
         todo = todo if max_chunks is None else todo[:max_chunks]
-        # compiled ahead of the first chunk, so that compile time and simulation speed are reported apart
-        if todo:
-            ev.compiled()
-            if progress:
-                print(f"compiled in {ev.compile_s:.1f} s", file=sys.stderr)
-            ev.prepare()
         _run_chunks(spec, store, todo, ev, cols, progress)
         if process_count > 1:  # every process has written its chunks before process 0 assembles the dataset
             multihost_utils.sync_global_devices("jaxbiped-sweep-chunks-done")

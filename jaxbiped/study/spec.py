@@ -6,7 +6,9 @@ Spec::
 
     [sweep]     name, description, dtype ("float32"|"float64"), seed, chunk_size, dt [s], duration [s],
                 cycle_step (the step at which push.phase 0 starts), mode ("grid" | "random"), samples (random),
-                warm_start [s] (0: every run from standing)
+                warm_start [s] (0: every run from standing; else each run starts from the undisturbed walk's
+                state at the last 0.2 s grid point (``runner.SEGMENT_STEPS`` steps) at least this long before
+                its push, and lasts ``duration`` from there)
     [defaults]  "dotted.path" = value        parameter overrides for every run
     [[axis]]    name = "dotted.path", and one of: values = [...], linspace = [start, stop, num],
                 range = [lo, hi] (random mode only)

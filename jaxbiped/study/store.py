@@ -31,6 +31,19 @@ def _version(dist):
         return "unknown"
 
 
+def check_writable(path):
+    """Raise SpecError unless a new store can be created at ``path`` (its folder is made if missing): the
+    check a sweep makes before it compiles."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probe = path.with_name(path.name + ".probe")
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise SpecError(f"output {str(path)!r} cannot be written: {e.strerror}")
+
+
 class Store:
     """The Zarr result store (see module docstring). Opened exclusively with a lock file."""
 
@@ -56,8 +69,8 @@ class Store:
                                 f"file or dtype")
             self.g = g
         else:
+            check_writable(self.path)
             try:
-                self.path.parent.mkdir(parents=True, exist_ok=True)
                 g = zarr.open_group(str(self.path), mode="w")
             except OSError as e:
                 raise SpecError(f"output {str(self.path)!r} cannot be written: {e.strerror}")

@@ -313,6 +313,7 @@ def test_warm_start_equals_runs_from_standing(tmp_path):
                                                                                   '[defaults]\n"comp.d0" = 1e-4\n'))
     with pytest.raises(SpecError, match="would already act before the push"):
         runner.run_sweep(specs.load_spec(tmp_path / "dz.toml"), tmp_path / "dz.zarr", progress=False)
+    assert not (tmp_path / "dz.zarr").exists()  # refused before the store is created
     # a warm start is refused where the walk before the push differs between runs
     bad = WARM.format(duration=1.0, warm=0.05) + '[[axis]]\nname = "robot.m_base"\nvalues = [9.0, 11.0]\n'
     (tmp_path / "bad.toml").write_text(bad)
