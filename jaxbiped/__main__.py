@@ -1,5 +1,4 @@
-import sys
+from jaxbiped.cli import entry
 
-from jaxbiped.cli import main
-
-sys.exit(main())
+if __name__ == "__main__":  # not in a spawned worker process (which imports this module under another name)
+    entry()

@@ -2,10 +2,13 @@
 from __future__ import annotations
 
 import argparse
+import atexit
+import contextlib
 import json
 import math
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -109,21 +112,47 @@ def cmd_sweep(args):
     _x64(spec.dtype)
     from jaxbiped.study import runner
 
-    ds = runner.run_sweep(spec, args.out, resume=args.resume, progress=not args.quiet, process_index=pi,
-                          process_count=pc)
-    print(f"done in {time.time() - t0:.1f} s", file=sys.stderr)
-    if ds is not None and pi == 0:
-        from jaxbiped.plots import maps  # matplotlib: imported after the sweep, not before its compile starts
+    def import_maps():  # matplotlib (1.3 s): while XLA compiles, not before its compile starts
+        from jaxbiped.plots import maps  # noqa: F401
 
-        print(maps.summary(args.out))
-        if not args.no_plot:
-            try:
-                files = maps.plot_maps(args.out, out_dir=Path(args.out).parent)
-            except ValueError as e:  # e.g. fewer than two numeric axes: results saved, no map to draw
-                print(f"no stability map: {e}", file=sys.stderr)
-                files = []
-            for f in files:
-                print(f"wrote {f}")
+    with _plot_pool(not args.no_plot and pi == 0) as pool:
+        ds = runner.run_sweep(spec, args.out, resume=args.resume, progress=not args.quiet, process_index=pi,
+                              process_count=pc, while_compiling=import_maps)
+        print(f"done in {time.time() - t0:.1f} s", file=sys.stderr)
+        if ds is not None and pi == 0:
+            from jaxbiped.plots import maps
+
+            print(maps.summary(args.out))
+            if not args.no_plot:
+                try:
+                    files = maps.plot_maps(args.out, out_dir=Path(args.out).parent, pool=pool)
+                except ValueError as e:  # e.g. fewer than two numeric axes: results saved, no map to draw
+                    print(f"no stability map: {e}", file=sys.stderr)
+                    files = []
+                for f in files:
+                    print(f"wrote {f}")
+
+
+@contextlib.contextmanager
+def _plot_pool(wanted):
+    """A process that draws half of a sweep's maps beside this one (``maps.plot_maps(pool=)``), started now so
+    that its imports happen while the sweep compiles; None where no map is wanted or only one core exists."""
+    if not wanted or (os.cpu_count() or 1) < 2:
+        yield None
+        return
+    import concurrent.futures
+    import multiprocessing
+
+    pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+    pool.submit(_import_maps)
+    try:
+        yield pool
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _import_maps():
+    from jaxbiped.plots import maps  # noqa: F401
 
 
 def cmd_plot(args):
@@ -592,5 +621,21 @@ def main(argv=None):
     return 0
 
 
+def entry():
+    """The ``jaxbiped`` console command and ``python -m jaxbiped``: ``main()``, then the exit handlers, then a
+    quick exit. Python's own exit would then free every module and the XLA client one object at a time, ~1 s
+    after a sweep (measured: 1.08 -> 0.05 s) with nothing left to write. Where a non-daemon thread is still
+    running it exits the usual way instead."""
+    rc = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
+        sys.exit(rc)
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

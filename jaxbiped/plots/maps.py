@@ -94,9 +94,23 @@ class _Map(NamedTuple):
         return var.sel({self.facet: f}).values if self.facet else var.values
 
 
-def plot_maps(path, out_dir=None, x=None, y=None, facet=None, ts_ratio=TS_RATIO):
+MAPS = ("stability_map", "margin_map", "survivable_push")  # what plot_maps draws
+
+
+def plot_maps(path, out_dir=None, x=None, y=None, facet=None, ts_ratio=TS_RATIO, only=MAPS, pool=None):
     """Write ``stability_map.{png,pdf}``, ``margin_map.png`` and ``survivable_push.png`` next to the store
-    (or in ``out_dir``). ts_ratio: Ts/T of the gait, for the support bands. Returns the written paths."""
+    (or in ``out_dir``); only: the subset of ``MAPS`` to draw. ts_ratio: Ts/T of the gait, for the support
+    bands. pool: a process pool (``concurrent.futures``, spawn context) that draws the margin map and the
+    survivable push while this process draws the stability map (drawing is single-threaded). Returns the
+    written paths."""
+    if pool is not None and "stability_map" in only and len(only) > 1:
+        rest = pool.submit(plot_maps, path, out_dir, x, y, facet, ts_ratio, tuple(m for m in only
+                                                                                 if m != "stability_map"))
+        try:
+            written = plot_maps(path, out_dir, x, y, facet, ts_ratio, ("stability_map",))
+        finally:
+            more = rest.result()
+        return written + more
     ds = open_results(path)
     x, y, facet = _dims(ds, x, y, facet)
     out_dir = Path(out_dir) if out_dir is not None else Path(path).parent
@@ -115,14 +129,18 @@ def plot_maps(path, out_dir=None, x=None, y=None, facet=None, ts_ratio=TS_RATIO)
     succ = reduce(ds, "success", keep)
     marg = reduce(ds, "min_margin_m", keep)
     n_txt = f"n = {m.n_cell[0]}" if m.n_cell[0] == m.n_cell[1] else f"n = {m.n_cell[0]}-{m.n_cell[1]}"
-    written = _heatmap(m, succ, "stability_map", f"success rate per cell ({n_txt}; black: 50% contour; dot: 95% "
-                       "Wilson interval contains 50%)", "RdYlGn", 0.0, 1.0, "success rate", contour50=True,
-                       pdf=True, dots=True)
-    v = marg.values
-    lim = float(np.nanmax(np.abs(v[np.isfinite(v)]))) if np.isfinite(v).any() else 0.1
-    written += _heatmap(m, marg * 100.0, "margin_map", "min ZMP margin in single support [cm]", "RdBu", -lim * 100,
-                        lim * 100, "min ZMP margin [cm]")
-    written.append(_survivable(m, succ))
+    written = []
+    if "stability_map" in only:
+        written += _heatmap(m, succ, "stability_map", f"success rate per cell ({n_txt}; black: 50% contour; dot: "
+                            "95% Wilson interval contains 50%)", "RdYlGn", 0.0, 1.0, "success rate", contour50=True,
+                            pdf=True, dots=True)
+    if "margin_map" in only:
+        v = marg.values
+        lim = float(np.nanmax(np.abs(v[np.isfinite(v)]))) if np.isfinite(v).any() else 0.1
+        written += _heatmap(m, marg * 100.0, "margin_map", "min ZMP margin in single support [cm]", "RdBu",
+                            -lim * 100, lim * 100, "min ZMP margin [cm]")
+    if "survivable_push" in only:
+        written.append(_survivable(m, succ))
     return written
 
 

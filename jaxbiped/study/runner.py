@@ -379,12 +379,14 @@ def _fresh_one(dtype):
 
 
 def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, process_index=0, process_count=1,
-              max_chunks=None):
+              max_chunks=None, while_compiling=None):
     """Run (or resume) a sweep into the Zarr store ``out``. Returns the xarray Dataset when complete (else None).
 
     n_devices: local devices to shard each chunk over (default all). process_index / process_count: this
     process's share of the chunks (round robin) when several processes write the same store; only process 0
-    finalizes. max_chunks: stop after this many chunks (testing). float64 sweeps need jax_enable_x64
+    finalizes. max_chunks: stop after this many chunks (testing). while_compiling: a function called once
+    while XLA compiles the program (outside the GIL), for the caller's own slow Python work (the CLI imports
+    matplotlib there). float64 sweeps need jax_enable_x64
     (``engine.require_x64``)."""
     try:
         engine.require_x64(spec.dtype)
@@ -404,6 +406,8 @@ def run_sweep(spec: Spec, out, resume=False, progress=True, n_devices=None, proc
         print(f"sweep {spec.name!r}: {spec.n_runs} walks of {spec.duration:g} s ({spec.dtype}, {n_dev} "
               f"device(s)) -> {out}" + ("; compiling its program" if work else ""), file=sys.stderr)
     ev = Evaluator(spec, cols, all_p, n_devices, compile_now=work, progress=progress)
+    if while_compiling is not None:
+        while_compiling()
     if work:
         # compiled and warm-started ahead of the first chunk, so that compile time and simulation speed are
         # reported apart, and so that a warm start the checks refuse leaves no store behind
