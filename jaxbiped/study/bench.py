@@ -311,7 +311,7 @@ def _study_session(spec):
             cols[study.boundary.path] = np.full(study.n_runs, study.boundary.lo)
         t0 = time.perf_counter()
         ev = runner.Evaluator(study, cols, runner.check(study, cols), progress=False)
-        ev.compiled()
+        ev.prepare()  # the compile and the warm start (``warm_start_s``), not in the simulation's time
         setup_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         if study.boundary is None:
@@ -327,7 +327,7 @@ def _study_session(spec):
         rec = dict(engine="jaxbiped", dtype=study.dtype, batch=int(walks), n_steps=int(ev.horizon),
                    env_steps_per_s=ev.lane_steps / sim_s, compile_s=ev.compile_s, peak_rss_mb=_peak_rss_mb(),
                    experiment=f"study:{path.stem}", study=str(path), study_kind=kind, walks=int(walks),
-                   walks_per_s=walks / sim_s, simulate_s=sim_s, setup_s=setup_s,
+                   walks_per_s=walks / sim_s, simulate_s=sim_s, setup_s=setup_s, warm_start_s=ev.warm_s,
                    lane_steps_fraction=ev.lane_steps / max(ev.walk_steps, 1), lanes_per_call=ev.piece,
                    n_devices=ev.n_dev, backend=jax.default_backend(), jax_version=jax.__version__,
                    xla_flags=os.environ.get("XLA_FLAGS", ""), loadavg_1m=_loadavg(), **extra)
