@@ -143,7 +143,8 @@ def _plot_pool(wanted):
     import concurrent.futures
     import multiprocessing
 
-    pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+    pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                                  initializer=_ignore_interrupt)
     pool.submit(_import_maps)
     try:
         yield pool
@@ -153,6 +154,13 @@ def _plot_pool(wanted):
 
 def _import_maps():
     from jaxbiped.plots import maps  # noqa: F401
+
+
+def _ignore_interrupt():
+    """The map worker leaves Ctrl-C to this process (which then shuts it down): no traceback of its own."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def cmd_plot(args):

@@ -269,6 +269,24 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     resumed = store.open_results(out)
     for m in runner.FIELDS:
         np.testing.assert_array_equal(np.asarray(resumed[m].values), np.asarray(ref[m].values), err_msg=m)
+    # Ctrl-C after the first chunk, with the map worker process running: one line, exit 130, no traceback from
+    # either process (SIGINT as a terminal sends it: to the process group)
+    out2 = tmp_path / "interrupted.zarr"
+    proc = subprocess.Popen([sys.executable, "-m", "jaxbiped", "sweep", str(f), "--out", str(out2)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    t0 = time.time()
+    while time.time() - t0 < 240 and proc.poll() is None:
+        try:
+            if (out2 / "runs" / "done").exists() and store.Store(out2, spec, resume=True).done().sum() >= 1:
+                break
+        except Exception:  # noqa: BLE001 - mid-write: try again
+            pass
+        time.sleep(0.01)
+    assert proc.poll() is None, "the sweep finished before it could be interrupted"
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err, err[-2000:]
 
 
 AGREE_SPEC = """
