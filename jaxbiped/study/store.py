@@ -17,7 +17,6 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-import xarray as xr
 import zarr
 
 from jaxbiped.errors import SpecError
@@ -131,6 +130,8 @@ class Store:
             for a in spec.axes:
                 coords[a.path] = (a.path,), (np.asarray(a.values, str) if a.si is None else a.si)
         coords["member"] = np.arange(spec.ensemble_n)
+        import xarray as xr  # here, not at import: a sweep needs it only at its end (0.5 s of its start)
+
         ds = xr.Dataset({k: v for k, v in data.items()}, coords=coords)
         ds.attrs["jaxbiped_meta"] = self.g.attrs["jaxbiped_meta"]
         ds.attrs["description"] = spec.description
@@ -182,6 +183,8 @@ def open_results(path):
     try:
         with warnings.catch_warnings():  # a store finalized by an older version has no consolidated metadata
             warnings.simplefilter("ignore", RuntimeWarning)
+            import xarray as xr
+
             ds = xr.open_zarr(str(path), consolidated=None)
     except Exception as e:  # noqa: BLE001 - whatever zarr or xarray raise: it is not a finished sweep
         raise SpecError(f"{str(path)!r} is not a finished jaxbiped sweep ({type(e).__name__}: {e})")
