@@ -9,7 +9,8 @@ import sys
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1] / "jaxbiped"
-LOCAL_IMPORTS_ALLOWED = {"cli.py", "__init__.py", "mjcf.py", "bench.py", "transfer.py"}  # CLI start-up, lazy exports, mujoco
+# CLI start-up, lazy exports, mujoco, and store.py's xarray (0.5 s a sweep needs only at its end)
+LOCAL_IMPORTS_ALLOWED = {"cli.py", "__init__.py", "mjcf.py", "bench.py", "transfer.py", "store.py"}
 
 
 def _modules():
