@@ -623,8 +623,8 @@ def main(argv=None):
     except (UsageError, SpecError) as e:
         print(f"jaxbiped {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+    except KeyboardInterrupt:  # on a line of its own: a progress line (ended by "\r", not "\n") may be open
+        print("\ninterrupted", file=sys.stderr)
         return 130
     return 0
 
