@@ -112,12 +112,9 @@ def cmd_sweep(args):
     _x64(spec.dtype)
     from jaxbiped.study import runner
 
-    def import_maps():  # matplotlib (1.3 s): while XLA compiles, not before its compile starts
-        from jaxbiped.plots import maps  # noqa: F401
-
     with _plot_pool(not args.no_plot and pi == 0) as pool:
         ds = runner.run_sweep(spec, args.out, resume=args.resume, progress=not args.quiet, process_index=pi,
-                              process_count=pc, while_compiling=import_maps)
+                              process_count=pc, while_compiling=_import_maps)
         print(f"done in {time.time() - t0:.1f} s", file=sys.stderr)
         if ds is not None and pi == 0:
             from jaxbiped.plots import maps
@@ -153,6 +150,8 @@ def _plot_pool(wanted):
 
 
 def _import_maps():
+    """matplotlib and the maps (1.3 s): in the map worker, and in this process while XLA compiles (not before
+    the compile starts)."""
     from jaxbiped.plots import maps  # noqa: F401
 
 
