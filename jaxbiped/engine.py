@@ -167,13 +167,14 @@ def lanes(cfg, horizon, n_dev=1):
     """(params, states, carry, i) -> (states, carry): ``cfg.n_steps`` more steps of each lane's run,
     batch-last, sharded over the local devices in blocks (``block_map``); i (lanes,) int32 is each lane's step
     index and carry its metrics observer's carry (``metrics.observer``). A lane whose run fell, diverged or
-    reached ``horizon`` steps is left as it is. The sweep's program (``LanePool`` calls it in segments), so a
+    reached ``horizon`` steps keeps its carry as it was then; its state goes on to the segment's end
+    (``pipeline.simulate(hold=False)``: the pool discards it). The sweep's program (``LanePool`` calls it in segments), so a
     sweep of any size compiles once per static configuration. Cached per (Config, horizon, device count)."""
     key = ("lanes", cfg, int(horizon), n_dev)
     if key not in _EVAL_CACHE:
         def fn(p, s, c, i):
             s, c, _ = pipeline.simulate(cfg, p, s, metrics.observer(), batch_last=True, carry=c, start=i,
-                                        horizon=int(horizon))
+                                        horizon=int(horizon), hold=False)
             return s, c
 
         _EVAL_CACHE[key] = _sharded(fn, n_dev)
@@ -210,7 +211,8 @@ class LanePool:
         """Run every run of ``feed`` (an iterable of (ids (k,) int, params, states) or (ids, params, states,
         first): batches of runs, in order) to its end; ``on_done(ids, carry)`` receives each batch of runs as
         they end (ids (m,), carry rows), and with ``with_states`` ``on_done(ids, carry, states)`` also their
-        final states. first (k,) int: the step index each run starts at (default 0); a run ends at step index
+        states at the end of the segment in which they ended (a run's final state where it ends at a segment's
+        end, like the warm start's links; ``lanes`` lets an ended run's state go on). first (k,) int: the step index each run starts at (default 0); a run ends at step index
         ``horizon``, so first = horizon - n runs n steps (n may exceed the horizon: first < 0).
         The feed may yield None for "nothing ready yet": the pool goes on with its live lanes and asks again
         after the next segment, so a feed can make new runs from the results of ended ones (a run's next

@@ -192,7 +192,7 @@ def _first(tree):
 
 
 def simulate(cfg: Config, params: Params, state: State, observer: Observer | None = None, record=None,
-             batch_last=False, carry=None, start=None, horizon=None):
+             batch_last=False, carry=None, start=None, horizon=None, hold=True):
     """Run ``cfg.n_steps`` steps from ``state`` (not jitted here: jit or vmap the caller).
 
     observer: an ``Observer`` or None. record: None, or a function (state before the step, StepOut) -> pytree
@@ -208,7 +208,13 @@ def simulate(cfg: Config, params: Params, state: State, observer: Observer | Non
     batch_last; default 0), which the observer sees as step start + j; horizon (static int or None), the run's
     length in steps: from step index horizon on the run's state and carry stay as they are. A run of
     ``horizon`` steps simulated as consecutive segments, each starting where the last ended, goes through the
-    same arithmetic as one call of ``horizon`` steps."""
+    same arithmetic as one call of ``horizon`` steps.
+
+    hold (static): freeze a run's state where the observer stops it or past its horizon (default). False
+    keeps only the observer's carry as it is there and lets the state go on: for a caller that discards the
+    states of ended runs (``engine.lanes``), one select per state leaf and step less (~10 % of the step's
+    time, docs/performance.md section 16). A lane's arithmetic is its own, so the other runs are unchanged,
+    and XLA's CPU runtime flushes denormals, so a fallen run's state cannot slow them down."""
     obs = observer
     k = cfg.record_every
     if (carry is not None or start is not None or horizon is not None) and (obs is None or record is not None):
@@ -247,11 +253,12 @@ def simulate(cfg: Config, params: Params, state: State, observer: Observer | Non
         s_new, out = advance(s)
         if obs is not None:
             acc_new = update(acc, params, to_obs(out), i)
-            stop = obs.stop(acc_new) if obs.stop is not None else None
+            stop = obs.stop(acc_new) if obs.stop is not None and hold else None
             if horizon is not None:  # past its last step a run is left as it is
                 live = i < horizon
                 acc_new = jax.tree_util.tree_map(lambda a, b: keep(live, a, b), acc_new, acc)
-                stop = ~live if stop is None else stop | ~live
+                if hold:
+                    stop = ~live if stop is None else stop | ~live
             acc = acc_new
             if stop is not None:
                 # staged: computed once, not again in the select of every state leaf (paired with its negation:

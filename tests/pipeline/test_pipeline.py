@@ -148,3 +148,33 @@ def test_batch_last_evaluate_equals_vmapped_evaluate():
         assert np.shape(getattr(got1, k)) == (1,), k
         np.testing.assert_allclose(np.asarray(getattr(got1, k), float), np.asarray(getattr(ref, k), float)[3:4],
                                    rtol=1e-9, atol=1e-9, err_msg=k)
+
+
+def test_hold_false_keeps_the_carry_and_lets_an_ended_runs_state_go_on():
+    """simulate(hold=False), the sweep's lanes (engine.lanes): the metrics are those of the frozen runs, the
+    runs that did not end have the same final state, and a run that fell goes on stepping (its state is
+    discarded by the caller), with a horizon cutting the runs short too. To 1e-9, not bit for bit: the two are
+    different programs, which XLA fuses differently (measured: 4e-15 m on a margin)."""
+    from jaxbiped import metrics
+
+    pb, s0 = _hetero_batch(5)
+    cfg = pipeline.Config(dt=1e-3, n_steps=2200, record_every=1)
+
+    def run(hold, horizon=None):
+        return jax.jit(lambda p, s: pipeline.simulate(cfg, p, s, metrics.observer(), batch_last=True,
+                                                      horizon=horizon, hold=hold)[:2])(pb, s0)
+
+    (s_h, c_h), (s_g, c_g) = run(True), run(False)
+    fell = np.asarray(c_h.m.fell)
+    assert fell.any() and not fell.all()
+    same = lambda a, b: np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float),  # noqa: E731
+                                                   rtol=1e-9, atol=1e-9)
+    jax.tree_util.tree_map(same, c_h, c_g)
+    same(np.asarray(s_g.q)[~fell], np.asarray(s_h.q)[~fell])
+    # the fallen runs' frozen state is where they fell; without hold they went on from there
+    assert np.all(np.abs(np.asarray(s_g.q)[fell] - np.asarray(s_h.q)[fell]).max(axis=1) > 1e-3)
+    # past a horizon (1500 steps) the carry is kept either way; the state goes on only without hold
+    (s_h, c_h), (s_g, c_g) = run(True, 1500), run(False, 1500)
+    jax.tree_util.tree_map(same, c_h, c_g)
+    np.testing.assert_allclose(np.asarray(s_h.t), 1.5, rtol=1e-12)  # t: a sum of 1500 steps of 1 ms
+    np.testing.assert_allclose(np.asarray(s_g.t), 2.2, rtol=1e-12)
