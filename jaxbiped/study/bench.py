@@ -179,15 +179,15 @@ class _JaxbipedSession:
         self.cache = {}  # batch -> the compiled call, reused when a batch is measured again (interleaved rounds)
 
     def one_step_cost(self):
-        """HLO costs of one unbatched step of the sweep's loop (the step, the metrics observer, its freeze) with
-        the new state kept (a loop of one step whose state is dropped would let XLA drop the dynamics)."""
+        """HLO costs of one unbatched step of the sweep's loop (the step and the metrics observer; the lanes do
+        not freeze an ended run's state, ``engine.lanes``) with the new state kept (a loop of one step whose
+        state is dropped would let XLA drop the dynamics)."""
         cfg = self.cfg0
         obs = metrics.observer()
 
         def one(p, s, acc):
             s_new, out = pipeline.step(cfg, p, s)
-            acc = obs.update(acc, p, out, 1)  # not the first step
-            return jax.tree_util.tree_map(lambda a, b: jnp.where(obs.stop(acc), a, b), s, s_new), acc
+            return s_new, obs.update(acc, p, out, 1)  # not the first step
 
         return _cost(engine.jit(one).lower(self.params, self.s0, metrics.init(self.dtype)).compile(), 1)
 
