@@ -3,7 +3,8 @@
 * XLA options of every top-level program (``jit``, ``XLA_OPTIONS``);
 * blocks and alignment: a batch is run in equal blocks of aligned rows (``block_shape``, ``block_map``,
   ``padded_batch``), padded by repeating its last run (``pad_rows``, the one padding);
-* sharding over the local devices (one XLA CPU device per core, ``cpu_devices_flag``) and ``Pieces``;
+* several local devices (one XLA CPU device per core, ``cpu_devices_flag``): one program replicated on them
+  (``Replicated``), run in ``Pieces``;
 * the sweep's segment program and lane compaction (``lanes``, ``LanePool``), cached per static configuration;
 * JAX's persistent compilation cache (``compilation_cache_dir``, ``enable_compilation_cache``);
 * the float64 switch (``require_x64``).
@@ -19,6 +20,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax._src import compiler  # (a program of several replicas: JAX's API compiles partitioned ones only)
+from jax._src.lib import xla_client as xc
 from jax.sharding import Mesh, PartitionSpec as P
 
 from jaxbiped import metrics, pipeline
@@ -141,15 +144,13 @@ def padded_batch(n, n_dev):
 
 def _sharded(fn, n_dev):
     """The batch function ``fn`` (leading batch axes in and out) jitted, run in blocks, and with n_dev > 1
-    sharded over the local devices: one shard per device, each in blocks."""
+    split over the local devices: one share per device, each in blocks, as one program replicated on the
+    devices (``Replicated``)."""
     block = _block_rows(n_dev)
     fn = block_map(fn, block, batched=True)
     if n_dev <= 1:
         return jit(fn)
-    # one shard of the batch per device (this process's devices only); each device runs its shard in blocks
-    mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",))
-    return Pieces(jit(jax.shard_map(fn, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"),
-                                    check_vma=False)), n_dev, block)
+    return Pieces(Replicated(fn, jax.local_devices()[:n_dev]), n_dev, block)
 
 
 def segment(cfg, n_dev=1):
@@ -311,6 +312,118 @@ def _put(pool, idx, rows):
 def _assign(dst, idx, src):
     for d, v in zip(jax.tree_util.tree_leaves(dst), jax.tree_util.tree_leaves(src)):
         d[idx] = v
+
+
+class Packing:
+    """How a tree of batched leaves (leading axis: rows) travels as one (rows, width) array per dtype: a
+    leaf's trailing axes are flattened into consecutive columns of its dtype's array. One transfer per dtype
+    instead of one per leaf: a segment's ~120 parameter, state and carry leaves took ~10 ms of host time per
+    block to move one by one (docs/performance.md section 15)."""
+
+    def __init__(self, tree):
+        leaves, self.treedef = jax.tree_util.tree_flatten(tree)
+        self.shapes = [tuple(x.shape[1:]) for x in leaves]
+        self.dtypes = sorted({np.dtype(x.dtype).name for x in leaves})
+        self.slots, width = [], dict.fromkeys(self.dtypes, 0)
+        for x, sh in zip(leaves, self.shapes):
+            k, w = np.dtype(x.dtype).name, int(np.prod(sh, dtype=int))
+            self.slots.append((self.dtypes.index(k), width[k], w))
+            width[k] += w
+        self.widths = [width[k] for k in self.dtypes]
+
+    def specs(self, rows, sharding=None):
+        return tuple(jax.ShapeDtypeStruct((rows, w), k, sharding=sharding) for k, w in zip(self.dtypes, self.widths))
+
+    def pack(self, tree, xp=np):
+        """The per-dtype arrays (numpy with xp=np, traced with xp=jnp) of ``tree``."""
+        leaves = self.treedef.flatten_up_to(tree)
+        cols = [[] for _ in self.dtypes]
+        for x, (d, _, w) in zip(leaves, self.slots):
+            cols[d].append(xp.reshape(x, (x.shape[0], w)))
+        return tuple(xp.concatenate(c, axis=1) if len(c) > 1 else c[0] for c in cols)
+
+    def unpack(self, bufs):
+        """The tree of ``pack``'s arrays (column views of them, for numpy)."""
+        leaves = [bufs[d][:, o:o + w].reshape((bufs[d].shape[0],) + sh)
+                  for (d, o, w), sh in zip(self.slots, self.shapes)]
+        return self.treedef.unflatten(leaves)
+
+
+class Replicated:
+    """A batch function (leading batch axis in and out) run as one program per device, each on its share of
+    the batch: the program is compiled once for one share, as an XLA program of n_dev replicas (no
+    partitioning), and each call runs the replicas at once, replica k on rows [k n / n_dev, (k + 1) n / n_dev).
+
+    Why not ``shard_map``: the runs never communicate, yet XLA's partitioner passes (Shardy, SPMD
+    partitioning) took ~1.7 s of the sweep program's compile on 2 cores (docs/performance.md sections 15
+    and 16). JAX's persistent compilation cache holds the program as it holds a ``jax.jit`` one.
+    ``lower(*args).compile()`` and calling work as on a ``jax.jit`` function (a call compiles once per input
+    shapes; a batch that does not split evenly is an error); results are arrays split over the devices like
+    the arguments. The compiled object answers ``as_text`` and ``cost_analysis`` (of one replica)."""
+
+    def __init__(self, fn, devices):
+        self.fn, self.devices = fn, list(devices)
+        self.mesh = Mesh(np.array(self.devices), ("batch",))
+        self._compiled = {}
+
+    def lower(self, *args):
+        n, k = jax.tree_util.tree_leaves(args)[0].shape[0], len(self.devices)
+        if n % k:
+            raise ValueError(f"Replicated: a batch of {n} does not split over {k} devices")
+        share = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct((n // k,) + x.shape[1:], x.dtype), args)
+        pin, pout = Packing(share), []
+
+        def run(*bufs):  # (JAX names the program and its cache entry after this function: jit_run)
+            out = self.fn(*pin.unpack(bufs))
+            pout.append(Packing(out))  # the results' layout, from this one trace (no second trace for it)
+            return pout[-1].pack(out, jnp)
+
+        # every buffer kept (a jit drops unused arguments from its program), so the replicas take them as given
+        lowered = jit(run, keep_unused=True).lower(*pin.specs(n // k))
+        return _ReplicatedLowered(lowered, self, pin, pout[-1])
+
+    def __call__(self, *args):
+        key = jax.tree_util.tree_structure(args), tuple((x.shape, x.dtype) for x in jax.tree_util.tree_leaves(args))
+        if key not in self._compiled:
+            self._compiled[key] = self.lower(*args).compile()
+        return self._compiled[key](*args)
+
+
+class _ReplicatedLowered:
+    def __init__(self, lowered, rep, pin, pout):
+        self.lowered, self.rep, self.pin, self.pout = lowered, rep, pin, pout
+
+    def as_text(self):
+        return self.lowered.as_text()
+
+    def compile(self):
+        devices = self.rep.devices
+        backend = devices[0].client
+        options = compiler.get_compile_options(
+            num_replicas=len(devices), num_partitions=1, device_assignment=np.array([[d.id] for d in devices]),
+            env_options_overrides=compiler_options() or None, backend=backend)
+        options.executable_build_options.use_spmd_partitioning = False
+        exe = compiler.compile_or_get_cached(backend, self.lowered.compiler_ir("stablehlo"), np.array(devices),
+                                             options, [], xc.DeviceList(tuple(devices)))
+        return _ReplicatedCompiled(exe, self)
+
+
+class _ReplicatedCompiled:
+    def __init__(self, exe, lowered):
+        self.exe, self.pin, self.pout = exe, lowered.pin, lowered.pout
+        self.sharding = jax.sharding.NamedSharding(lowered.rep.mesh, P("batch"))
+
+    def __call__(self, *args):
+        """The results (numpy) of the batch ``args`` (numpy or arrays, the tree and shapes compiled for)."""
+        bufs = jax.device_put(self.pin.pack(jax.tree_util.tree_map(np.asarray, args)), self.sharding)
+        outs = self.exe.execute_sharded(list(bufs)).disassemble_into_single_device_arrays()
+        return self.pout.unpack([np.concatenate([np.asarray(a) for a in per_device]) for per_device in outs])
+
+    def as_text(self):
+        return self.exe.hlo_modules()[0].to_string()
+
+    def cost_analysis(self):
+        return self.exe.cost_analysis()
 
 
 class Pieces:

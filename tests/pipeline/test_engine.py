@@ -1,5 +1,7 @@
 """The engine's plumbing: blocked evaluation equals plain vmap, blocks are aligned where cheap, Pieces equal
 one call, and the CLI's CPU-device default obeys the user."""
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -161,3 +163,61 @@ def test_lane_pool_feed_makes_runs_from_ended_ones():
     assert chains == {c: [60.0 * (k + 1) for k in range(c + 2)] for c in chains}
     with pytest.raises(RuntimeError, match="nothing ready"):
         engine.LanePool(_Toy(seg), 2, 2, horizon, seg, _toy_carry).run(iter([None]), done)
+
+
+REPLICATED = r"""
+import os, sys
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+import jax, jax.numpy as jnp, numpy as np
+from jaxbiped import engine
+engine.enable_compilation_cache(sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+def f(a, b):  # a while loop, a bool and an int leaf, a leaf the result does not use
+    s = jax.lax.fori_loop(0, 50, lambda i, x: jnp.sin(x) * 1.01 + b["w"][:, 0], a)
+    return {"s": s, "n": b["k"] + 1, "up": s > 0.5}
+
+n = 16
+a = np.linspace(0.0, 1.0, n, dtype=np.float32)
+b = {"w": np.arange(2.0 * n, dtype=np.float32).reshape(n, 2) / n, "k": np.arange(n, dtype=np.int32),
+     "unused": np.ones((n, 3), np.float32)}
+rep = engine.Replicated(f, jax.devices())
+c = rep.lower(a, b).compile()
+out = c(a, b)
+ref = jax.jit(f)(a, b)
+for k in ref:
+    assert isinstance(out[k], np.ndarray) and out[k].shape == ref[k].shape and out[k].dtype == ref[k].dtype, k
+    np.testing.assert_allclose(out[k], np.asarray(ref[k]), rtol=1e-6, atol=1e-6, err_msg=k)
+# each replica ran its own half: the halves' results are those of the function on each half alone
+half = jax.jit(f)(a[n // 2:], {k: v[n // 2:] for k, v in b.items()})
+np.testing.assert_array_equal(out["s"][n // 2:], np.asarray(half["s"]))
+assert "HloModule" in c.as_text() and c.as_text().count("ENTRY") == 1
+try:
+    rep.lower(a[:15], {k: v[:15] for k, v in b.items()})
+    raise SystemExit("an odd batch was accepted")
+except ValueError as e:
+    assert "does not split over 2 devices" in str(e)
+print("cache entries", len(os.listdir(sys.argv[1])))
+np.save(sys.argv[2], out["s"])
+"""
+
+
+@pytest.mark.slow
+def test_replicated_runs_each_share_on_its_device_and_loads_from_the_cache(tmp_path):
+    """engine.Replicated on 2 CPU devices (a fresh interpreter): the results equal the function's, each
+    device's share computed as the function on that share alone; JAX's persistent cache holds the program,
+    and a second process that loads it from there gets the same results bit for bit."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "rep.py"
+    script.write_text(REPLICATED)
+    cache = tmp_path / "cache"
+    outs = []
+    for k in range(2):
+        r = subprocess.run([sys.executable, str(script), str(cache), str(tmp_path / f"s{k}.npy")],
+                           capture_output=True, text=True, timeout=300, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+        assert r.returncode == 0, r.stderr[-3000:]
+        outs.append(np.load(tmp_path / f"s{k}.npy"))
+    assert "cache entries 0" not in r.stdout
+    np.testing.assert_array_equal(outs[0], outs[1])
