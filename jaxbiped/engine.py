@@ -81,9 +81,12 @@ def require_x64(dtype):
 
 # Runs per block of a sharded program's batch (per device): a device's share of a batch is run as a sequence of
 # blocks of at most this many runs, each block's whole rollout at once, so that the step's ~250 intermediate
-# arrays stay in cache. Measured, batch 4096 float32 on 2 devices: unblocked (2048 per device) 1.59 M
-# env-steps/s, blocks of 1024 1.68 M, of 512 1.74 M; batch 1024 unblocked (512 per device) 1.74 M.
-BLOCK = 512
+# arrays stay in cache. Measured with the replicated program (``Replicated``), batch 4096 on 2 devices, the
+# block's rows in brackets (docs/performance.md section 16): float32 at 128 [128] 1.65 M env-steps/s, 256 [256]
+# 1.97 M, 320 [320] 2.00 M, 384 [352] 2.10 M, 448 [416] 2.18 M, 512 [512] 1.53 M, 1024 [1024] 0.96 M; float64
+# at 192 1.05 M, 384 [352] 1.12 M (and 0.62 M in the SPMD program's blocks of 512). 384 keeps clear of the
+# cliff past ~420 rows. (The SPMD program it replaced ran best at 512: 1.80 M, 256: 1.88 M in the same runs.)
+BLOCK = 384
 # Rows per block are rounded up to a multiple of this where that pads by at most 1/8: XLA's CPU loops then
 # have no remainder, and each of the step's ~270 kernels compiles to a vector loop alone, without the
 # vectorized epilogue and scalar remainder loops LLVM emits for an odd trip count. Measured on the default
@@ -415,8 +418,15 @@ class _ReplicatedCompiled:
 
     def __call__(self, *args):
         """The results (numpy) of the batch ``args`` (numpy or arrays, the tree and shapes compiled for)."""
+        return self.finish(self.dispatch(*args))
+
+    def dispatch(self, *args):
+        """Start the program on ``args`` and return at once (``finish`` waits for the results): a caller with
+        several batches dispatches them all before it waits, so that the host's work overlaps the devices'."""
         bufs = jax.device_put(self.pin.pack(jax.tree_util.tree_map(np.asarray, args)), self.sharding)
-        outs = self.exe.execute_sharded(list(bufs)).disassemble_into_single_device_arrays()
+        return self.exe.execute_sharded(list(bufs)).disassemble_into_single_device_arrays()
+
+    def finish(self, outs):
         return self.pout.unpack([np.concatenate([np.asarray(a) for a in per_device]) for per_device in outs])
 
     def as_text(self):
@@ -484,7 +494,11 @@ class _PiecesCompiled:
 
         p = self.piece
         args = jax.tree_util.tree_map(np.asarray, args)  # host views: slicing them is free (CPU arrays share memory)
-        outs = [self.compiled(*jax.tree_util.tree_map(lambda x: x[k * p:(k + 1) * p], args)) for k in range(self.nb)]
+        pieces = [jax.tree_util.tree_map(lambda x: x[k * p:(k + 1) * p], args) for k in range(self.nb)]
+        if isinstance(self.compiled, _ReplicatedCompiled):  # every piece started before the first is awaited
+            started = [self.compiled.dispatch(*a) for a in pieces]
+            return jax.tree_util.tree_map(lambda *ys: np.concatenate(ys), *[self.compiled.finish(o) for o in started])
+        outs = [self.compiled(*a) for a in pieces]
         return jax.tree_util.tree_map(lambda *ys: jnp.concatenate(ys), *outs)
 
     def __getattr__(self, name):  # as_text, cost_analysis, ...: those of the one piece's program

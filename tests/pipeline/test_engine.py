@@ -24,9 +24,12 @@ def test_block_map_equals_vmap_for_any_batch(n):
 
 
 def test_block_shape_aligns_rows_where_cheap():
-    assert engine.block_shape(510) == (1, 512)  # the default map's share per device: 2 rows of padding
-    assert engine.block_shape(2048) == (4, 512)
-    assert engine.block_shape(1000) == (2, 512)
+    assert engine.block_shape(510, 512) == (1, 512)  # 2 rows of padding
+    assert engine.block_shape(2048, 512) == (4, 512)
+    assert engine.block_shape(1000, 512) == (2, 512)
+    assert engine.BLOCK == 384
+    assert engine.block_shape(540) == (2, 288)  # the default map's chunk share per device
+    assert engine.block_shape(2048) == (6, 352)  # the benchmark's batch 4096 on 2 devices
     assert engine.block_shape(1) == (1, 1)  # padding 1 -> 32 would cost 31x: left as is
     assert engine.block_shape(100, 1 << 62) == (1, 100)  # 128 would pad by more than 1/8
     assert engine.block_shape(250, 1 << 62) == (1, 256)
