@@ -130,11 +130,15 @@ def block_map(fn, block=BLOCK, align=ALIGN, batched=False):
     return run
 
 
-def _block_rows(n_dev):
-    # Blocks only with one device per core: a single device spreads every kernel over all cores, and blocks of
-    # 512 make those kernels too small (measured, batch 4096 float32 on one device: 1.10 M unblocked, 0.94 M
-    # in blocks).
-    return BLOCK if n_dev > 1 else 1 << 62
+def _on_cpu(platform=None):
+    return (platform or jax.local_devices()[0].platform) == "cpu"
+
+
+def _block_rows(n_dev, platform=None):
+    # Blocks only with one CPU device per core: a single device spreads every kernel over all cores, and blocks
+    # of 512 make those kernels too small (measured, batch 4096 float32 on one device: 1.10 M unblocked, 0.94 M
+    # in blocks); an accelerator runs its whole share at once.
+    return BLOCK if n_dev > 1 and _on_cpu(platform) else 1 << 62
 
 
 def padded_batch(n, n_dev):
@@ -145,15 +149,21 @@ def padded_batch(n, n_dev):
     return n_dev * nb * bs
 
 
-def _sharded(fn, n_dev):
-    """The batch function ``fn`` (leading batch axes in and out) jitted, run in blocks, and with n_dev > 1
-    split over the local devices: one share per device, each in blocks, as one program replicated on the
-    devices (``Replicated``)."""
-    block = _block_rows(n_dev)
+def _sharded(fn, n_dev, platform=None):
+    """The batch function ``fn`` (leading batch axes in and out) jitted and, with n_dev > 1, split over the
+    local devices, one share per device. On CPU devices (one per core) each share runs in blocks, as one
+    program replicated on the devices (``Replicated``, results on the host); on accelerators (``platform``:
+    the local devices' by default) the shares run whole, as one SPMD program whose arguments and results stay
+    on the devices (``shard_map``)."""
+    block = _block_rows(n_dev, platform)
     fn = block_map(fn, block, batched=True)
     if n_dev <= 1:
         return jit(fn)
-    return Pieces(Replicated(fn, jax.local_devices()[:n_dev]), n_dev, block)
+    devices = jax.local_devices()[:n_dev]
+    if _on_cpu(platform):
+        return Pieces(Replicated(fn, devices), n_dev, block)
+    mesh = Mesh(np.array(devices), ("batch",))
+    return jit(jax.shard_map(fn, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"), check_vma=False))
 
 
 def segment(cfg, n_dev=1):

@@ -200,6 +200,13 @@ try:
     raise SystemExit("an odd batch was accepted")
 except ValueError as e:
     assert "does not split over 2 devices" in str(e)
+# the accelerators' path (one SPMD program over the devices, unblocked), taken here on the CPU devices
+spmd = engine._sharded(lambda a, b: f(a, b), 2, platform="gpu")
+assert not isinstance(spmd, engine.Pieces) and engine._block_rows(2, "gpu") > 1 << 40
+got = spmd(a, b)
+for k in ref:
+    np.testing.assert_allclose(np.asarray(got[k]), np.asarray(ref[k]), rtol=1e-6, atol=1e-6, err_msg=k)
+assert len(got["s"].sharding.device_set) == 2  # left on the devices, split over them
 print("cache entries", len(os.listdir(sys.argv[1])))
 np.save(sys.argv[2], out["s"])
 """
@@ -209,7 +216,8 @@ np.save(sys.argv[2], out["s"])
 def test_replicated_runs_each_share_on_its_device_and_loads_from_the_cache(tmp_path):
     """engine.Replicated on 2 CPU devices (a fresh interpreter): the results equal the function's, each
     device's share computed as the function on that share alone; JAX's persistent cache holds the program,
-    and a second process that loads it from there gets the same results bit for bit."""
+    and a second process that loads it from there gets the same results bit for bit. The accelerators' path
+    of ``engine._sharded`` (SPMD, unblocked, results left on the devices) gives the same values."""
     import subprocess
     import sys
 
