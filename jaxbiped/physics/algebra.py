@@ -13,6 +13,8 @@ recomputed the whole mass matrix (measured: forward dynamics 6.3k -> 3.9k HLO fl
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -179,9 +181,28 @@ def vadd(*vs):
 
 def solve3(A, b, det_floor=None):
     """Solve the general 3x3 system A x = b by Cramer's rule (cofactors shared; A well conditioned away
-    from singular poses). A: rows of scalars (lists or an array); b: 3 scalars. Returns 3 scalars.
-    det_floor: if given, a determinant smaller than it in magnitude is replaced by it (a singular A then
-    gives a huge, finite x instead of inf or NaN)."""
+    from singular poses). A: rows of scalars (lists or an array), or its ``factor3``; b: 3 scalars. Returns 3
+    scalars. det_floor: if given, a determinant smaller than it in magnitude is replaced by it (a singular A
+    then gives a huge, finite x instead of inf or NaN)."""
+    f = A if isinstance(A, Factor3) else factor3(A, det_floor)
+    c, inv_det = f.cof, f.inv_det
+    # x = adj(A) b / det, adj(A)[j][i] = cofactor c_ij
+    return [(c[0][0] * b[0] + c[1][0] * b[1] + c[2][0] * b[2]) * inv_det,
+            (c[0][1] * b[0] + c[1][1] * b[1] + c[2][1] * b[2]) * inv_det,
+            (c[0][2] * b[0] + c[1][2] * b[1] + c[2][2] * b[2]) * inv_det]
+
+
+class Factor3(NamedTuple):
+    """A 3x3 matrix readied for ``solve3``: its cofactors cof[i][j] and 1 / det."""
+
+    cof: list
+    inv_det: object
+
+
+def factor3(A, det_floor=None, staged=False):
+    """The cofactors and inverse determinant of A (rows of scalars) that ``solve3`` uses: computed once for
+    several right-hand sides, the same arithmetic as solving each alone. staged: materialized (``stage``), so
+    that the kernels of the solves share them instead of each recomputing them."""
     a = [[A[i][j] for j in range(3)] for i in range(3)]
     c00 = a[1][1] * a[2][2] - a[1][2] * a[2][1]
     c01 = a[1][2] * a[2][0] - a[1][0] * a[2][2]
@@ -196,7 +217,5 @@ def solve3(A, b, det_floor=None):
     c20 = a[0][1] * a[1][2] - a[0][2] * a[1][1]
     c21 = a[0][2] * a[1][0] - a[0][0] * a[1][2]
     c22 = a[0][0] * a[1][1] - a[0][1] * a[1][0]
-    # x = adj(A) b / det, adj(A)[j][i] = cofactor c_ij
-    return [(c00 * b[0] + c10 * b[1] + c20 * b[2]) * inv_det,
-            (c01 * b[0] + c11 * b[1] + c21 * b[2]) * inv_det,
-            (c02 * b[0] + c12 * b[1] + c22 * b[2]) * inv_det]
+    f = Factor3([[c00, c01, c02], [c10, c11, c12], [c20, c21, c22]], inv_det)
+    return Factor3(*stage(tuple(f))) if staged else f

@@ -74,14 +74,15 @@ def base_acceleration_command(imp: Impedance, q, qd, x0_ref, xd0_ref, xdd0_ref):
 
 
 def swing_torque(imp, part: dynamics.Partition, foot_u, J_u, Jdqd_u, h_u, x_ref, xd_ref, xdd_ref, a0, w_press,
-                 force_press=0.0):
+                 force_press=0.0, Jl_f=None):
     """Eqs. (4)-(5) for the unconstrained leg. Returns (tau_u, qdd_u it commands), 3 scalars each.
 
     foot_u: (x, xd) of the foot reference point, each 3 (x, z, angle); J_u: 3 rows of 6 (local Jacobian);
     Jdqd_u: 3; h_u: 3, the measured ground wrench on the foot; refs: 3 each; a0: 3, the base acceleration
     command; w_press: () the force to press with when on the ground [N]; force_press: () 1.0 to press even
     before the sole touches (the gait's double support: the foot must reach the ground, not hover at its
-    surface). Arrays or lists of scalars (``jaxbiped.physics.algebra``)."""
+    surface); Jl_f: the leg block's ``algebra.factor3`` if already computed. Arrays or lists of scalars
+    (``jaxbiped.physics.algebra``)."""
     x_u, xd_u = foot_u
     e = [x_u[i] - x_ref[i] for i in range(3)]
     ed = [xd_u[i] - xd_ref[i] for i in range(3)]
@@ -92,60 +93,65 @@ def swing_torque(imp, part: dynamics.Partition, foot_u, J_u, Jdqd_u, h_u, x_ref,
     xdd_des = [xdd_ref[i] + (h_u[i] - f0[i] - imp.Bu[i] * ed[i] - imp.Ku[i] * e[i]) / imp.Mu[i] for i in range(3)]
     Jb = [[J_u[i][j] for j in range(3)] for i in range(3)]
     Jl = [[J_u[i][3 + j] for j in range(3)] for i in range(3)]
-    qdd_u = alg.stage(alg.solve3(Jl, [xdd_des[i] - alg.dot(Jb[i], a0) - Jdqd_u[i] for i in range(3)]))
+    qdd_u = alg.stage(alg.solve3(Jl if Jl_f is None else Jl_f,
+                                 [xdd_des[i] - alg.dot(Jb[i], a0) - Jdqd_u[i] for i in range(3)]))
     tau_u = alg.vadd(alg.matvec(part.H_u, qdd_u), alg.matvec(part.G_u, a0), alg.matvec(part.D_u, h_u), part.n_u)
     return tau_u, qdd_u
 
 
-def held_leg_acceleration(J, Jdqd, a0, xdd):
+def held_leg_acceleration(J, Jdqd, a0, xdd, Jl_f=None):
     """The leg's joint accelerations (3 scalars) that give its foot the task acceleration xdd (3 scalars) at
-    the base acceleration a0: qdd = J_leg^-1 (xdd - J_base a0 - Jdot qd), J: 3 rows of 6 (base, leg)."""
+    the base acceleration a0: qdd = J_leg^-1 (xdd - J_base a0 - Jdot qd), J: 3 rows of 6 (base, leg); Jl_f:
+    the leg block's ``algebra.factor3`` if already computed."""
     Jb = [[J[i][j] for j in range(3)] for i in range(3)]
-    Jl = [[J[i][3 + j] for j in range(3)] for i in range(3)]
+    Jl = [[J[i][3 + j] for j in range(3)] for i in range(3)] if Jl_f is None else Jl_f
     return alg.stage(alg.solve3(Jl, [xdd[i] - alg.dot(Jb[i], a0) - Jdqd[i] for i in range(3)]))
 
 
-def support_torque(part: dynamics.Partition, a0, qdd_u, J_c, Jdqd_c, h_u, xdd_c=None):
+def support_torque(part: dynamics.Partition, a0, qdd_u, J_c, Jdqd_c, h_u, xdd_c=None, Jc_f=None, Pc_f=None):
     """Eq. (7) with the support constraint: the constrained foot is held still (its task acceleration is 0),
     which fixes qdd_c = J_leg^-1 (-J_base a0 - Jdot qd); Eq. (3) is then solved for the wrench h_c that the
     ground must supply (P_c = -J_base^T is always invertible), and Eq. (1) gives tau_c. The unconstrained
     foot's measured wrench h_u enters as in the paper. Returns (tau_c, h_c the required wrench), 3 scalars
-    each (arguments: arrays or lists of scalars, see ``swing_torque``)."""
+    each (arguments: arrays or lists of scalars, see ``swing_torque``; Jc_f, Pc_f: ``algebra.factor3`` of the
+    constrained leg's block and of P_c, if already computed)."""
     xdd_c = [0.0, 0.0, 0.0] if xdd_c is None else xdd_c
-    qdd_c = held_leg_acceleration(J_c, Jdqd_c, a0, xdd_c)
+    qdd_c = held_leg_acceleration(J_c, Jdqd_c, a0, xdd_c, Jc_f)
     rhs = alg.vadd(alg.matvec(part.Q_c, qdd_c), alg.matvec(part.Q_u, qdd_u), alg.matvec(part.R, a0),
                    alg.matvec(part.P_u, h_u), part.g)
-    h_c = alg.stage(alg.solve3(part.P_c, [-r for r in alg.stage(rhs)]))
+    h_c = alg.stage(alg.solve3(part.P_c if Pc_f is None else Pc_f, [-r for r in alg.stage(rhs)]))
     tau_c = alg.vadd(alg.matvec(part.H_c, qdd_c), alg.matvec(part.G_c, a0), alg.matvec(part.D_c, h_c), part.n_c)
     return tau_c, h_c
 
 
-def held_torque(part: dynamics.Partition, a0, J_u, Jdqd_u, h_u, xdd_u):
+def held_torque(part: dynamics.Partition, a0, J_u, Jdqd_u, h_u, xdd_u, Ju_f=None):
     """The unconstrained leg's torque when its foot is held like the support foot (both feet held in the
     walk's double support): the foot's task acceleration xdd_u (3 scalars) fixes
     qdd_u = J_leg^-1 (xdd_u - J_base a0 - Jdot qd), and Eq. (2) with the foot's wrench h_u (3 scalars: what
     the foot is to get from the ground) gives tau_u = H_u qdd_u + G_u a0 + D_u h_u + n_u. Returns (tau_u,
     qdd_u), 3 scalars each."""
-    qdd_u = held_leg_acceleration(J_u, Jdqd_u, a0, xdd_u)
+    qdd_u = held_leg_acceleration(J_u, Jdqd_u, a0, xdd_u, Ju_f)
     tau_u = alg.vadd(alg.matvec(part.H_u, qdd_u), alg.matvec(part.G_u, a0), alg.matvec(part.D_u, h_u), part.n_u)
     return tau_u, qdd_u
 
 
-def support_wrench_map(part: dynamics.Partition, J_c, J_u):
+def support_wrench_map(part: dynamics.Partition, J_c, J_u, Jc_f=None, Ju_f=None, Pc_f=None):
     """Lam (3 x 3 scalars): how the wrench the support foot must get changes with the base acceleration,
     h_c(a0 + da) = h_c(a0) + Lam da, with both feet's task accelerations held (the constrained foot's, and the
     unconstrained foot's impedance-law one). From ``support_torque``'s chain, linear in a0:
-    Lam = -P_c^-1 (R - Q_c Jl_c^-1 Jb_c - Q_u Jl_u^-1 Jb_u) (docs/controller.md section 9)."""
-    def leg_solve(J):  # Jl^-1 Jb, column by column
+    Lam = -P_c^-1 (R - Q_c Jl_c^-1 Jb_c - Q_u Jl_u^-1 Jb_u) (docs/controller.md section 9). Jc_f, Ju_f, Pc_f:
+    ``algebra.factor3`` of the legs' blocks and of P_c, if already computed."""
+    def leg_solve(J, f):  # Jl^-1 Jb, column by column
         Jb = [[J[i][j] for j in range(3)] for i in range(3)]
-        Jl = [[J[i][3 + j] for j in range(3)] for i in range(3)]
+        Jl = [[J[i][3 + j] for j in range(3)] for i in range(3)] if f is None else f
         cols = [alg.solve3(Jl, [Jb[i][k] for i in range(3)]) for k in range(3)]
         return [[cols[k][i] for k in range(3)] for i in range(3)]
 
-    X_c, X_u = alg.stage((leg_solve(J_c), leg_solve(J_u)))
+    X_c, X_u = alg.stage((leg_solve(J_c, Jc_f), leg_solve(J_u, Ju_f)))
+    P_c = part.P_c if Pc_f is None else Pc_f
     QXc = [alg.matvec(part.Q_c, [X_c[i][k] for i in range(3)]) for k in range(3)]  # columns
     QXu = [alg.matvec(part.Q_u, [X_u[i][k] for i in range(3)]) for k in range(3)]
-    cols = [alg.solve3(part.P_c, [-(part.R[i][k] - QXc[k][i] - QXu[k][i]) for i in range(3)]) for k in range(3)]
+    cols = [alg.solve3(P_c, [-(part.R[i][k] - QXc[k][i] - QXu[k][i]) for i in range(3)]) for k in range(3)]
     return [[cols[k][i] for k in range(3)] for i in range(3)]
 
 
@@ -270,14 +276,19 @@ def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_r
     hold = lambda xd: [-imp.foot_damping[i] * xd[i] for i in range(3)]  # noqa: E731
     xdd_c, xdd_u = hold(pick_c(feet.xd)), hold(pick_u(feet.xd))
 
+    # the three 3x3 matrices the legs' laws solve with, factored once for all their solves
+    leg_block = lambda J: [[J[i][3 + j] for j in range(3)] for i in range(3)]  # noqa: E731
+    Ju_f, Jc_f, Pc_f = [alg.Factor3(*f) for f in alg.stage(
+        [tuple(alg.factor3(m)) for m in (leg_block(J_u), leg_block(J_c), part.P_c)])]
+
     def legs(a0, h_in):
         # h_in: the unconstrained foot's wrench the support law counts on (measured, or its share when held)
         tau_u, qdd_u = swing_torque(imp, part, (pick_u(feet.x), pick_u(feet.xd)), J_u, pick_u(feet.Jdqd), h_u,
                                     pick_u(foot_ref[0]), pick_u(foot_ref[1]), pick_u(foot_ref[2]), a0, w_press,
-                                    force_press)
-        tau_h, qdd_h = held_torque(part, a0, J_u, pick_u(feet.Jdqd), h_in, xdd_u)
+                                    force_press, Ju_f)
+        tau_h, qdd_h = held_torque(part, a0, J_u, pick_u(feet.Jdqd), h_in, xdd_u, Ju_f)
         qdd_u = alg.where(both, qdd_h, qdd_u)
-        tau_c, h_c = support_torque(part, a0, qdd_u, J_c, pick_c(feet.Jdqd), h_in, xdd_c)
+        tau_c, h_c = support_torque(part, a0, qdd_u, J_c, pick_c(feet.Jdqd), h_in, xdd_c, Jc_f, Pc_f)
         return alg.where(both, tau_h, tau_u), tau_c, h_c
 
     # The rigid-foot law asks the support foot for h_free (with both feet held: both feet together, the other
@@ -285,7 +296,7 @@ def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_r
     zero = [jnp.zeros_like(h_u[0])] * 3
     _, _, h_free = legs(a0, alg.where(both, zero, h_u))
     h_free = alg.stage(h_free)
-    Lam = alg.stage(support_wrench_map(part, J_c, J_u))
+    Lam = alg.stage(support_wrench_map(part, J_c, J_u, Jc_f, Ju_f, Pc_f))
     mu, l_heel, l_toe, f_min = sole_limits(imp, robot)
     x_c, x_u = pick_c(feet.x), pick_u(feet.x)
     r_x, r_z = x_u[0] - x_c[0], x_u[1] - x_c[1]
