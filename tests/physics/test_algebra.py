@@ -27,6 +27,24 @@ def test_solve3_matches_numpy():
                                rtol=1e-12)
 
 
+def test_factor3_solves_like_solve3_bit_for_bit():
+    """A factor (algebra.factor3, staged or not) used for several right-hand sides gives exactly what solving
+    each alone gives, and numpy's solution to round-off; a batch of matrices (vectors as entries) too."""
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(3, 3, 5)) + 3.0 * np.eye(3)[:, :, None]
+    rows = [[jnp.asarray(A[i, j]) for j in range(3)] for i in range(3)]
+    for staged in (False, True):
+        f = jax.jit(lambda r: tuple(alg.factor3(r, staged=staged)))(rows)
+        f = alg.Factor3(*f)
+        for _ in range(3):
+            b = [jnp.asarray(x) for x in rng.normal(size=(3, 5))]
+            x_f, x_a = alg.solve3(f, b), alg.solve3(rows, b)
+            for u, v in zip(x_f, x_a):
+                np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+            ref = np.stack([np.linalg.solve(A[:, :, k], np.asarray(b)[:, k]) for k in range(5)], axis=1)
+            np.testing.assert_allclose(np.stack([np.asarray(u) for u in x_f]), ref, rtol=1e-10, atol=1e-12)
+
+
 def test_gram_outer_and_sym_add_match_numpy():
     rng = np.random.default_rng(3)
     J = rng.normal(size=(2, 6))
