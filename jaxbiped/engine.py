@@ -367,12 +367,14 @@ class Replicated:
     the batch: the program is compiled once for one share, as an XLA program of n_dev replicas (no
     partitioning), and each call runs the replicas at once, replica k on rows [k n / n_dev, (k + 1) n / n_dev).
 
-    Why not ``shard_map``: the runs never communicate, yet XLA's partitioner passes (Shardy, SPMD
-    partitioning) took ~1.7 s of the sweep program's compile on 2 cores (docs/performance.md sections 15
-    and 16). JAX's persistent compilation cache holds the program as it holds a ``jax.jit`` one.
-    ``lower(*args).compile()`` and calling work as on a ``jax.jit`` function (a call compiles once per input
-    shapes; a batch that does not split evenly is an error); results are arrays split over the devices like
-    the arguments. The compiled object answers ``as_text`` and ``cost_analysis`` (of one replica)."""
+    Arguments and results travel packed, one array per dtype (``Packing``), and results come back as numpy.
+    Why not ``shard_map`` on CPU devices: the runs never communicate, yet XLA's partitioner passes (Shardy,
+    SPMD partitioning) took ~0.5 s of the sweep program's compile, and the packed replicas run the map's
+    segments ~16 % faster (docs/performance.md sections 15 and 16). JAX's persistent compilation cache holds
+    the program as it holds a ``jax.jit`` one. ``lower(*args).compile()`` and calling work as on a
+    ``jax.jit`` function (a call compiles once per input shapes; a batch that does not split evenly is an
+    error). The compiled object answers ``as_text`` and ``cost_analysis`` (of one replica) and has
+    ``dispatch``/``finish`` to start several calls before waiting for any."""
 
     def __init__(self, fn, devices):
         self.fn, self.devices = fn, list(devices)
