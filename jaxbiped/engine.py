@@ -130,6 +130,10 @@ def block_map(fn, block=BLOCK, align=ALIGN, batched=False):
     return run
 
 
+# JAX's compiler entry points that ``Replicated`` needs (private: a JAX without them takes the SPMD path)
+_REPLICAS = hasattr(compiler, "get_compile_options") and hasattr(compiler, "compile_or_get_cached")
+
+
 def _on_cpu(platform=None):
     return (platform or jax.local_devices()[0].platform) == "cpu"
 
@@ -154,13 +158,13 @@ def _sharded(fn, n_dev, platform=None):
     local devices, one share per device. On CPU devices (one per core) each share runs in blocks, as one
     program replicated on the devices (``Replicated``, results on the host); on accelerators (``platform``:
     the local devices' by default) the shares run whole, as one SPMD program whose arguments and results stay
-    on the devices (``shard_map``)."""
+    on the devices (``shard_map``; also on CPU devices if this JAX lacks what ``Replicated`` needs)."""
     block = _block_rows(n_dev, platform)
     fn = block_map(fn, block, batched=True)
     if n_dev <= 1:
         return jit(fn)
     devices = jax.local_devices()[:n_dev]
-    if _on_cpu(platform):
+    if _on_cpu(platform) and _REPLICAS:
         return Pieces(Replicated(fn, devices), n_dev, block)
     mesh = Mesh(np.array(devices), ("batch",))
     return jit(jax.shard_map(fn, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"), check_vma=False))
