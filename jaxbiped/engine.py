@@ -81,11 +81,11 @@ def require_x64(dtype):
 
 # Runs per block of a sharded program's batch (per device): a device's share of a batch is run as a sequence of
 # blocks of at most this many runs, each block's whole rollout at once, so that the step's ~250 intermediate
-# arrays stay in cache. Measured with the replicated program (``Replicated``), batch 4096 on 2 devices, the
-# block's rows in brackets (docs/performance.md section 16): float32 at 128 [128] 1.65 M env-steps/s, 256 [256]
-# 1.97 M, 320 [320] 2.00 M, 384 [352] 2.10 M, 448 [416] 2.18 M, 512 [512] 1.53 M, 1024 [1024] 0.96 M; float64
-# at 192 1.05 M, 384 [352] 1.12 M (and 0.62 M in the SPMD program's blocks of 512). 384 keeps clear of the
-# cliff past ~420 rows. (The SPMD program it replaced ran best at 512: 1.80 M, 256: 1.88 M in the same runs.)
+# arrays stay in cache. Measured with the replicated program (``Replicated``), batch 4096 float32 on 2 devices,
+# the block's rows in brackets (docs/performance.md section 16): 128 [128] 1.65 M env-steps/s, 256 [256] 1.97 M,
+# 320 [320] 2.00 M, 384 [352] 2.10 M, 448 [416] 2.18 M, 512 [512] 1.53 M, 1024 [1024] 0.96 M; with rows that are
+# not a power of two (``block_shape``) 384 [352] 2.02 M, 544 [544] 2.00 M, 704 [704] 2.06 M, 1100 [1056] 2.02 M:
+# past ~350 rows the size hardly matters. float64: 384 [352] 1.12-1.22 M.
 BLOCK = 384
 # Rows per block are rounded up to a multiple of this where that pads by at most 1/8: XLA's CPU loops then
 # have no remainder, and each of the step's ~270 kernels compiles to a vector loop alone, without the
@@ -94,15 +94,24 @@ BLOCK = 384
 ALIGN = 32
 
 
+UNBLOCKED = 1 << 62  # the block of a share run whole
+
+
 def block_shape(n, block=BLOCK, align=ALIGN):
     """(number of blocks, rows per block) in which ``block_map`` runs a batch of n runs: the fewest blocks
     of at most ``block`` rows, of equal size, rounded up to a multiple of ``align`` rows where that pads by
-    at most n / 8 and stays within ``block``."""
+    at most n / 8 and stays within ``block``; in blocks of a bounded size (the CPU devices' blocks, not a
+    share run whole) a power of two of 256 rows or more is rounded up once more (to 288, 544, ...) where that
+    pads by at most n / 8 too. Why: the step's ~250 arrays of one block then
+    start a power of two of bytes apart and compete for the same cache sets; measured, blocks of 512 rows ran
+    1.30 M env-steps/s where 544 ran 2.08 M (float32, batch 4096, docs/performance.md section 16)."""
     nb = -(-n // block)
     bs = -(-n // nb)
     aligned = -(-bs // align) * align
     if aligned <= block and 8 * (nb * aligned - n) <= n:
         bs = aligned
+    if block < UNBLOCKED and bs >= 256 and bs & (bs - 1) == 0 and 8 * (nb * (bs + align) - n) <= n:
+        bs += align
     return nb, bs
 
 
@@ -142,7 +151,7 @@ def _block_rows(n_dev, platform=None):
     # Blocks only with one CPU device per core: a single device spreads every kernel over all cores, and blocks
     # of 512 make those kernels too small (measured, batch 4096 float32 on one device: 1.10 M unblocked, 0.94 M
     # in blocks); an accelerator runs its whole share at once.
-    return BLOCK if n_dev > 1 and _on_cpu(platform) else 1 << 62
+    return BLOCK if n_dev > 1 and _on_cpu(platform) else UNBLOCKED
 
 
 def padded_batch(n, n_dev):

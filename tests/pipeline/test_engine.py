@@ -24,9 +24,12 @@ def test_block_map_equals_vmap_for_any_batch(n):
 
 
 def test_block_shape_aligns_rows_where_cheap():
-    assert engine.block_shape(510, 512) == (1, 512)  # 2 rows of padding
-    assert engine.block_shape(2048, 512) == (4, 512)
-    assert engine.block_shape(1000, 512) == (2, 512)
+    assert engine.block_shape(510, 512) == (1, 544)  # 512 rows would be a power of two: 544
+    assert engine.block_shape(2048, 512) == (4, 544)
+    assert engine.block_shape(1000, 512) == (2, 544)
+    assert engine.block_shape(510, 384) == (2, 256)  # 288 would pad by more than 1/8
+    assert engine.block_shape(512, 384) == (2, 288)
+    assert engine.block_shape(2048, engine.UNBLOCKED) == (1, 2048)  # a share run whole keeps its rows
     assert engine.BLOCK == 384
     assert engine.block_shape(540) == (2, 288)  # the default map's chunk share per device
     assert engine.block_shape(2048) == (6, 352)  # the benchmark's batch 4096 on 2 devices
