@@ -102,9 +102,9 @@ def block_shape(n, block=BLOCK, align=ALIGN):
     of at most ``block`` rows, of equal size, rounded up to a multiple of ``align`` rows where that pads by
     at most n / 8 and stays within ``block``; in blocks of a bounded size (the CPU devices' blocks, not a
     share run whole) a power of two of 256 rows or more is rounded up once more (to 288, 544, ...) where that
-    pads by at most n / 8 too. Why: the step's ~250 arrays of one block then
-    start a power of two of bytes apart and compete for the same cache sets; measured, blocks of 512 rows ran
-    1.30 M env-steps/s where 544 ran 2.08 M (float32, batch 4096, docs/performance.md section 16)."""
+    pads by at most n / 8 too. Why: the step's ~250 arrays of one block then start a power of two of bytes
+    apart and compete for the same cache sets; measured, blocks of 512 rows ran 1.30 M env-steps/s where 544
+    ran 2.08 M (float32, batch 4096, docs/performance.md section 16)."""
     nb = -(-n // block)
     bs = -(-n // nb)
     aligned = -(-bs // align) * align
@@ -195,8 +195,9 @@ def lanes(cfg, horizon, n_dev=1):
     batch-last, sharded over the local devices in blocks (``block_map``); i (lanes,) int32 is each lane's step
     index and carry its metrics observer's carry (``metrics.observer``). A lane whose run fell, diverged or
     reached ``horizon`` steps keeps its carry as it was then; its state goes on to the segment's end
-    (``pipeline.simulate(hold=False)``: the pool discards it). The sweep's program (``LanePool`` calls it in segments), so a
-    sweep of any size compiles once per static configuration. Cached per (Config, horizon, device count)."""
+    (``pipeline.simulate(hold=False)``: the pool discards it). The sweep's program (``LanePool`` calls it in
+    segments), so a sweep of any size compiles once per static configuration. Cached per (Config, horizon,
+    device count)."""
     key = ("lanes", cfg, int(horizon), n_dev)
     if key not in _EVAL_CACHE:
         def fn(p, s, c, i):
@@ -239,8 +240,9 @@ class LanePool:
         first): batches of runs, in order) to its end; ``on_done(ids, carry)`` receives each batch of runs as
         they end (ids (m,), carry rows), and with ``with_states`` ``on_done(ids, carry, states)`` also their
         states at the end of the segment in which they ended (a run's final state where it ends at a segment's
-        end, like the warm start's links; ``lanes`` lets an ended run's state go on). first (k,) int: the step index each run starts at (default 0); a run ends at step index
-        ``horizon``, so first = horizon - n runs n steps (n may exceed the horizon: first < 0).
+        end, like the warm start's links; ``lanes`` lets an ended run's state go on). first (k,) int: the step
+        index each run starts at (default 0); a run ends at step index ``horizon``, so first = horizon - n runs
+        n steps (n may exceed the horizon: first < 0).
         The feed may yield None for "nothing ready yet": the pool goes on with its live lanes and asks again
         after the next segment, so a feed can make new runs from the results of ended ones (a run's next
         probe, a sequential search)."""
