@@ -359,8 +359,8 @@ class Packing:
             width[k] += w
         self.widths = [width[k] for k in self.dtypes]
 
-    def specs(self, rows, sharding=None):
-        return tuple(jax.ShapeDtypeStruct((rows, w), k, sharding=sharding) for k, w in zip(self.dtypes, self.widths))
+    def specs(self, rows):
+        return tuple(jax.ShapeDtypeStruct((rows, w), k) for k, w in zip(self.dtypes, self.widths))
 
     def pack(self, tree, xp=np):
         """The per-dtype arrays (numpy with xp=np, traced with xp=jnp) of ``tree``."""

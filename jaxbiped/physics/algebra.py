@@ -199,10 +199,10 @@ class Factor3(NamedTuple):
     inv_det: object
 
 
-def factor3(A, det_floor=None, staged=False):
+def factor3(A, det_floor=None):
     """The cofactors and inverse determinant of A (rows of scalars) that ``solve3`` uses: computed once for
-    several right-hand sides, the same arithmetic as solving each alone. staged: materialized (``stage``), so
-    that the kernels of the solves share them instead of each recomputing them."""
+    several right-hand sides, the same arithmetic as solving each alone (``stage`` the factor so that the
+    solves' kernels share it instead of each recomputing it)."""
     a = [[A[i][j] for j in range(3)] for i in range(3)]
     c00 = a[1][1] * a[2][2] - a[1][2] * a[2][1]
     c01 = a[1][2] * a[2][0] - a[1][0] * a[2][2]
@@ -217,5 +217,4 @@ def factor3(A, det_floor=None, staged=False):
     c20 = a[0][1] * a[1][2] - a[0][2] * a[1][1]
     c21 = a[0][2] * a[1][0] - a[0][0] * a[1][2]
     c22 = a[0][0] * a[1][1] - a[0][1] * a[1][0]
-    f = Factor3([[c00, c01, c02], [c10, c11, c12], [c20, c21, c22]], inv_det)
-    return Factor3(*stage(tuple(f))) if staged else f
+    return Factor3([[c00, c01, c02], [c10, c11, c12], [c20, c21, c22]], inv_det)

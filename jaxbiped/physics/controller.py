@@ -91,8 +91,7 @@ def swing_torque(imp, part: dynamics.Partition, foot_u, J_u, Jdqd_u, h_u, x_ref,
     t_pad = jnp.maximum(-e[1], 0.0)
     f0 = [0.0, pressed * (w_press + imp.Ku[1] * t_pad), 0.0]
     xdd_des = [xdd_ref[i] + (h_u[i] - f0[i] - imp.Bu[i] * ed[i] - imp.Ku[i] * e[i]) / imp.Mu[i] for i in range(3)]
-    Jb = [[J_u[i][j] for j in range(3)] for i in range(3)]
-    Jl = [[J_u[i][3 + j] for j in range(3)] for i in range(3)]
+    Jb, Jl = leg_blocks(J_u)
     qdd_u = alg.stage(alg.solve3(Jl if Jl_f is None else Jl_f,
                                  [xdd_des[i] - alg.dot(Jb[i], a0) - Jdqd_u[i] for i in range(3)]))
     tau_u = alg.vadd(alg.matvec(part.H_u, qdd_u), alg.matvec(part.G_u, a0), alg.matvec(part.D_u, h_u), part.n_u)
@@ -103,9 +102,14 @@ def held_leg_acceleration(J, Jdqd, a0, xdd, Jl_f=None):
     """The leg's joint accelerations (3 scalars) that give its foot the task acceleration xdd (3 scalars) at
     the base acceleration a0: qdd = J_leg^-1 (xdd - J_base a0 - Jdot qd), J: 3 rows of 6 (base, leg); Jl_f:
     the leg block's ``algebra.factor3`` if already computed."""
-    Jb = [[J[i][j] for j in range(3)] for i in range(3)]
-    Jl = [[J[i][3 + j] for j in range(3)] for i in range(3)] if Jl_f is None else Jl_f
-    return alg.stage(alg.solve3(Jl, [xdd[i] - alg.dot(Jb[i], a0) - Jdqd[i] for i in range(3)]))
+    Jb, Jl = leg_blocks(J)
+    return alg.stage(alg.solve3(Jl if Jl_f is None else Jl_f,
+                                [xdd[i] - alg.dot(Jb[i], a0) - Jdqd[i] for i in range(3)]))
+
+
+def leg_blocks(J):
+    """(J_base, J_leg): the base's and the leg's 3 x 3 blocks of a foot's Jacobian J (3 rows of 6)."""
+    return [[J[i][j] for j in range(3)] for i in range(3)], [[J[i][3 + j] for j in range(3)] for i in range(3)]
 
 
 def support_torque(part: dynamics.Partition, a0, qdd_u, J_c, Jdqd_c, h_u, xdd_c=None, Jc_f=None, Pc_f=None):
@@ -142,9 +146,8 @@ def support_wrench_map(part: dynamics.Partition, J_c, J_u, Jc_f=None, Ju_f=None,
     Lam = -P_c^-1 (R - Q_c Jl_c^-1 Jb_c - Q_u Jl_u^-1 Jb_u) (docs/controller.md section 9). Jc_f, Ju_f, Pc_f:
     ``algebra.factor3`` of the legs' blocks and of P_c, if already computed."""
     def leg_solve(J, f):  # Jl^-1 Jb, column by column
-        Jb = [[J[i][j] for j in range(3)] for i in range(3)]
-        Jl = [[J[i][3 + j] for j in range(3)] for i in range(3)] if f is None else f
-        cols = [alg.solve3(Jl, [Jb[i][k] for i in range(3)]) for k in range(3)]
+        Jb, Jl = leg_blocks(J)
+        cols = [alg.solve3(Jl if f is None else f, [Jb[i][k] for i in range(3)]) for k in range(3)]
         return [[cols[k][i] for k in range(3)] for i in range(3)]
 
     X_c, X_u = alg.stage((leg_solve(J_c, Jc_f), leg_solve(J_u, Ju_f)))
@@ -277,9 +280,8 @@ def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_r
     xdd_c, xdd_u = hold(pick_c(feet.xd)), hold(pick_u(feet.xd))
 
     # the three 3x3 matrices the legs' laws solve with, factored once for all their solves
-    leg_block = lambda J: [[J[i][3 + j] for j in range(3)] for i in range(3)]  # noqa: E731
     Ju_f, Jc_f, Pc_f = [alg.Factor3(*f) for f in alg.stage(
-        [tuple(alg.factor3(m)) for m in (leg_block(J_u), leg_block(J_c), part.P_c)])]
+        [tuple(alg.factor3(m)) for m in (leg_blocks(J_u)[1], leg_blocks(J_c)[1], part.P_c)])]
 
     def legs(a0, h_in):
         # h_in: the unconstrained foot's wrench the support law counts on (measured, or its share when held)

@@ -278,7 +278,7 @@ class _JaxbipedSession:
         # The program is sharded (the analysis is per device) and runs a device's share in blocks of at most
         # engine.BLOCK runs (a loop whose body, one block, is also counted once): per env-step = / block rows.
         # blocks as engine.lanes runs them (CPU devices only)
-        rows = engine.block_shape(batch // n_dev, 1 << 62 if self.constant else engine._block_rows(n_dev))[1]
+        rows = engine.block_shape(batch // n_dev, engine.UNBLOCKED if self.constant else engine._block_rows(n_dev))[1]
         loop = " while(" in compiled.as_text()
         rec.update({f"hlo_{k}_per_env_step": v for k, v in _cost(compiled, rows * (1 if loop else n_steps)).items()})
         _log(f"  jaxbiped {self.dtype_name:7s} batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "

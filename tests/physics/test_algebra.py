@@ -28,13 +28,14 @@ def test_solve3_matches_numpy():
 
 
 def test_factor3_solves_like_solve3_bit_for_bit():
-    """A factor (algebra.factor3, staged or not) used for several right-hand sides gives exactly what solving
-    each alone gives, and numpy's solution to round-off; a batch of matrices (vectors as entries) too."""
+    """A factor (algebra.factor3, staged or not, as the controller stages it) used for several right-hand sides
+    gives exactly what solving each alone gives, and numpy's solution to round-off; a batch of matrices
+    (vectors as entries) too."""
     rng = np.random.default_rng(3)
     A = rng.normal(size=(3, 3, 5)) + 3.0 * np.eye(3)[:, :, None]
     rows = [[jnp.asarray(A[i, j]) for j in range(3)] for i in range(3)]
     for staged in (False, True):
-        f = jax.jit(lambda r: tuple(alg.factor3(r, staged=staged)))(rows)
+        f = jax.jit(lambda r: tuple(alg.stage(tuple(alg.factor3(r))) if staged else alg.factor3(r)))(rows)
         f = alg.Factor3(*f)
         for _ in range(3):
             b = [jnp.asarray(x) for x in rng.normal(size=(3, 5))]
