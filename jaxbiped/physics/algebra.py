@@ -48,8 +48,10 @@ def stage(tree):
         if not jax.typeof(x).weak_type:
             groups.setdefault((x.shape, x.dtype), []).append(i)
     for idx_all in groups.values():
-        for c0 in range(0, len(idx_all), STAGE_GROUP):
-            idx = idx_all[c0:c0 + STAGE_GROUP]
+        n_groups = -(-len(idx_all) // STAGE_GROUP)  # groups of near-equal size: 9 leaves are 5 + 4, not 8 + 1
+        bounds = [len(idx_all) * g // n_groups for g in range(n_groups + 1)]
+        for c0, c1 in zip(bounds[:-1], bounds[1:]):
+            idx = idx_all[c0:c1]
             stacked = jax.lax.optimization_barrier(jnp.stack([leaves[i] for i in idx]))
             for k, i in enumerate(idx):
                 leaves[i] = stacked[k]
@@ -118,9 +120,12 @@ def stack_fields(nt, like):
 
 
 def where(c, a, b):
-    """Elementwise select over matching nested lists (or arrays) a and b."""
+    """Elementwise select over matching nested lists (or arrays) a and b; an entry that is the same Python
+    number in both (a structural constant) stays that number."""
     if isinstance(a, (list, tuple)):
         return [where(c, x, y) for x, y in zip(a, b)]
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and a == b:
+        return a
     return jnp.where(c, a, b)
 
 

@@ -154,7 +154,8 @@ def support_wrench_map(part: dynamics.Partition, J_c, J_u, Jc_f=None, Ju_f=None,
     P_c = part.P_c if Pc_f is None else Pc_f
     QXc = [alg.matvec(part.Q_c, [X_c[i][k] for i in range(3)]) for k in range(3)]  # columns
     QXu = [alg.matvec(part.Q_u, [X_u[i][k] for i in range(3)]) for k in range(3)]
-    cols = [alg.solve3(P_c, [-(part.R[i][k] - QXc[k][i] - QXu[k][i]) for i in range(3)]) for k in range(3)]
+    rhs = alg.stage([[-(part.R[i][k] - QXc[k][i] - QXu[k][i]) for i in range(3)] for k in range(3)])
+    cols = [alg.solve3(P_c, rhs[k]) for k in range(3)]
     return [[cols[k][i] for k in range(3)] for i in range(3)]
 
 
@@ -197,7 +198,7 @@ def feasible_base_acceleration(imp: Impedance, rows, Lam, a0, h_c):
     and the number of active cone constraints (0: nothing gave way)."""
     gi = [1.0 / imp.give_way[i] for i in range(3)]
     Mi = [[sum(Lam[i][k] * gi[k] * Lam[j][k] for k in range(3)) for j in range(3)] for i in range(3)]
-    h, active = wrench_.project(list(h_c), rows, metric_inv=alg.stage(Mi))
+    h, active = wrench_.project(list(h_c), rows, metric_inv=Mi)
     h = alg.stage(h)
     da = alg.solve3(Lam, [h[i] - h_c[i] for i in range(3)])
     return [a0[i] + da[i] for i in range(3)], h, active
@@ -407,14 +408,17 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     # on the ground, unloaded.
     stopping = state.t >= gp.t_hold + gp.t_start + params.walk_steps * gp.T
     stop_front = stopping & (support == scheduled_support(gp, state.t, params.walk_steps))
-    w_press = pressing_force(params.imp, robot.total_mass * robot.gravity, ref.phase.walking & ~last_ds,
-                                        ref.phase.support == 0, u_ds, x_c, x_u, p_ref, ref.phase.tau,
-                                        w_min=jnp.where(stop_front, 0.0, params.imp.w_t))
     # Both feet held in the walk's double support (imp.hold_both), once the landing foot carries f_confirm;
     # the share it may take rises to f_transfer by the switch (docs/controller.md section 11).
     weight = robot.total_mass * robot.gravity
     fz_u = jnp.where(right, wrench[0][1], wrench[1][1])
     both = (params.imp.hold_both > 0.5) & ref.phase.walking & in_ds & ~last_ds & (fz_u > params.imp.f_confirm)
+    # the support decision and the phase's flags, computed once for the many values that depend on them
+    support, x_c, x_u, u_ds, both, last_ds, stop_front = alg.stage((support, x_c, x_u, u_ds, both, last_ds,
+                                                                    stop_front))
+    w_press = pressing_force(params.imp, robot.total_mass * robot.gravity, ref.phase.walking & ~last_ds,
+                                        ref.phase.support == 0, u_ds, x_c, x_u, p_ref, ref.phase.tau,
+                                        w_min=jnp.where(stop_front, 0.0, params.imp.w_t))
     # The DCM baseline (comp.dcm): the base's horizontal acceleration from capture-point feedback on the ZMP,
     # clipped to the support: the support sole in single support, both soles otherwise.
     x_accel = None

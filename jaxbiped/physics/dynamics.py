@@ -51,6 +51,9 @@ class Blocks(NamedTuple):
     b_leg: jnp.ndarray
 
 
+_STAGE_PTS = True
+
+
 def blocks_s(robot: Robot, q, qd, legs=None) -> Blocks:
     """Mass-matrix blocks and bias forces at (q, qd), each (9,) [m, m, rad] / per second.
 
@@ -62,14 +65,19 @@ def blocks_s(robot: Robot, q, qd, legs=None) -> Blocks:
     A = [[0.0] * 3 for _ in range(3)]
     bb = [0.0] * 3
     Bs, Cs, bls = [], [], []
+    pts = []
     for leg in legs:
-        M6 = [[0.0] * 6 for _ in range(6)]
-        b6 = [0.0] * 6
         for s in range(3):
             off = alg.rot(*leg["cs"][s + 1], robot.c_seg[s, 0], robot.c_seg[s, 1])
             js = leg["joints"][s + 1]
             J = kin_.point_jacobian_scalars(leg, s, (js[0] + off[0], js[1] + off[1]))  # rows (Jx, Jz) of 6
-            ax, az = kin_.point_vp_accel_scalars(leg, s, off)
+            pts.append((J, kin_.point_vp_accel_scalars(leg, s, off)))
+    pts = stage(pts) if _STAGE_PTS else pts
+    for li, leg in enumerate(legs):
+        M6 = [[0.0] * 6 for _ in range(6)]
+        b6 = [0.0] * 6
+        for s in range(3):
+            J, (ax, az) = pts[3 * li + s]
             m, inertia = robot.m_seg[s], robot.I_seg[s]
             w = [0, 0, 1, 1, int(s >= 1), int(s >= 2)]  # angular Jacobian of the segment
             mJ = alg.scaled(m, J)

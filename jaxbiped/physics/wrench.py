@@ -59,17 +59,29 @@ ACTIVE_SETS = [s for k in range(4) for s in itertools.combinations(range(5), k)
                if s not in ((0, 1, 2), (0, 3, 4)) and not {1, 2} <= set(s)]
 
 
-def _solve_small(M, r):
-    """M x = r for a symmetric positive definite 1 x 1, 2 x 2 or 3 x 3 M (lists of scalars), in closed form;
-    a singular M (dependent constraints, e.g. mu = 0) gives a huge, finite x, which the feasibility test then
-    rejects (no inf or NaN, whose gradients would leak through the selection)."""
+def _det_small(M):
+    """What ``_solve_small`` divides by for M (lists of scalars): for 2 x 2 M its determinant (floored away
+    from 0 by ``_nz``), for 3 x 3 M the inverse of its determinant (``algebra.factor3``, floored), for 1 x 1
+    M nothing (None)."""
+    n = len(M)
+    if n == 2:
+        return _nz(M[0][0] * M[1][1] - M[0][1] * M[1][0])
+    if n == 3:
+        return alg.factor3(M, det_floor=1e-12).inv_det
+    return None
+
+
+def _solve_small(M, r, det):
+    """M x = r for a symmetric positive definite 1 x 1, 2 x 2 or 3 x 3 M (lists of scalars), in closed form,
+    with det = ``_det_small(M)``; a singular M (dependent constraints, e.g. mu = 0) gives a huge, finite x,
+    which the feasibility test then rejects (no inf or NaN, whose gradients would leak through the
+    selection)."""
     n = len(r)
     if n == 1:
         return [r[0] / _nz(M[0][0])]
     if n == 2:
-        det = _nz(M[0][0] * M[1][1] - M[0][1] * M[1][0])
         return [(M[1][1] * r[0] - M[0][1] * r[1]) / det, (M[0][0] * r[1] - M[1][0] * r[0]) / det]
-    return alg.solve3(M, r, det_floor=1e-12)
+    return alg.solve3(alg.Factor3(alg.factor3(M).cof, det), r)
 
 
 def _nz(x, eps=1e-12):
@@ -90,35 +102,45 @@ def project(w_d, rows, weights=(1.0, 1.0, 1.0), tol=None, metric_inv=None):
     With the active set S held as equalities, w = w_d - M^-1 A_S^T lam with (A_S M^-1 A_S^T) lam = r_S,
     r = A w_d - b, and cost lam . r_S. Every row's value at that w is r_j - sum_{i in S} G_ji lam_i with the
     rows' Gram matrix G = A M^-1 A^T, so G, r and M^-1 A^T are formed once for all sets and w only for the
-    chosen one (docs/controller.md section 8)."""
+    chosen one (docs/controller.md section 8). The levels are staged (``algebra.stage``): the rows and the
+    metric; G, r and M^-1 A^T;
+    the sets' determinants; their multipliers; their costs; the chosen multipliers. Each is then computed once
+    instead of once per value of the next level that uses it (docs/performance.md section 17)."""
     if metric_inv is None:
         metric_inv = [[1.0 / weights[i] if i == j else 0.0 for j in range(3)] for i in range(3)]
     if tol is None:
         eps = jnp.finfo(jnp.result_type(*[jnp.asarray(x) for x in w_d])).eps
         tol = 64.0 * eps * (1.0 + jnp.abs(w_d[0]) + jnp.abs(w_d[1]) + jnp.abs(w_d[2]))
+    rows, metric_inv = alg.stage((rows, metric_inv))
     A = [a for a, _ in rows]
     n = len(rows)
     MiA = [alg.matvec(metric_inv, a) for a in A]  # M^-1 a_i, 3 scalars per row
-    G = [[None] * n for _ in range(n)]
-    for i in range(n):
-        for j in range(i, n):
-            G[i][j] = G[j][i] = alg.dot(A[i], MiA[j])
+    upper = {(i, j): alg.dot(A[i], MiA[j]) for i in range(n) for j in range(i, n)}
     r = [alg.dot(A[i], w_d) - rows[i][1] for i in range(n)]
-    best_lam = [0.0] * n  # the empty set: w_d itself, feasible iff every r_i <= tol
-    best_cost = jnp.where(functools.reduce(jnp.maximum, r) <= tol, 0.0, jnp.inf)
-    best_k = 0.0
-    for S in ACTIVE_SETS[1:]:
-        lam = _solve_small([[G[i][j] for j in S] for i in S], [r[i] for i in S])
+    MiA, upper, r, tol = alg.stage((MiA, upper, r, tol))
+    G = [[upper[min(i, j), max(i, j)] for j in range(n)] for i in range(n)]
+    sets = ACTIVE_SETS[1:]
+    Ms = [[[G[i][j] for j in S] for i in S] for S in sets]
+    dets = alg.stage([_det_small(M) for M in Ms])
+    lams = alg.stage([_solve_small(M, [r[i] for i in S], d) for S, M, d in zip(sets, Ms, dets)])
+    costs = []
+    for S, lam in zip(sets, lams):
         # the other rows' values there (the active rows' are 0 by construction: testing their round-off
         # against tol rejected the optimum where the multipliers are large)
         slack = [r[j] - alg.dot([G[j][i] for i in S], lam) for j in range(n) if j not in S]
         ok = functools.reduce(jnp.maximum, slack) <= tol
-        cost = jnp.where(ok, alg.dot(lam, [r[i] for i in S]), jnp.inf)
+        costs.append(jnp.where(ok, alg.dot(lam, [r[i] for i in S]), jnp.inf))
+    costs = alg.stage(costs)
+    best_lam = [0.0] * n  # the empty set: w_d itself, feasible iff every r_i <= tol
+    best_cost = jnp.where(functools.reduce(jnp.maximum, r) <= tol, 0.0, jnp.inf)
+    best_k = 0.0
+    for S, lam, cost in zip(sets, lams, costs):
         better = cost < best_cost
         lam_full = [lam[S.index(j)] if j in S else 0.0 for j in range(n)]
         best_lam = [jnp.where(better, a, b) for a, b in zip(lam_full, best_lam)]
         best_cost = jnp.where(better, cost, best_cost)
         best_k = jnp.where(better, float(len(S)), best_k)
+    best_lam, best_k = alg.stage((best_lam, best_k))
     w = [w_d[k] - alg.dot([MiA[i][k] for i in range(n)], best_lam) for k in range(3)]
     return w, best_k
 
