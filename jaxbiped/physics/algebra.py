@@ -31,16 +31,26 @@ def stage(tree):
     through) here, computing each once: they are stacked into one array per shape and dtype behind an
     ``optimization_barrier``, which XLA does not fuse across, and read back as slices. (A barrier on the
     separate leaves is not enough: XLA's CPU pipeline drops it and fuses through.) Groups hold at most
-    ``STAGE_GROUP`` leaves. A leaf alone in its group is not kept apart (a stack of one is a reshape, and XLA
-    fuses through its barrier); a caller that needs it materialized stages it with a partner (``pipeline.simulate``
-    pairs its stop flag with the flag's negation). Doing that for every lone leaf was measured: +5 kernels and
-    slower compiles, no clear gain (docs/performance.md section 13). Differentiable, vmappable, numerically
+    ``STAGE_GROUP`` leaves, in near-equal sizes (9 leaves are 5 + 4, not 8 + 1), and a value the tree holds
+    twice (a symmetric matrix's mirrored entries) is stacked once. A leaf alone of its shape and dtype is not
+    kept apart (a stack of one is a reshape, and XLA fuses through its barrier); a caller that needs it
+    materialized stages it with a partner (``pipeline.simulate`` pairs its stop flag with the flag's
+    negation). XLA's CPU loop emitter computes each stacked leaf in its own loop, so a producer that several
+    leaves of one stage share, and that is not itself staged, is computed once per leaf: stage such producers
+    a level before (docs/performance.md section 17). Differentiable, vmappable, numerically
     the identity."""
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     groups = {}
+    first = {}  # id of a leaf -> where it first occurs: a value the tree holds twice (a symmetric matrix's
+    # mirrored entries) is stacked once
+    dup = {}
     for i, x in enumerate(leaves):
         if isinstance(x, (int, float)):
             continue
+        if id(x) in first:
+            dup[i] = first[id(x)]
+            continue
+        first[id(x)] = i
         x = jnp.asarray(x)
         leaves[i] = x
         # Weakly typed leaves (derived from Python numbers only) pass through: stacking would make them
@@ -55,6 +65,8 @@ def stage(tree):
             stacked = jax.lax.optimization_barrier(jnp.stack([leaves[i] for i in idx]))
             for k, i in enumerate(idx):
                 leaves[i] = stacked[k]
+    for i, i0 in dup.items():
+        leaves[i] = leaves[i0]
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 

@@ -138,14 +138,25 @@ def chol3(A):
     return (i00, l10, i11, l20, l21, i22)
 
 
-def chol3_solve(L, y):
+def chol3_forward(L, y):
+    """z = L^-1 y for the factor L of ``chol3`` (3 scalars)."""
     i00, l10, i11, l20, l21, i22 = L
     z0 = y[0] * i00
     z1 = (y[1] - l10 * z0) * i11
-    z2 = (y[2] - l20 * z0 - l21 * z1) * i22
-    x2 = z2 * i22
-    x1 = (z1 - l21 * x2) * i11
-    return [(z0 - l10 * x1 - l20 * x2) * i00, x1, x2]
+    return [z0, z1, (y[2] - l20 * z0 - l21 * z1) * i22]
+
+
+def chol3_back(L, z):
+    """x = L^-T z for the factor L of ``chol3`` (3 scalars)."""
+    i00, l10, i11, l20, l21, i22 = L
+    x2 = z[2] * i22
+    x1 = (z[1] - l21 * x2) * i11
+    return [(z[0] - l10 * x1 - l20 * x2) * i00, x1, x2]
+
+
+def chol3_solve(L, y):
+    """x = A^-1 y for A = L L^T, L the factor of ``chol3`` (3 scalars)."""
+    return chol3_back(L, chol3_forward(L, y))
 
 
 def solve_blocks(blk: Blocks, rhs, damping=None, leg_matrix=None):
@@ -174,15 +185,18 @@ def solve_blocks(blk: Blocks, rhs, damping=None, leg_matrix=None):
     # Staged at each level: every staged entry feeds several of the next level's (see jaxbiped.physics.algebra).
     A, B, C, rhs = stage((A, B, C, [rhs[i] for i in range(N_Q)]))
     Lc = stage([chol3(C[leg]) for leg in range(2)])
-    CiBt, Cir = [], []  # C_l^-1 B_l^T (columns per base coordinate) and C_l^-1 r_l
-    for leg, sl in enumerate(LEG_SLICES):
-        CiBt.append([chol3_solve(Lc[leg], [B[leg][j][i] for i in range(3)]) for j in range(3)])
-        Cir.append(chol3_solve(Lc[leg], [rhs[sl.start + i] for i in range(3)]))
-    CiBt, Cir = stage((CiBt, Cir))
+    # C_l^-1 B_l^T (columns per base coordinate) and C_l^-1 r_l, the forward substitutions staged (each
+    # feeds all three entries of its solve)
+    ys = [[[B[leg][j][i] for i in range(3)] for j in range(3)] + [[rhs[sl.start + i] for i in range(3)]]
+          for leg, sl in enumerate(LEG_SLICES)]
+    zs = stage([[chol3_forward(Lc[leg], y) for y in ys[leg]] for leg in range(2)])
+    CiBt, Cir = stage(([[chol3_back(Lc[leg], z) for z in zs[leg][:3]] for leg in range(2)],
+                       [chol3_back(Lc[leg], zs[leg][3]) for leg in range(2)]))
     S = [[A[i][j] - sum(_dot(B[leg][i], CiBt[leg][j]) for leg in range(2)) for j in range(3)] for i in range(3)]
     rb = [rhs[i] - sum(_dot(B[leg][i], Cir[leg]) for leg in range(2)) for i in range(3)]
     S, rb = stage((S, rb))
-    a_base = stage(chol3_solve(stage(chol3(S)), rb))
+    Ls = stage(chol3(S))
+    a_base = stage(chol3_back(Ls, stage(chol3_forward(Ls, rb))))
     out = list(a_base)
     for leg in range(2):
         out += [Cir[leg][i] - _dot([CiBt[leg][j][i] for j in range(3)], a_base) for i in range(3)]

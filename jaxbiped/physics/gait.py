@@ -92,14 +92,13 @@ def base_in_step(gp: GaitParams, tau, X0, V0):
     c = gcipm_constants(gp)
     w, wf = c.w, c.wf
     a = X0 - c.eta
-    ep = jnp.exp(w * tau)
+    # the exponentials and the sine and cosine, staged: each of the three outputs uses all of them
+    ep, ed, (cs, sn, c3, s3) = stage((jnp.exp(w * tau), jnp.exp(w * (tau - gp.Ts)), _cos13(wf, tau)))
     ch, sh = 0.5 * (ep + 1.0 / ep), 0.5 * (ep - 1.0 / ep)
     hom, homd = a * ch + V0 / w * sh, w * a * sh + V0 * ch
-    cs, sn, c3, s3 = _cos13(wf, tau)
     xs = hom + c.eta1 * cs + c.eta3 * c3
     xsd = homd - wf * (c.eta1 * sn + 3.0 * c.eta3 * s3)
     xsdd = w * w * hom - wf * wf * (c.eta1 * cs + 9.0 * c.eta3 * c3)
-    ed = jnp.exp(w * (tau - gp.Ts))
     chd, shd = 0.5 * (ed + 1.0 / ed), 0.5 * (ed - 1.0 / ed)
     xd_ = hom + c.Delta * chd - c.kap
     xdd_ = homd + w * c.Delta * shd
@@ -127,7 +126,7 @@ def swing_foot(gp: GaitParams, tau):
     SS (tau <= Ts): x = -S cos(wf tau), z = hf/2 (1 - cos(2 wf tau)); DS: (S, 0), at rest.
     """
     wf = jnp.pi / gp.Ts
-    cs, sn = jnp.cos(wf * tau), jnp.sin(wf * tau)
+    cs, sn = stage((jnp.cos(wf * tau), jnp.sin(wf * tau)))  # staged: every output uses them
     c2, s2 = 2.0 * cs * cs - 1.0, 2.0 * sn * cs
     ss = tau <= gp.Ts
     z0 = jnp.zeros_like(cs)
@@ -245,6 +244,7 @@ def walk_reference(gp: GaitParams, t, n_steps, stride: Stride | None = None, t_l
     xs = k * gp.S + sh + X + de * sb - pv * (1.0 - sp)
     vs = Xd + (de * dsb + pv * dsp) / t_b
     acc = Xdd + (de * ddsb + pv * ddsp) / (t_b * t_b)
+    xs, vs, acc = stage((xs, vs, acc))  # the base's state in the step feeds the transitions' six coefficients
     fx, fz, fxd, fzd, fxdd, fzdd = swing_foot(gp, tau)
     # the swing foot: from where it lifted off (prev behind its plan) to delta beyond its plan, over the SS
     sw, dsw, ddsw = smoothstep5(tau / gp.Ts)
@@ -259,7 +259,7 @@ def walk_reference(gp: GaitParams, t, n_steps, stride: Stride | None = None, t_l
     s = jnp.where(before, t0 - t, t - t_end)
     Tr = jnp.where(before, gp.t_start, gp.t_stop)
     rest = xs + 0.5 * rev * vs * Tr
-    u, ud, udd = return_eval(return_coeffs(xs - rest, rev * vs, acc, Tr, 5.0), s, Tr)
+    u, ud, udd = return_eval(stage(return_coeffs(xs - rest, rev * vs, acc, Tr, 5.0)), s, Tr)
     bx = jnp.where(walking, xs, rest + u)
     bxd = jnp.where(walking, vs, rev * ud)
     bxdd = jnp.where(walking, acc, udd)
