@@ -616,6 +616,7 @@ def main(argv=None):
         from jaxbiped import engine  # imports JAX, but creates no backend: XLA_FLAGS still applies
 
         os.environ["XLA_FLAGS"] = engine.cpu_devices_flag()
+        engine.compiler_options()  # JAXBIPED_EMITTERS checked before any work
         if args.command != "bench":  # the benchmark reports cold compile times
             engine.enable_compilation_cache(engine.compilation_cache_dir())
         args.func(args)

@@ -28,19 +28,35 @@ from jaxbiped import metrics, pipeline
 from jaxbiped.errors import UsageError
 
 
-# XLA compile options of every jitted simulation program (per compilation, never the global XLA_FLAGS).
-# The CPU backend's MLIR fusion emitters (XLA's default) compile the step ~30 % slower than the classic
-# emitters and, for the sweep program (parameters as runtime data), run it no faster: measured on the default
-# map (2 cores, float32) compile 8.0 -> 5.7 s, warm-start prefix 5.1 -> 3.4 s, simulation 5.8 -> 5.6 s; the
-# benchmark's table has both settings. All accuracy tests pass either way; outcomes at the fall boundary can
-# differ at round-off level as between chunk sizes (docs/performance.md). The option is a CPU code-generation
-# choice, ignored by other backends. Set JAXBIPED_XLA_DEFAULTS=1 to compile with XLA's defaults instead.
+# XLA compile options of the jitted simulation programs (per compilation, never the global XLA_FLAGS). Two
+# choices of the CPU backend's code generation, by what a program's wall time is made of:
+# * compile-bound programs (a study of seconds of simulation, e.g. the default map: its compile is most of its
+#   wall time) use the classic fusion emitters (``XLA_OPTIONS``): the step compiles in ~12 s instead of ~18 s;
+# * throughput-bound programs (the benchmark, a sweep of at least ``THROUGHPUT_LANE_STEPS`` lane-steps) use
+#   XLA's default, MLIR fusion emitters (``THROUGHPUT_OPTIONS``), which vectorize the step's elementwise
+#   kernels better: the step runs ~1.2x faster in float32, ~1.08x in float64 (docs/performance.md section 17).
+# All accuracy tests pass either way; outcomes at the fall boundary can differ at round-off level, as between
+# chunk sizes (docs/performance.md). The option is a CPU code-generation choice, ignored by other backends.
+# JAXBIPED_EMITTERS=classic or =mlir makes every program use one of them (JAXBIPED_XLA_DEFAULTS=1: mlir).
 XLA_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+THROUGHPUT_OPTIONS = {"xla_cpu_use_fusion_emitters": True}
+THROUGHPUT_LANE_STEPS = 2e8  # ~90 s of simulation on 2 cores: where the faster step repays the longer compile
 
 
-def compiler_options():
-    """The XLA options the package compiles with (``XLA_OPTIONS``; {} if JAXBIPED_XLA_DEFAULTS is set)."""
-    return {} if os.environ.get("JAXBIPED_XLA_DEFAULTS") else dict(XLA_OPTIONS)
+def compiler_options(throughput=False):
+    """The XLA options of a program (a dict): ``XLA_OPTIONS`` for a compile-bound program,
+    ``THROUGHPUT_OPTIONS`` for a throughput-bound one, unless JAXBIPED_EMITTERS (classic, mlir) or
+    JAXBIPED_XLA_DEFAULTS=1 (mlir) chooses for every program."""
+    forced = os.environ.get("JAXBIPED_EMITTERS") or ("mlir" if os.environ.get("JAXBIPED_XLA_DEFAULTS") else "")
+    if forced not in ("", "classic", "mlir"):
+        raise UsageError(f"JAXBIPED_EMITTERS must be classic or mlir, not {forced!r}")
+    mlir = forced == "mlir" or (throughput and forced != "classic")
+    return dict(THROUGHPUT_OPTIONS if mlir else XLA_OPTIONS)
+
+
+def throughput_bound(lane_steps):
+    """Whether a study of ``lane_steps`` lane-steps compiles its program for throughput (``compiler_options``)."""
+    return lane_steps >= THROUGHPUT_LANE_STEPS
 
 
 # A program that runs once and briefly (the warm-start walk: one run) spends most of its time compiling. LLVM's
@@ -49,11 +65,11 @@ def compiler_options():
 QUICK_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
-def jit(fun, quick=False, **kwargs):
-    """``jax.jit`` with the package's compiler options (see ``XLA_OPTIONS``), for top-level programs only
-    (JAX refuses compiler options on a jit nested in another). quick: also ``QUICK_COMPILE``, for a program
-    that runs once and briefly."""
-    options = compiler_options()
+def jit(fun, quick=False, throughput=False, **kwargs):
+    """``jax.jit`` with the package's compiler options (``compiler_options(throughput)``), for top-level
+    programs only (JAX refuses compiler options on a jit nested in another). quick: also ``QUICK_COMPILE``,
+    for a program that runs once and briefly."""
+    options = compiler_options(throughput)
     if quick:
         options.update(QUICK_COMPILE)
     return jax.jit(fun, compiler_options=options or None, **kwargs)
@@ -162,50 +178,54 @@ def padded_batch(n, n_dev):
     return n_dev * nb * bs
 
 
-def _sharded(fn, n_dev, platform=None):
+def _sharded(fn, n_dev, platform=None, throughput=False):
     """The batch function ``fn`` (leading batch axes in and out) jitted and, with n_dev > 1, split over the
     local devices, one share per device. On CPU devices (one per core) each share runs in blocks, as one
     program replicated on the devices (``Replicated``, results on the host); on accelerators (``platform``:
     the local devices' by default) the shares run whole, as one SPMD program whose arguments and results stay
-    on the devices (``shard_map``; also on CPU devices if this JAX lacks what ``Replicated`` needs)."""
+    on the devices (``shard_map``; also on CPU devices if this JAX lacks what ``Replicated`` needs).
+    throughput: compiled for throughput (``compiler_options``)."""
     block = _block_rows(n_dev, platform)
     fn = block_map(fn, block, batched=True)
     if n_dev <= 1:
-        return jit(fn)
+        return jit(fn, throughput=throughput)
     devices = jax.local_devices()[:n_dev]
     if _on_cpu(platform) and _REPLICAS:
-        return Pieces(Replicated(fn, devices), n_dev, block)
+        return Pieces(Replicated(fn, devices, throughput), n_dev, block)
     mesh = Mesh(np.array(devices), ("batch",))
-    return jit(jax.shard_map(fn, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"), check_vma=False))
+    return jit(jax.shard_map(fn, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"), check_vma=False),
+               throughput=throughput)
 
 
-def segment(cfg, n_dev=1):
+def segment(cfg, n_dev=1, throughput=False):
     """(params, states) -> (states after ``cfg.n_steps`` steps, metrics accumulator), batch-last, blocked and
     sharded like ``lanes``, each run frozen at its first fall: the walks of a study that runs in
-    segments with new parameters between them (``study.mfpt``). Cached per (Config, device count)."""
-    key = ("segment", cfg, n_dev)
+    segments with new parameters between them (``study.mfpt``). Cached per (Config, device count,
+    throughput)."""
+    key = ("segment", cfg, n_dev, bool(throughput))
     if key not in _EVAL_CACHE:
         _EVAL_CACHE[key] = _sharded(lambda p, s: pipeline.simulate(cfg, p, s, metrics.observer(),
-                                                                   batch_last=True)[:2], n_dev)
+                                                                   batch_last=True)[:2], n_dev,
+                                    throughput=throughput)
     return _EVAL_CACHE[key]
 
 
-def lanes(cfg, horizon, n_dev=1):
+def lanes(cfg, horizon, n_dev=1, throughput=False):
     """(params, states, carry, i) -> (states, carry): ``cfg.n_steps`` more steps of each lane's run,
     batch-last, sharded over the local devices in blocks (``block_map``); i (lanes,) int32 is each lane's step
     index and carry its metrics observer's carry (``metrics.observer``). A lane whose run fell, diverged or
     reached ``horizon`` steps keeps its carry as it was then; its state goes on to the segment's end
     (``pipeline.simulate(hold=False)``: the pool discards it). The sweep's program (``LanePool`` calls it in
-    segments), so a sweep of any size compiles once per static configuration. Cached per (Config, horizon,
-    device count)."""
-    key = ("lanes", cfg, int(horizon), n_dev)
+    segments), so a sweep of any size compiles once per static configuration. throughput: compiled for
+    throughput (``compiler_options``). Cached per (Config, horizon, device count, throughput)."""
+    key = ("lanes", cfg, int(horizon), n_dev, bool(throughput))
     if key not in _EVAL_CACHE:
         def fn(p, s, c, i):
             s, c, _ = pipeline.simulate(cfg, p, s, metrics.observer(), batch_last=True, carry=c, start=i,
                                         horizon=int(horizon), hold=False)
             return s, c
 
-        _EVAL_CACHE[key] = _sharded(fn, n_dev)
+        _EVAL_CACHE[key] = _sharded(fn, n_dev, throughput=throughput)
     return _EVAL_CACHE[key]
 
 
@@ -391,8 +411,8 @@ class Replicated:
     error). The compiled object answers ``as_text`` and ``cost_analysis`` (of one replica) and has
     ``dispatch``/``finish`` to start several calls before waiting for any."""
 
-    def __init__(self, fn, devices):
-        self.fn, self.devices = fn, list(devices)
+    def __init__(self, fn, devices, throughput=False):
+        self.fn, self.devices, self.throughput = fn, list(devices), throughput
         self.mesh = Mesh(np.array(self.devices), ("batch",))
         self._compiled = {}
 
@@ -431,7 +451,8 @@ class _ReplicatedLowered:
         backend = devices[0].client
         options = compiler.get_compile_options(
             num_replicas=len(devices), num_partitions=1, device_assignment=np.array([[d.id] for d in devices]),
-            env_options_overrides=compiler_options() or None, backend=backend)
+            env_options_overrides=compiler_options(self.rep.throughput) or None,
+            backend=backend)
         options.executable_build_options.use_spmd_partitioning = False
         exe = compiler.compile_or_get_cached(backend, self.lowered.compiler_ir("stablehlo"), np.array(devices),
                                              options, [], xc.DeviceList(tuple(devices)))

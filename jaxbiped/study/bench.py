@@ -39,9 +39,12 @@ executable divided by the batch: the analysis counts a while loop's body once, i
 
 Parameters are runtime data, one value per env, as in a sweep (XLA cannot fold them: with the default
 parameters as compile-time constants the step runs ~1.3x faster, see the ``constant_params`` variant), and the
-programs are compiled with the package's options (``engine.XLA_OPTIONS``).
+programs are compiled with the package's options for a throughput-bound program
+(``engine.compiler_options(throughput=True)``: XLA's MLIR fusion emitters, what a sweep of at least
+``engine.THROUGHPUT_LANE_STEPS`` lane-steps runs; ``emitters`` in the records). The studies' rows run the
+study files as the CLI does (compile-bound: the classic emitters).
 
-The variants (full run; ``VARIANTS`` at batch ``FLAG_BATCH`` float32: XLA's default compile options, a wider
+The variants (full run; ``VARIANTS`` at batch ``FLAG_BATCH`` float32: the classic fusion emitters, a wider
 vector width, the batch sharded over 2 CPU devices, constant parameters, the PD controller as a reference for
 what the walking controller costs) run each in its own process, XLA_FLAGS being read when JAX starts, and are
 timed in ``FLAG_ROUNDS`` interleaved rounds. The package's flags are not changed.
@@ -81,14 +84,14 @@ STUDIES = ("default.toml", "boundary.toml")
 FLAG_ROUNDS = 3
 VWIDTH = "--xla_cpu_prefer_vector_width=512"
 # Variants of the jaxbiped float32 measurement at FLAG_BATCH, each in its own process: (name, extra environment,
-# spec changes). "package" is what the package runs (its compile options, engine.XLA_OPTIONS, parameters as
-# runtime data); the others change one thing.
+# spec changes). "package" is what the package runs for a long sweep (its compile options for throughput,
+# parameters as runtime data); the others change one thing.
 VARIANTS = (
     ("package", {}, {}),
-    ("xla_defaults", {"JAXBIPED_XLA_DEFAULTS": "1"}, {}),
+    ("classic_emitters", {"JAXBIPED_EMITTERS": "classic"}, {}),
     ("vector_width_512", {"XLA_FLAGS": VWIDTH}, {}),
     ("one_cpu_device", {}, {"n_devices": 1}),
-    ("one_cpu_device_xla_defaults", {"JAXBIPED_XLA_DEFAULTS": "1"}, {"n_devices": 1}),
+    ("one_cpu_device_classic", {"JAXBIPED_EMITTERS": "classic"}, {"n_devices": 1}),
     ("constant_params", {}, {"params": "constant"}),
     ("pd_controller", {}, {"controller": "pd"}),
 )
@@ -197,7 +200,7 @@ class _JaxbipedSession:
         window, or with constant parameters a plain vmap."""
         cfg = dataclasses.replace(self.cfg0, n_steps=n_steps)
         if not self.constant:
-            return engine.lanes(cfg, n_steps, n_dev)
+            return engine.lanes(cfg, n_steps, n_dev, throughput=True)
         params, dtype = self.params, self.dtype
 
         def run_c(force, angle, start, s):  # the default parameters as compile-time constants
@@ -205,7 +208,7 @@ class _JaxbipedSession:
                                        duration=jnp.asarray(0.1, dtype))
             return metrics.evaluate(cfg, dataclasses.replace(params, push=push), s)
 
-        return engine.jit(jax.vmap(run_c, (0, 0, 0, None)))
+        return engine.jit(jax.vmap(run_c, (0, 0, 0, None)), throughput=True)
 
     def inputs(self, batch, n_steps):
         """A different push (0-30 N, from behind or in front, 0.1 s) for every env, from the mid-walk state."""
@@ -270,6 +273,7 @@ class _JaxbipedSession:
                    times_s=times, env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu / sum(times),
                    env_steps_per_cpu_s=batch * n_steps * len(times) / cpu, cpu_s=cpu,
                    controller=self.controller, xla_flags=os.environ.get("XLA_FLAGS", ""), n_devices=n_dev,
+                   emitters="mlir" if engine.compiler_options(True)["xla_cpu_use_fusion_emitters"] else "classic",
                    backend=jax.default_backend(), jax_version=jax.__version__,
                    fell_fraction=float(np.mean(np.asarray(m.fell))),
                    diverged_fraction=float(np.mean(np.asarray(m.diverged))),

@@ -256,7 +256,8 @@ class Evaluator:
         cfg = config(spec, all_p)
         self.horizon = cfg.n_steps
         self.seg_cfg = dataclasses.replace(cfg, n_steps=min(SEGMENT_STEPS, cfg.n_steps))
-        fn = engine.lanes(self.seg_cfg, self.horizon, self.n_dev)
+        self.throughput = engine.throughput_bound(spec.n_runs * self.horizon)
+        fn = engine.lanes(self.seg_cfg, self.horizon, self.n_dev, self.throughput)
         self._compiling = None
         if compile_now:
             pool = concurrent.futures.ThreadPoolExecutor(1)

@@ -235,3 +235,19 @@ def test_replicated_runs_each_share_on_its_device_and_loads_from_the_cache(tmp_p
         outs.append(np.load(tmp_path / f"s{k}.npy"))
     assert "cache entries 0" not in r.stdout
     np.testing.assert_array_equal(outs[0], outs[1])
+
+
+def test_compiler_options_follow_the_workload_unless_forced(monkeypatch):
+    monkeypatch.delenv("JAXBIPED_EMITTERS", raising=False)
+    monkeypatch.delenv("JAXBIPED_XLA_DEFAULTS", raising=False)
+    assert engine.compiler_options() == {"xla_cpu_use_fusion_emitters": False}
+    assert engine.compiler_options(throughput=True) == {"xla_cpu_use_fusion_emitters": True}
+    # the default map (3240 walks of 3000 steps) is compile-bound; a study of 10^9 lane-steps is not
+    assert not engine.throughput_bound(3240 * 3000) and engine.throughput_bound(10**9)
+    monkeypatch.setenv("JAXBIPED_EMITTERS", "classic")
+    assert engine.compiler_options(throughput=True) == engine.XLA_OPTIONS
+    monkeypatch.setenv("JAXBIPED_EMITTERS", "mlir")
+    assert engine.compiler_options() == engine.THROUGHPUT_OPTIONS
+    monkeypatch.setenv("JAXBIPED_EMITTERS", "fast")
+    with pytest.raises(UsageError, match="JAXBIPED_EMITTERS"):
+        engine.compiler_options()

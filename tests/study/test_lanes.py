@@ -54,3 +54,28 @@ def test_a_walk_in_the_pool_is_bit_identical_to_the_walk_alone(lanes_spec):
     once = runner._compile_evaluator(engine.lanes(whole, ev.horizon, 1), spec, cols, 12, runner.config(spec))[0]
     one, _ = _pool_run(ev, once, params, states, np.arange(n), 12, 12, 1, ev.horizon)
     np.testing.assert_array_equal(one.astype(float), ref.astype(float))
+
+
+def test_a_throughput_bound_sweep_compiles_for_throughput_with_the_same_outcomes(lanes_spec, monkeypatch):
+    """A sweep of at least engine.THROUGHPUT_LANE_STEPS lane-steps compiles its program with
+    engine.THROUGHPUT_OPTIONS (the MLIR fusion emitters): another code generation of the same arithmetic, so
+    the same outcomes and margins to round-off."""
+    spec = specs.load_spec(lanes_spec)
+    cols = specs.point_table(spec)
+    all_p = runner.check(spec, cols)
+    res = {}
+    for big in (False, True):
+        monkeypatch.setattr(engine, "THROUGHPUT_LANE_STEPS", 1 if big else 1e18)
+        ev = runner.Evaluator(spec, cols, all_p, progress=False)
+        assert ev.throughput is big
+        assert ("lanes", ev.seg_cfg, ev.horizon, ev.n_dev, big) in engine._EVAL_CACHE
+        got = {}
+        ev.run(cols, [slice(0, 12), slice(12, 24)], lambda k, m: got.update({k: m}))
+        res[big] = {m: np.concatenate([got[0][m], got[1][m]]) for m in runner.FIELDS}
+    assert res[False]["fell"].any() and not res[False]["fell"].all()
+    np.testing.assert_array_equal(res[True]["fell"], res[False]["fell"])
+    # the walks that stand keep their margins to round-off; a falling walk's last instants are chaotic, so its
+    # fall time agrees to a few steps (its margin, taken in those instants, to a millimetre or so)
+    stood = ~res[False]["fell"]
+    np.testing.assert_allclose(res[True]["t_fall"][~stood], res[False]["t_fall"][~stood], atol=0.01)
+    np.testing.assert_allclose(res[True]["min_margin_m"][stood], res[False]["min_margin_m"][stood], atol=1e-4)
