@@ -103,9 +103,9 @@ def project(w_d, rows, weights=(1.0, 1.0, 1.0), tol=None, metric_inv=None):
     r = A w_d - b, and cost lam . r_S. Every row's value at that w is r_j - sum_{i in S} G_ji lam_i with the
     rows' Gram matrix G = A M^-1 A^T, so G, r and M^-1 A^T are formed once for all sets and w only for the
     chosen one (docs/controller.md section 8). The levels are staged (``algebra.stage``): the rows and the
-    metric; G, r and M^-1 A^T;
-    the sets' determinants; their multipliers; their costs; the chosen multipliers. Each is then computed once
-    instead of once per value of the next level that uses it (docs/performance.md section 17)."""
+    metric; G, r and M^-1 A^T; the sets' determinants; their multipliers; their costs; the chosen set; its
+    multipliers. Each is then computed once instead of once per value of the next level that uses it
+    (docs/performance.md section 17)."""
     if metric_inv is None:
         metric_inv = [[1.0 / weights[i] if i == j else 0.0 for j in range(3)] for i in range(3)]
     if tol is None:
@@ -131,16 +131,21 @@ def project(w_d, rows, weights=(1.0, 1.0, 1.0), tol=None, metric_inv=None):
         ok = functools.reduce(jnp.maximum, slack) <= tol
         costs.append(jnp.where(ok, alg.dot(lam, [r[i] for i in S]), jnp.inf))
     costs = alg.stage(costs)
-    best_lam = [0.0] * n  # the empty set: w_d itself, feasible iff every r_i <= tol
+    # the first set of least cost (0: the empty set, w_d itself, feasible iff every r_i <= tol), then its
+    # multipliers (0 for the rows not in it)
+    best = best_k = jnp.zeros_like(r[0])  # (strongly typed, so that they are staged)
     best_cost = jnp.where(functools.reduce(jnp.maximum, r) <= tol, 0.0, jnp.inf)
-    best_k = 0.0
-    for S, lam, cost in zip(sets, lams, costs):
+    for m, (S, cost) in enumerate(zip(sets, costs)):
         better = cost < best_cost
-        lam_full = [lam[S.index(j)] if j in S else 0.0 for j in range(n)]
-        best_lam = [jnp.where(better, a, b) for a, b in zip(lam_full, best_lam)]
+        best = jnp.where(better, float(m + 1), best)
         best_cost = jnp.where(better, cost, best_cost)
         best_k = jnp.where(better, float(len(S)), best_k)
-    best_lam, best_k = alg.stage((best_lam, best_k))
+    best, best_k = alg.stage((best, best_k))
+    best_lam = [0.0] * n
+    for m, (S, lam) in enumerate(zip(sets, lams)):
+        for i, j in enumerate(S):
+            best_lam[j] = jnp.where(best == float(m + 1), lam[i], best_lam[j])
+    best_lam = alg.stage(best_lam)
     w = [w_d[k] - alg.dot([MiA[i][k] for i in range(n)], best_lam) for k in range(3)]
     return w, best_k
 
