@@ -103,6 +103,11 @@ def require_x64(dtype):
 # not a power of two (``block_shape``) 384 [352] 2.02 M, 544 [544] 2.00 M, 704 [704] 2.06 M, 1100 [1056] 2.02 M:
 # past ~350 rows the size hardly matters. float64: 384 [352] 1.12-1.22 M.
 BLOCK = 384
+# The block of a throughput-bound program (``compiler_options``: the MLIR emitters, whose faster kernels make
+# a block's fixed per-kernel cost count more), by dtype: measured in one process, batch 4096 on 2 devices,
+# against 384: float32 704 1.058x, 1056 1.040x, 2048 0.943x; float64 704 0.934x, 256 0.914x
+# (docs/performance.md section 17).
+THROUGHPUT_BLOCK = {"float32": 704, "float64": 384}
 # Rows per block are rounded up to a multiple of this where that pads by at most 1/8: XLA's CPU loops then
 # have no remainder, and each of the step's ~270 kernels compiles to a vector loop alone, without the
 # vectorized epilogue and scalar remainder loops LLVM emits for an odd trip count. Measured on the default
@@ -163,29 +168,32 @@ def _on_cpu(platform=None):
     return (platform or jax.local_devices()[0].platform) == "cpu"
 
 
-def _block_rows(n_dev, platform=None):
+def _block_rows(n_dev, platform=None, throughput=False, dtype="float32"):
     # Blocks only with one CPU device per core: a single device spreads every kernel over all cores, and blocks
     # of 512 make those kernels too small (measured, batch 4096 float32 on one device: 1.10 M unblocked, 0.94 M
     # in blocks); an accelerator runs its whole share at once.
-    return BLOCK if n_dev > 1 and _on_cpu(platform) else UNBLOCKED
+    if not (n_dev > 1 and _on_cpu(platform)):
+        return UNBLOCKED
+    return THROUGHPUT_BLOCK.get(np.dtype(dtype).name, BLOCK) if throughput else BLOCK
 
 
-def padded_batch(n, n_dev):
+def padded_batch(n, n_dev, throughput=False, dtype="float32"):
     """The batch n runs are padded to before a sharded program of ``n_dev`` devices runs them: a whole
     number of equal per-device shares, each a whole number of aligned blocks (``block_shape``), so that the
-    program itself pads nothing (padding inside it cost ~0.2 s of compile)."""
-    nb, bs = block_shape(-(-n // n_dev), _block_rows(n_dev))
+    program itself pads nothing (padding inside it cost ~0.2 s of compile). throughput, dtype: the program's
+    (``lanes``, ``segment``)."""
+    nb, bs = block_shape(-(-n // n_dev), _block_rows(n_dev, None, throughput, dtype))
     return n_dev * nb * bs
 
 
-def _sharded(fn, n_dev, platform=None, throughput=False):
+def _sharded(fn, n_dev, platform=None, throughput=False, dtype="float32"):
     """The batch function ``fn`` (leading batch axes in and out) jitted and, with n_dev > 1, split over the
     local devices, one share per device. On CPU devices (one per core) each share runs in blocks, as one
     program replicated on the devices (``Replicated``, results on the host); on accelerators (``platform``:
     the local devices' by default) the shares run whole, as one SPMD program whose arguments and results stay
     on the devices (``shard_map``; also on CPU devices if this JAX lacks what ``Replicated`` needs).
-    throughput: compiled for throughput (``compiler_options``)."""
-    block = _block_rows(n_dev, platform)
+    throughput: compiled for throughput (``compiler_options``), in blocks for ``dtype`` (``THROUGHPUT_BLOCK``)."""
+    block = _block_rows(n_dev, platform, throughput, dtype)
     fn = block_map(fn, block, batched=True)
     if n_dev <= 1:
         return jit(fn, throughput=throughput)
@@ -197,44 +205,45 @@ def _sharded(fn, n_dev, platform=None, throughput=False):
                throughput=throughput)
 
 
-def segment(cfg, n_dev=1, throughput=False):
+def segment(cfg, n_dev=1, throughput=False, dtype="float32"):
     """(params, states) -> (states after ``cfg.n_steps`` steps, metrics accumulator), batch-last, blocked and
     sharded like ``lanes``, each run frozen at its first fall: the walks of a study that runs in
-    segments with new parameters between them (``study.mfpt``). Cached per (Config, device count,
-    throughput)."""
-    key = ("segment", cfg, n_dev, bool(throughput))
+    segments with new parameters between them (``study.mfpt``). throughput, dtype: as for ``lanes``. Cached per
+    (Config, device count, throughput, dtype)."""
+    key = ("segment", cfg, n_dev, bool(throughput), np.dtype(dtype).name)
     if key not in _EVAL_CACHE:
         _EVAL_CACHE[key] = _sharded(lambda p, s: pipeline.simulate(cfg, p, s, metrics.observer(),
                                                                    batch_last=True)[:2], n_dev,
-                                    throughput=throughput)
+                                    throughput=throughput, dtype=dtype)
     return _EVAL_CACHE[key]
 
 
-def lanes(cfg, horizon, n_dev=1, throughput=False):
+def lanes(cfg, horizon, n_dev=1, throughput=False, dtype="float32"):
     """(params, states, carry, i) -> (states, carry): ``cfg.n_steps`` more steps of each lane's run,
     batch-last, sharded over the local devices in blocks (``block_map``); i (lanes,) int32 is each lane's step
     index and carry its metrics observer's carry (``metrics.observer``). A lane whose run fell, diverged or
     reached ``horizon`` steps keeps its carry as it was then; its state goes on to the segment's end
     (``pipeline.simulate(hold=False)``: the pool discards it). The sweep's program (``LanePool`` calls it in
     segments), so a sweep of any size compiles once per static configuration. throughput: compiled for
-    throughput (``compiler_options``). Cached per (Config, horizon, device count, throughput)."""
-    key = ("lanes", cfg, int(horizon), n_dev, bool(throughput))
+    throughput (``compiler_options``), in blocks for the runs' ``dtype`` (``THROUGHPUT_BLOCK``). Cached per
+    (Config, horizon, device count, throughput, dtype)."""
+    key = ("lanes", cfg, int(horizon), n_dev, bool(throughput), np.dtype(dtype).name)
     if key not in _EVAL_CACHE:
         def fn(p, s, c, i):
             s, c, _ = pipeline.simulate(cfg, p, s, metrics.observer(), batch_last=True, carry=c, start=i,
                                         horizon=int(horizon), hold=False)
             return s, c
 
-        _EVAL_CACHE[key] = _sharded(fn, n_dev, throughput=throughput)
+        _EVAL_CACHE[key] = _sharded(fn, n_dev, throughput=throughput, dtype=dtype)
     return _EVAL_CACHE[key]
 
 
-def lane_shape(n, n_dev):
+def lane_shape(n, n_dev, throughput=False, dtype="float32"):
     """(lanes per call, calls in the pool) of lane compaction for chunks of n runs on n_dev devices: a call
     runs one aligned block per device (``block_shape``), and the pool holds as many
     blocks as one padded chunk (``padded_batch``). On one device (a single CPU device, or a GPU) a call is the
     whole padded chunk."""
-    nb, bs = block_shape(-(-n // n_dev), _block_rows(n_dev))
+    nb, bs = block_shape(-(-n // n_dev), _block_rows(n_dev, None, throughput, dtype))
     return n_dev * bs, nb
 
 

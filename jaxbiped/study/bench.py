@@ -196,11 +196,11 @@ class _JaxbipedSession:
 
     def build(self, n_steps, n_dev):
         """The program timed: the sweep's own segment program (``engine.lanes``: every parameter runtime data,
-        one value per env, sharded over the devices in blocks of engine.BLOCK), here one segment of the whole
-        window, or with constant parameters a plain vmap."""
+        one value per env, sharded over the devices in blocks of engine.THROUGHPUT_BLOCK), compiled for throughput
+        as a long sweep's is, here one segment of the whole window, or with constant parameters a plain vmap."""
         cfg = dataclasses.replace(self.cfg0, n_steps=n_steps)
         if not self.constant:
-            return engine.lanes(cfg, n_steps, n_dev, throughput=True)
+            return engine.lanes(cfg, n_steps, n_dev, throughput=True, dtype=self.dtype_name)
         params, dtype = self.params, self.dtype
 
         def run_c(force, angle, start, s):  # the default parameters as compile-time constants
@@ -280,9 +280,10 @@ class _JaxbipedSession:
                    experiment=self.spec.get("experiment", "main"), loadavg_1m=_loadavg())
         # XLA's cost analysis counts a while loop's body once (not times its trip count): per env-step = / batch.
         # The program is sharded (the analysis is per device) and runs a device's share in blocks of at most
-        # engine.BLOCK runs (a loop whose body, one block, is also counted once): per env-step = / block rows.
+        # engine.THROUGHPUT_BLOCK runs (a loop whose body, one block, is also counted once): per env-step = / rows.
         # blocks as engine.lanes runs them (CPU devices only)
-        rows = engine.block_shape(batch // n_dev, engine.UNBLOCKED if self.constant else engine._block_rows(n_dev))[1]
+        rows = engine.block_shape(batch // n_dev, engine.UNBLOCKED if self.constant
+                                  else engine._block_rows(n_dev, None, True, self.dtype_name))[1]
         loop = " while(" in compiled.as_text()
         rec.update({f"hlo_{k}_per_env_step": v for k, v in _cost(compiled, rows * (1 if loop else n_steps)).items()})
         _log(f"  jaxbiped {self.dtype_name:7s} batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "

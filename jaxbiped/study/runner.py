@@ -251,13 +251,13 @@ class Evaluator:
     def __init__(self, spec: Spec, cols, all_p, n_devices=None, compile_now=True, progress=True):
         self.spec, self.progress = spec, progress
         self.n_dev = len(jax.local_devices()) if n_devices is None else n_devices
-        self.piece, self.n_pieces = engine.lane_shape(spec.chunk_size, self.n_dev)
         self.warm = spec.warm_start > 0
         cfg = config(spec, all_p)
         self.horizon = cfg.n_steps
         self.seg_cfg = dataclasses.replace(cfg, n_steps=min(SEGMENT_STEPS, cfg.n_steps))
-        self.throughput = engine.throughput_bound(spec.n_runs * self.horizon)
-        fn = engine.lanes(self.seg_cfg, self.horizon, self.n_dev, self.throughput)
+        self.throughput = engine.throughput_bound(spec.n_runs * self.horizon)  # static for the whole sweep
+        self.piece, self.n_pieces = engine.lane_shape(spec.chunk_size, self.n_dev, self.throughput, spec.dtype)
+        fn = engine.lanes(self.seg_cfg, self.horizon, self.n_dev, self.throughput, spec.dtype)
         self._compiling = None
         if compile_now:
             pool = concurrent.futures.ThreadPoolExecutor(1)

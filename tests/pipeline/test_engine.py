@@ -244,6 +244,10 @@ def test_compiler_options_follow_the_workload_unless_forced(monkeypatch):
     assert engine.compiler_options(throughput=True) == {"xla_cpu_use_fusion_emitters": True}
     # the default map (3240 walks of 3000 steps) is compile-bound; a study of 10^9 lane-steps is not
     assert not engine.throughput_bound(3240 * 3000) and engine.throughput_bound(10**9)
+    # a throughput-bound program's blocks follow its dtype (CPU devices); a compile-bound one's do not
+    assert engine.lane_shape(4096, 2, True, "float32") == (1408, 3)
+    assert engine.lane_shape(4096, 2, True, "float64") == engine.lane_shape(4096, 2) == (704, 6)
+    assert engine.padded_batch(4096, 2, True, "float32") == 4224 and engine.padded_batch(4096, 2) == 4224
     monkeypatch.setenv("JAXBIPED_EMITTERS", "classic")
     assert engine.compiler_options(throughput=True) == engine.XLA_OPTIONS
     monkeypatch.setenv("JAXBIPED_EMITTERS", "mlir")

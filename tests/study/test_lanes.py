@@ -68,7 +68,7 @@ def test_a_throughput_bound_sweep_compiles_for_throughput_with_the_same_outcomes
         monkeypatch.setattr(engine, "THROUGHPUT_LANE_STEPS", 1 if big else 1e18)
         ev = runner.Evaluator(spec, cols, all_p, progress=False)
         assert ev.throughput is big
-        assert ("lanes", ev.seg_cfg, ev.horizon, ev.n_dev, big) in engine._EVAL_CACHE
+        assert ("lanes", ev.seg_cfg, ev.horizon, ev.n_dev, big, "float32") in engine._EVAL_CACHE
         got = {}
         ev.run(cols, [slice(0, 12), slice(12, 24)], lambda k, m: got.update({k: m}))
         res[big] = {m: np.concatenate([got[0][m], got[1][m]]) for m in runner.FIELDS}
