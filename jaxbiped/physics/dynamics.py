@@ -51,9 +51,6 @@ class Blocks(NamedTuple):
     b_leg: jnp.ndarray
 
 
-_STAGE_PTS = True
-
-
 def blocks_s(robot: Robot, q, qd, legs=None) -> Blocks:
     """Mass-matrix blocks and bias forces at (q, qd), each (9,) [m, m, rad] / per second.
 
@@ -72,7 +69,7 @@ def blocks_s(robot: Robot, q, qd, legs=None) -> Blocks:
             js = leg["joints"][s + 1]
             J = kin_.point_jacobian_scalars(leg, s, (js[0] + off[0], js[1] + off[1]))  # rows (Jx, Jz) of 6
             pts.append((J, kin_.point_vp_accel_scalars(leg, s, off)))
-    pts = stage(pts) if _STAGE_PTS else pts
+    pts = stage(pts)  # each segment's Jacobian and acceleration entries feed many of the sums' entries
     for li, leg in enumerate(legs):
         M6 = [[0.0] * 6 for _ in range(6)]
         b6 = [0.0] * 6
