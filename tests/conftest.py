@@ -9,8 +9,9 @@ import textwrap
 
 from jaxbiped.engine import XLA_OPTIONS  # noqa: E402  (imports JAX, creates no backend)
 
-# The package compiles its programs with XLA_OPTIONS (engine.jit); the tests' own jax.jit programs get the
-# same options as flags (a third less compile time than XLA's defaults). The tests also compile with LLVM's
+# The package compiles its compile-bound programs with XLA_OPTIONS (engine.compiler_options; throughput-bound
+# ones with THROUGHPUT_OPTIONS, per compilation, which overrides these flags); the tests' own jax.jit programs
+# get XLA_OPTIONS as flags (a third less compile time than XLA's defaults). The tests also compile with LLVM's
 # optimizations off (xla_backend_optimization_level=0) and without its expensive passes: most of the suite's
 # time is XLA compiling programs that then run for a second or less, and at level 0 they compile in about half
 # the time and run about 3x slower (measured: suite 24 -> 15 minutes on 2 cores, docs/performance.md
