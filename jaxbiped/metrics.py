@@ -126,9 +126,10 @@ def fall_test(params, out, scale=1.0):
     q, qd = out.q, out.qd
     finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
     diverged = ~finite | (jnp.max(jnp.abs(jnp.where(finite, qd, 0.0))) > DIVERGE_QD)
-    tilt = jnp.max(jnp.where(loaded(out.fz, params.robot), jnp.abs(out.sole_angle), 0.0))
-    fell = ((jnp.abs(q[1] - params.gait.Hz) > scale * FALL_DZ) | (jnp.abs(q[2]) > scale * FALL_PITCH)
-            | (tilt > scale * FALL_TILT))
+    # |sole angle| > scale FALL_TILT, as the angle's cosine below the threshold's (cos falls on [0, pi]; a
+    # threshold of pi or more is never reached): the same test without an arc tangent per foot and step
+    tilted = jnp.any(loaded(out.fz, params.robot) & (out.sole_cos < jnp.cos(jnp.minimum(scale * FALL_TILT, jnp.pi))))
+    fell = ((jnp.abs(q[1] - params.gait.Hz) > scale * FALL_DZ) | (jnp.abs(q[2]) > scale * FALL_PITCH) | tilted)
     return fell & ~diverged, diverged
 
 

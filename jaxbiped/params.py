@@ -615,7 +615,8 @@ class StepOut(NamedTuple):
     t: (); q, qd: (9,); tau: (6,) [N m]; wrench: (2, 3) per-foot (F_x, F_z, M_y) about the foot reference
     point; zmp: () ZMP x of both feet [m]; zmp_feet: (2,); fz: (2,) vertical force per foot [N];
     f_push: (2,) [N]; sole_x: (2,) x of each sole's centre [m]; sole_angle: (2,) each sole's angle to the
-    horizontal, toe up positive [rad]; cmd: the walking controller's reference and command.
+    horizontal, toe up positive [rad]; sole_cos: (2,) its cosine (what ``metrics.fall_test`` compares);
+    cmd: the walking controller's reference and command.
     """
 
     t: jax.Array
@@ -629,5 +630,6 @@ class StepOut(NamedTuple):
     f_push: jax.Array
     sole_x: jax.Array
     sole_angle: jax.Array
+    sole_cos: jax.Array
     cmd: WalkCommand
 

@@ -148,7 +148,7 @@ def _control(cfg, p, s, legs, blk, feet, ground, trailing):
 
 def _out(s, ctl, ground, f_push):
     return StepOut(s.t, s.q, s.qd, ctl.tau, ground.wrench, ground.zmp, ground.zmp_feet, ground.fz,
-                   jnp.stack(f_push), ground.sole_x, ground.sole_angle, ctl.cmd)
+                   jnp.stack(f_push), ground.sole_x, ground.sole_angle, ground.sole_cos, ctl.cmd)
 
 
 @functools.partial(jax.jit, static_argnums=0)

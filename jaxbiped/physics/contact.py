@@ -309,7 +309,8 @@ class ContactMeasurement(NamedTuple):
     wrenches [leg] = (F_x, F_z, M_y) about the reference points (scalars) [N, N m]; Q: [leg][6] local
     generalized forces of the contact; wrench: W as an array (2, 3); zmp: () ZMP x of both feet [m];
     zmp_feet: (2,) each foot's; fz_total: () [N]; fz: (2,) per foot [N]; sole_x: (2,) x of each sole's centre
-    [m]; sole_angle: (2,) each sole's angle to the horizontal, toe up positive [rad]."""
+    [m]; sole_angle: (2,) each sole's angle to the horizontal, toe up positive [rad]; sole_cos: (2,) its
+    cosine (what the fall test compares, without the angle's arc tangent: docs/metrics.md section 1)."""
 
     pts: ContactPoints
     R: list
@@ -323,6 +324,7 @@ class ContactMeasurement(NamedTuple):
     fz: jnp.ndarray
     sole_x: jnp.ndarray
     sole_angle: jnp.ndarray
+    sole_cos: jnp.ndarray
 
 
 def measure(ground: Ground, robot: Robot, q, legs, feet, anchor, n: int, terrain=True) -> ContactMeasurement:
@@ -349,8 +351,11 @@ def readings(q, pts: ContactPoints, R, f) -> ContactMeasurement:
     x_zmp, x_feet, fz_tot, fz = zmp(pts, f)
     sole_x = jnp.stack([sum(pts.p[leg][i][0] for i in range(n)) / n for leg in range(2)])  # evenly spaced points
     heel, toe = [pts.p[leg][0] for leg in range(2)], [pts.p[leg][-1] for leg in range(2)]
-    sole_angle = jnp.stack([jnp.arctan2(toe[leg][1] - heel[leg][1], toe[leg][0] - heel[leg][0]) for leg in range(2)])
-    return ContactMeasurement(pts, R, None, W, None, wrench, x_zmp, x_feet, fz_tot, fz, sole_x, sole_angle)
+    d = [(toe[leg][0] - heel[leg][0], toe[leg][1] - heel[leg][1]) for leg in range(2)]  # heel to toe
+    sole_angle = jnp.stack([jnp.arctan2(dz, dx) for dx, dz in d])
+    sole_cos = jnp.stack([dx / jnp.sqrt(dx * dx + dz * dz) for dx, dz in d])
+    return ContactMeasurement(pts, R, None, W, None, wrench, x_zmp, x_feet, fz_tot, fz, sole_x, sole_angle,
+                              sole_cos)
 
 
 def damping(feet, m: ContactMeasurement):

@@ -20,7 +20,7 @@ def _out(params, t=2.0, z=None, pitch=0.0, fz=(70.0, 70.0), sole_x=(0.0, 0.1), s
     return StepOut(jnp.asarray(t), jnp.asarray(q), jnp.zeros(9) if qd is None else jnp.asarray(qd),
                    jnp.zeros(6) if tau is None else jnp.asarray(tau),
                    jnp.zeros((2, 3)), jnp.asarray(zmp), jnp.zeros(2), jnp.asarray(fz), jnp.zeros(2),
-                   jnp.asarray(sole_x), jnp.asarray(sole_angle), cmd)
+                   jnp.asarray(sole_x), jnp.asarray(sole_angle), jnp.cos(jnp.asarray(sole_angle)), cmd)
 
 
 def _fall(params, **kw):
