@@ -177,12 +177,11 @@ def _block_rows(n_dev, platform=None, throughput=False, dtype="float32"):
     return THROUGHPUT_BLOCK.get(np.dtype(dtype).name, BLOCK) if throughput else BLOCK
 
 
-def padded_batch(n, n_dev, throughput=False, dtype="float32"):
-    """The batch n runs are padded to before a sharded program of ``n_dev`` devices runs them: a whole
-    number of equal per-device shares, each a whole number of aligned blocks (``block_shape``), so that the
-    program itself pads nothing (padding inside it cost ~0.2 s of compile). throughput, dtype: the program's
-    (``lanes``, ``segment``)."""
-    nb, bs = block_shape(-(-n // n_dev), _block_rows(n_dev, None, throughput, dtype))
+def padded_batch(n, n_dev):
+    """The batch n runs are padded to before a sharded program of ``n_dev`` devices runs them (``segment``):
+    a whole number of equal per-device shares, each a whole number of aligned blocks (``block_shape``), so
+    that the program itself pads nothing (padding inside it cost ~0.2 s of compile)."""
+    nb, bs = block_shape(-(-n // n_dev), _block_rows(n_dev))
     return n_dev * nb * bs
 
 
@@ -205,16 +204,15 @@ def _sharded(fn, n_dev, platform=None, throughput=False, dtype="float32"):
                throughput=throughput)
 
 
-def segment(cfg, n_dev=1, throughput=False, dtype="float32"):
+def segment(cfg, n_dev=1):
     """(params, states) -> (states after ``cfg.n_steps`` steps, metrics accumulator), batch-last, blocked and
     sharded like ``lanes``, each run frozen at its first fall: the walks of a study that runs in
-    segments with new parameters between them (``study.mfpt``). throughput, dtype: as for ``lanes``. Cached per
-    (Config, device count, throughput, dtype)."""
-    key = ("segment", cfg, n_dev, bool(throughput), np.dtype(dtype).name)
+    segments with new parameters between them (``study.mfpt``; compile-bound, ``compiler_options``). Cached
+    per (Config, device count)."""
+    key = ("segment", cfg, n_dev)
     if key not in _EVAL_CACHE:
         _EVAL_CACHE[key] = _sharded(lambda p, s: pipeline.simulate(cfg, p, s, metrics.observer(),
-                                                                   batch_last=True)[:2], n_dev,
-                                    throughput=throughput, dtype=dtype)
+                                                                   batch_last=True)[:2], n_dev)
     return _EVAL_CACHE[key]
 
 

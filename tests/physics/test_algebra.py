@@ -61,3 +61,23 @@ def test_gram_outer_and_sym_add_match_numpy():
     np.testing.assert_allclose([float(x) for x in alg.matvec_t(rows, [jnp.asarray(2.0), jnp.asarray(-1.0)])],
                                J.T @ [2.0, -1.0], rtol=1e-12)
     assert alg.outer([0, 1], [1, 1], inertia)[0][0] == 0.0  # structural zeros stay Python numbers (no flop)
+
+
+def test_stage_groups_evenly_stacks_a_repeated_leaf_once_and_where_keeps_shared_constants():
+    """9 leaves of one shape stage as 5 + 4 (no lone leaf); a leaf the tree holds twice comes back as one
+    value in both places; alg.where keeps a Python number both branches share and selects everything else."""
+    x = [jnp.full(3, i, jnp.float32) for i in range(9)]
+    jaxpr = jax.make_jaxpr(lambda v: alg.stage(v))(x)
+    sizes = sorted(e.outvars[0].aval.shape[0] for e in jaxpr.eqns if e.primitive.name == "optimization_barrier")
+    assert sizes == [4, 5]
+    sym = jax.jit(lambda a, b: alg.stage([[a, b], [b, a * 2.0]]))(jnp.ones(2), jnp.arange(2.0))
+    np.testing.assert_array_equal(sym[0][1], [0.0, 1.0])
+    np.testing.assert_array_equal(sym[1][0], sym[0][1])
+    np.testing.assert_array_equal(sym[1][1], [2.0, 2.0])
+    n_stacked = [e.outvars[0].aval.shape[0] for e in jax.make_jaxpr(
+        lambda a, b: alg.stage([[a, b], [b, a * 2.0]]))(jnp.ones(2), jnp.arange(2.0)).eqns
+        if e.primitive.name == "optimization_barrier"]
+    assert n_stacked == [3]  # a, b, 2a: b once
+    c = jnp.array([True, False])
+    assert alg.where(c, 1.0, 1.0) == 1.0 and isinstance(alg.where(c, 0.0, 0.0), float)
+    np.testing.assert_array_equal(alg.where(c, [2.0, 1.0], [3.0, 1.0])[0], [2.0, 3.0])

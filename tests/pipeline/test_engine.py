@@ -247,7 +247,6 @@ def test_compiler_options_follow_the_workload_unless_forced(monkeypatch):
     # a throughput-bound program's blocks follow its dtype (CPU devices); a compile-bound one's do not
     assert engine.lane_shape(4096, 2, True, "float32") == (1408, 3)
     assert engine.lane_shape(4096, 2, True, "float64") == engine.lane_shape(4096, 2) == (704, 6)
-    assert engine.padded_batch(4096, 2, True, "float32") == 4224 and engine.padded_batch(4096, 2) == 4224
     monkeypatch.setenv("JAXBIPED_EMITTERS", "classic")
     assert engine.compiler_options(throughput=True) == engine.XLA_OPTIONS
     monkeypatch.setenv("JAXBIPED_EMITTERS", "mlir")
