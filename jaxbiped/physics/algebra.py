@@ -13,10 +13,12 @@ recomputed the whole mass matrix (measured: forward dynamics 6.3k -> 3.9k HLO fl
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 # Leaves per stacked group in ``stage``: XLA fuses the producers of a stack of a few leaves into the stack's
@@ -235,3 +237,137 @@ def factor3(A, det_floor=None):
     c21 = a[0][2] * a[1][0] - a[0][0] * a[1][2]
     c22 = a[0][0] * a[1][1] - a[0][1] * a[1][0]
     return Factor3([[c00, c01, c02], [c10, c11, c12], [c20, c21, c22]], inv_det)
+
+
+# ------------------------------------------------------------------------- elementary functions, vectorized
+# XLA's CPU backend evaluates sin, cos, exp and log one element at a time (measured per element, float32:
+# sin + cos 7.2 ns, float64 18 ns), while the arithmetic below vectorizes like the rest of the step (float32
+# sin + cos 1.2 ns, float64 2.4-3.6 ns). Each is the textbook method (docs/physics.md section 11): reduce the
+# argument by a multiple of pi/2 or ln 2 split in parts, then a truncated series whose remainder is below
+# half an ulp on the reduced interval. Accuracy against numpy's float64 functions: at most 2.5 ulp in float32,
+# 2 ulp in float64 (tests/physics/test_algebra.py). Derivatives are the analytic ones (``jax.custom_jvp``).
+
+def _split(value, dtype, bits):
+    """``value`` (a decimal string) as hi + mid + lo in ``dtype``, hi and mid with ``bits`` significant bits,
+    so that k hi and k mid are exact for integers |k| < 2^(mantissa bits - bits)."""
+    from decimal import Decimal, getcontext
+
+    getcontext().prec = 60
+    rest, parts = Decimal(value), []
+    for _ in range(2):
+        m, e = np.frexp(float(rest))
+        part = float(np.ldexp(np.trunc(m * 2.0 ** bits), e - bits))
+        parts.append(part)
+        rest -= Decimal(part)
+    parts.append(float(dtype(float(rest))))
+    return tuple(parts)
+
+
+_PI_2 = "1.57079632679489661923132169163975144209858469968755291"
+_LN2 = "0.693147180559945309417232121458176568075500134360255254"
+_LOG2E, _SQRT2 = 1.0 / math.log(2.0), math.sqrt(2.0)  # Python floats: weakly typed in any dtype
+# per dtype: (parts of pi/2, parts of ln 2, Taylor terms of sin, of cos, of exp, atanh terms of log,
+#             mantissa bits, exponent bias, integer type, exp's clamp (lo, hi))
+_ELEM = {
+    "float32": (_split(_PI_2, np.float32, 12), _split(_LN2, np.float32, 16), 5, 6, 8, 5, 23, 127, jnp.int32,
+                (-104.0, 89.0)),
+    "float64": (_split(_PI_2, np.float64, 33), _split(_LN2, np.float64, 32), 9, 9, 14, 10, 52, 1023, jnp.int64,
+                (-746.0, 710.0)),
+}
+
+
+def _elem(x):
+    name = jnp.result_type(x).name
+    if name not in _ELEM:
+        raise TypeError(f"algebra: elementary functions take float32 or float64, not {name}")
+    return _ELEM[name]
+
+
+def _horner(z, coeffs):
+    """sum_i coeffs[i] z^i (coeffs: Python numbers)."""
+    acc = coeffs[-1]
+    for c in coeffs[-2::-1]:
+        acc = acc * z + c
+    return acc
+
+
+@jax.custom_jvp
+def sincos(x):
+    """(sin x, cos x) of an array x [rad] (float32 or float64), vectorized (docs/physics.md section 11).
+    x = k pi/2 + r with |r| <= pi/4 (pi/2 in three parts: the reduction's first product is exact for
+    |x| < ~6e3 rad in float32 and ~1.6e6 rad in float64, and larger arguments lose accuracy gradually), then
+    the Taylor series of sin r and cos r and the quadrant k mod 4. NaN or infinite x gives NaN."""
+    (h, m, lo), _, ns, nc, *_ = _elem(x)
+    x = jnp.asarray(x)
+    k = jnp.round(x * (2.0 / np.pi))
+    r = ((x - k * h) - k * m) - k * lo  # x - k h exact (|k| within hi's spare bits)
+    z = r * r
+    s = r * _horner(z, [(-1.0) ** j / math.factorial(2 * j + 1) for j in range(ns)])
+    c = _horner(z, [(-1.0) ** j / math.factorial(2 * j) for j in range(nc)])
+    q = k - 4.0 * jnp.floor(0.25 * k)  # k mod 4, in 0..3
+    swap = (q == 1.0) | (q == 3.0)
+    sn, cn = jnp.where(swap, c, s), jnp.where(swap, s, c)
+    return jnp.where(q >= 2.0, -sn, sn), jnp.where((q == 1.0) | (q == 2.0), -cn, cn)
+
+
+@sincos.defjvp
+def _sincos_jvp(primals, tangents):
+    s, c = sincos(primals[0])
+    return (s, c), (c * tangents[0], -s * tangents[0])
+
+
+def _pow2(k, dtype):
+    """2^k for integer-valued float arrays k with |k| <= the exponent bias, built from its bits."""
+    *_, mant, bias, itype, _ = _elem(jnp.zeros((), dtype))
+    bits = jax.lax.shift_left(k.astype(itype) + bias, jnp.asarray(mant, itype))
+    return jax.lax.bitcast_convert_type(bits, dtype)
+
+
+@jax.custom_jvp
+def exp(x):
+    """e^x of an array x (float32 or float64), vectorized (docs/physics.md section 11): x = k ln 2 + r with
+    |r| <= ln 2 / 2, the Taylor series of e^r, times 2^k (as two powers of two, so that results near the
+    overflow and underflow limits round as the exact value would). Overflows to inf and underflows through
+    0 (XLA's CPU arithmetic flushes subnormals to zero); NaN gives NaN."""
+    _, (h, m, lo), _, _, ne, _, _, _, _, (x_lo, x_hi) = _elem(x)
+    x = jnp.clip(jnp.asarray(x), x_lo, x_hi)
+    k = jnp.round(x * _LOG2E)
+    r = ((x - k * h) - k * m) - k * lo
+    p = _horner(r, [1.0 / math.factorial(j) for j in range(ne)])
+    k1 = jnp.floor(0.5 * k)
+    return p * _pow2(k1, x.dtype) * _pow2(k - k1, x.dtype)
+
+
+@exp.defjvp
+def _exp_jvp(primals, tangents):
+    y = exp(primals[0])
+    return y, y * tangents[0]
+
+
+@jax.custom_jvp
+def log(x):
+    """ln x of an array x (float32 or float64), vectorized (docs/physics.md section 11): x = 2^e (1 + f) with
+    sqrt(1/2) <= 1 + f < sqrt(2) read from the bits, then ln(1 + f) = 2 atanh(f / (2 + f)) by its series.
+    0 gives -inf, inf gives inf, negative x or NaN gives NaN; a subnormal x is 0, as in all of XLA's CPU
+    arithmetic (it flushes subnormals to zero)."""
+    _, (h, m, lo), _, _, _, nl, mant, bias, itype, _ = _elem(x)
+    x = jnp.asarray(x)
+    dtype = x.dtype
+    bits = jax.lax.bitcast_convert_type(x, itype)
+    e = jax.lax.shift_right_arithmetic(bits, jnp.asarray(mant, itype)) - bias
+    frac = jax.lax.bitcast_convert_type((bits & ((1 << mant) - 1)) | (bias << mant), dtype)  # in [1, 2)
+    big = frac > _SQRT2
+    frac = jnp.where(big, 0.5 * frac, frac)
+    e = e.astype(dtype) + jnp.where(big, 1.0, 0.0)
+    f = frac - 1.0
+    s = f / (2.0 + f)
+    z = s * s
+    R = z * _horner(z, [2.0 / (2 * j + 3) for j in range(nl)])  # 2 atanh(s) = 2 s + s R
+    y = e * h + ((f - s * (f - R)) + e * (m + lo))  # e h exact
+    ok = (x > 0.0) & (x < np.inf)
+    return jnp.where(ok, y, jnp.where(x == 0.0, -np.inf, jnp.where(x == np.inf, np.inf, np.nan)))
+
+
+@log.defjvp
+def _log_jvp(primals, tangents):
+    return log(primals[0]), tangents[0] / primals[0]

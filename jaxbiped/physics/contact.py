@@ -29,8 +29,9 @@ def ground_height(ground: Ground, x):
     st, dst = smoothstep((x - ground.step_x) / ground.step_width + 0.5)
     u = (x - ground.bump_x) / ground.bump_width
     inside = jnp.abs(u) < 1.0
-    bump = jnp.where(inside, 0.5 * (1.0 + jnp.cos(jnp.pi * u)), 0.0)
-    dbump = jnp.where(inside, -0.5 * jnp.pi * jnp.sin(jnp.pi * u), 0.0)
+    sb, cb = alg.sincos(jnp.pi * u)
+    bump = jnp.where(inside, 0.5 * (1.0 + cb), 0.0)
+    dbump = jnp.where(inside, -0.5 * jnp.pi * sb, 0.0)
     h = tan_s * x + ground.step_height * st + ground.bump_height * bump
     dh = tan_s + ground.step_height * dst / ground.step_width + ground.bump_height * dbump / ground.bump_width
     return h, dh
@@ -45,7 +46,7 @@ def safe_pow(delta, p):
     float32 values here, exp and log together 6 us (same value to a few ulp)."""
     pos = delta > 0.0
     safe = jnp.where(pos, delta, 1.0)
-    return jnp.where(pos, jnp.exp(p * jnp.log(safe)), 0.0)
+    return jnp.where(pos, alg.exp(p * alg.log(safe)), 0.0)
 
 
 class ContactPoints(NamedTuple):

@@ -19,7 +19,7 @@ from jaxbiped.params import LEFT, LEG_SLICES, N_Q, RIGHT, X, Z, Robot
 
 def rot(phi, r):
     """R(phi) r for angle(s) phi (...) and vectors r (..., 2); see ``jaxbiped.params``."""
-    c, s = jnp.cos(phi), jnp.sin(phi)
+    s, c = alg.sincos(phi)
     return jnp.stack([c * r[..., 0] + s * r[..., 1], -s * r[..., 0] + c * r[..., 1]], axis=-1)
 
 
@@ -75,7 +75,7 @@ def leg_scalars(robot: Robot, q, qd):
         phis.append(phi)
     # the 7 absolute angles' cosines and sines, staged (jaxbiped.physics.algebra): every position, Jacobian
     # and mass-matrix entry reads them, and a stage holding those would compute them again for each
-    trig = alg.stage([[jnp.cos(f), jnp.sin(f)] for f in [pitch] + phis[0][1:] + phis[1][1:]])
+    trig = alg.stage([alg.sincos(f)[::-1] for f in [pitch] + phis[0][1:] + phis[1][1:]])
     cb, sb = trig[0]
     hip = alg.rot(cb, sb, robot.p_hip[0], robot.p_hip[1])
     out = []

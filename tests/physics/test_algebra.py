@@ -1,4 +1,5 @@
-"""The hot path's entry-wise algebra: stages are the identity, the 3x3 solve is exact."""
+"""The hot path's entry-wise algebra: stages are the identity, the 3x3 solve is exact, the vectorized
+elementary functions are within 2.5 ulp of numpy's float64 ones."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -81,3 +82,44 @@ def test_stage_groups_evenly_stacks_a_repeated_leaf_once_and_where_keeps_shared_
     c = jnp.array([True, False])
     assert alg.where(c, 1.0, 1.0) == 1.0 and isinstance(alg.where(c, 0.0, 0.0), float)
     np.testing.assert_array_equal(alg.where(c, [2.0, 1.0], [3.0, 1.0])[0], [2.0, 3.0])
+
+
+def _ulps(got, ref, dtype):
+    """|got - ref| in units of the dtype's spacing at |ref| (ref: float64)."""
+    got, ref = np.asarray(got, np.float64), np.asarray(ref, np.float64)
+    return np.abs(got - ref) / np.spacing(np.abs(ref).astype(dtype)).astype(np.float64)
+
+
+def test_elementary_functions_within_a_few_ulp_of_numpy_in_either_dtype():
+    rng = np.random.default_rng(3)
+    for dtype, bound, e_max in ((np.float32, 2.5, 88.0), (np.float64, 2.0, 709.0)):  # e^-e_max: normal
+        x = np.concatenate([rng.uniform(-10.0, 10.0, 40000), rng.uniform(-1e3, 1e3, 20000),
+                            rng.uniform(-1e-3, 1e-3, 2000), [0.0, np.pi / 4, np.pi / 2, np.pi, 2 * np.pi]]).astype(dtype)
+        s, c = jax.jit(alg.sincos)(x)
+        assert s.dtype == dtype and c.dtype == dtype  # no promotion to float64 (x64 is enabled here)
+        assert _ulps(s, np.sin(x.astype(np.float64)), dtype).max() <= bound
+        assert _ulps(c, np.cos(x.astype(np.float64)), dtype).max() <= bound
+        xe = np.concatenate([rng.uniform(-0.99 * e_max, e_max, 40000), rng.uniform(-1.0, 1.0, 20000), [0.0, 1.0]]).astype(dtype)
+        ex = jax.jit(alg.exp)(xe)
+        assert ex.dtype == dtype and _ulps(ex, np.exp(xe.astype(np.float64)), dtype).max() <= bound
+        xl = np.concatenate([np.exp(rng.uniform(-0.99 * e_max, 0.99 * e_max, 40000)), rng.uniform(0.5, 2.0, 20000),
+                             [1.0, 2.0, np.sqrt(2.0)]]).astype(dtype)
+        lg = jax.jit(alg.log)(xl)
+        assert lg.dtype == dtype and _ulps(lg, np.log(xl.astype(np.float64)), dtype).max() <= bound
+        np.testing.assert_array_equal(alg.log(np.array([0.0, np.inf, -1.0, np.nan], dtype)),
+                                      [-np.inf, np.inf, np.nan, np.nan])
+        np.testing.assert_array_equal(alg.exp(np.array([np.inf, -np.inf, np.nan, 1e4, -1e4], dtype)),
+                                      [np.inf, 0.0, np.nan, np.inf, 0.0])
+        for v in alg.sincos(np.array([np.nan, np.inf, -np.inf], dtype)):
+            assert np.isnan(np.asarray(v)).all()
+
+
+def test_elementary_functions_derivatives_are_the_analytic_ones_and_they_vmap():
+    x = jnp.linspace(-4.0, 4.0, 9)
+    (s, c), (ds, dc) = jax.jvp(alg.sincos, (x,), (jnp.ones_like(x),))
+    np.testing.assert_allclose(ds, np.cos(x), rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(dc, -np.sin(x), rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(jax.vmap(jax.grad(lambda v: alg.exp(v) + alg.log(v * v + 1.0)))(x),
+                               np.exp(x) + 2 * x / (x * x + 1), rtol=1e-14)
+    g = jax.grad(lambda v: alg.sincos(v)[0] * alg.sincos(v)[1])(0.3)  # d(sin cos)/dx = cos 2x
+    np.testing.assert_allclose(g, np.cos(0.6), rtol=1e-14)
