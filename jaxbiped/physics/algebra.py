@@ -19,6 +19,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 
 # Leaves per stacked group in ``stage``: XLA fuses the producers of a stack of a few leaves into the stack's
@@ -284,11 +285,16 @@ def _elem(x):
 
 
 def _horner(z, coeffs):
-    """sum_i coeffs[i] z^i (coeffs: Python numbers)."""
-    acc = coeffs[-1]
+    """sum_i coeffs[i] z^i (coeffs: Python numbers), in lax operations (which trace ~10x faster than jnp's)."""
+    acc = np.asarray(coeffs[-1], z.dtype)
     for c in coeffs[-2::-1]:
-        acc = acc * z + c
+        acc = lax.add(lax.mul(z, acc), np.asarray(c, z.dtype))
     return acc
+
+
+def _c(x, v):
+    """The constant v in x's dtype (lax does not promote, and a Python float is float64 under x64)."""
+    return np.asarray(v, x.dtype)
 
 
 @jax.custom_jvp
@@ -297,17 +303,19 @@ def sincos(x):
     x = k pi/2 + r with |r| <= pi/4 (pi/2 in three parts: the reduction's first product is exact for
     |x| < ~6e3 rad in float32 and ~1.6e6 rad in float64, and larger arguments lose accuracy gradually), then
     the Taylor series of sin r and cos r and the quadrant k mod 4. NaN or infinite x gives NaN."""
-    (h, m, lo), _, ns, nc, *_ = _elem(x)
     x = jnp.asarray(x)
-    k = jnp.round(x * (2.0 / np.pi))
-    r = ((x - k * h) - k * m) - k * lo  # x - k h exact (|k| within hi's spare bits)
-    z = r * r
-    s = r * _horner(z, [(-1.0) ** j / math.factorial(2 * j + 1) for j in range(ns)])
+    (h, m, lo), _, ns, nc, _, _, _, _, itype, _ = _elem(x)
+    k = lax.round(lax.mul(x, _c(x, 2.0 / math.pi)), lax.RoundingMethod.TO_NEAREST_EVEN)
+    r = lax.sub(lax.sub(lax.sub(x, lax.mul(k, _c(x, h))), lax.mul(k, _c(x, m))), lax.mul(k, _c(x, lo)))  # x - k h exact
+    z = lax.mul(r, r)
+    s = lax.mul(r, _horner(z, [(-1.0) ** j / math.factorial(2 * j + 1) for j in range(ns)]))
     c = _horner(z, [(-1.0) ** j / math.factorial(2 * j) for j in range(nc)])
-    q = k - 4.0 * jnp.floor(0.25 * k)  # k mod 4, in 0..3
-    swap = (q == 1.0) | (q == 3.0)
-    sn, cn = jnp.where(swap, c, s), jnp.where(swap, s, c)
-    return jnp.where(q >= 2.0, -sn, sn), jnp.where((q == 1.0) | (q == 2.0), -cn, cn)
+    q = lax.convert_element_type(k, itype)  # the quadrant is q mod 4: its low two bits
+    odd = lax.ne(lax.bitwise_and(q, np.array(1, itype)), np.array(0, itype))
+    sn, cn = lax.select(odd, c, s), lax.select(odd, s, c)
+    neg_s = lax.ne(lax.bitwise_and(q, np.array(2, itype)), np.array(0, itype))
+    neg_c = lax.ne(lax.bitwise_and(lax.add(q, np.array(1, itype)), np.array(2, itype)), np.array(0, itype))
+    return lax.select(neg_s, lax.neg(sn), sn), lax.select(neg_c, lax.neg(cn), cn)
 
 
 @sincos.defjvp
@@ -316,26 +324,26 @@ def _sincos_jvp(primals, tangents):
     return (s, c), (c * tangents[0], -s * tangents[0])
 
 
-def _pow2(k, dtype):
+def _pow2(k, itype, mant, bias, dtype):
     """2^k for integer-valued float arrays k with |k| <= the exponent bias, built from its bits."""
-    *_, mant, bias, itype, _ = _elem(jnp.zeros((), dtype))
-    bits = jax.lax.shift_left(k.astype(itype) + bias, jnp.asarray(mant, itype))
-    return jax.lax.bitcast_convert_type(bits, dtype)
+    bits = lax.shift_left(lax.add(lax.convert_element_type(k, itype), np.array(bias, itype)), np.array(mant, itype))
+    return lax.bitcast_convert_type(bits, dtype)
 
 
 @jax.custom_jvp
 def exp(x):
     """e^x of an array x (float32 or float64), vectorized (docs/physics.md section 11): x = k ln 2 + r with
     |r| <= ln 2 / 2, the Taylor series of e^r, times 2^k (as two powers of two, so that results near the
-    overflow and underflow limits round as the exact value would). Overflows to inf and underflows through
-    0 (XLA's CPU arithmetic flushes subnormals to zero); NaN gives NaN."""
-    _, (h, m, lo), _, _, ne, _, _, _, _, (x_lo, x_hi) = _elem(x)
-    x = jnp.clip(jnp.asarray(x), x_lo, x_hi)
-    k = jnp.round(x * _LOG2E)
-    r = ((x - k * h) - k * m) - k * lo
+    overflow limit round as the exact value would). Overflows to inf and underflows to 0 (XLA's CPU arithmetic
+    flushes subnormals to zero); NaN gives NaN."""
+    x = jnp.asarray(x)
+    _, (h, m, lo), _, _, ne, _, mant, bias, itype, (x_lo, x_hi) = _elem(x)
+    x = lax.max(lax.min(x, _c(x, x_hi)), _c(x, x_lo))  # (NaN stays NaN)
+    k = lax.round(lax.mul(x, _c(x, _LOG2E)), lax.RoundingMethod.TO_NEAREST_EVEN)
+    r = lax.sub(lax.sub(lax.sub(x, lax.mul(k, _c(x, h))), lax.mul(k, _c(x, m))), lax.mul(k, _c(x, lo)))
     p = _horner(r, [1.0 / math.factorial(j) for j in range(ne)])
-    k1 = jnp.floor(0.5 * k)
-    return p * _pow2(k1, x.dtype) * _pow2(k - k1, x.dtype)
+    k1 = lax.floor(lax.mul(k, _c(x, 0.5)))
+    return lax.mul(lax.mul(p, _pow2(k1, itype, mant, bias, x.dtype)), _pow2(lax.sub(k, k1), itype, mant, bias, x.dtype))
 
 
 @exp.defjvp
@@ -350,22 +358,23 @@ def log(x):
     sqrt(1/2) <= 1 + f < sqrt(2) read from the bits, then ln(1 + f) = 2 atanh(f / (2 + f)) by its series.
     0 gives -inf, inf gives inf, negative x or NaN gives NaN; a subnormal x is 0, as in all of XLA's CPU
     arithmetic (it flushes subnormals to zero)."""
-    _, (h, m, lo), _, _, _, nl, mant, bias, itype, _ = _elem(x)
     x = jnp.asarray(x)
+    _, (h, m, lo), _, _, _, nl, mant, bias, itype, _ = _elem(x)
     dtype = x.dtype
-    bits = jax.lax.bitcast_convert_type(x, itype)
-    e = jax.lax.shift_right_arithmetic(bits, jnp.asarray(mant, itype)) - bias
-    frac = jax.lax.bitcast_convert_type((bits & ((1 << mant) - 1)) | (bias << mant), dtype)  # in [1, 2)
-    big = frac > _SQRT2
-    frac = jnp.where(big, 0.5 * frac, frac)
-    e = e.astype(dtype) + jnp.where(big, 1.0, 0.0)
-    f = frac - 1.0
-    s = f / (2.0 + f)
-    z = s * s
-    R = z * _horner(z, [2.0 / (2 * j + 3) for j in range(nl)])  # 2 atanh(s) = 2 s + s R
-    y = e * h + ((f - s * (f - R)) + e * (m + lo))  # e h exact
-    ok = (x > 0.0) & (x < np.inf)
-    return jnp.where(ok, y, jnp.where(x == 0.0, -np.inf, jnp.where(x == np.inf, np.inf, np.nan)))
+    bits = lax.bitcast_convert_type(x, itype)
+    e = lax.sub(lax.shift_right_arithmetic(bits, np.array(mant, itype)), np.array(bias, itype))
+    frac = lax.bitcast_convert_type(lax.bitwise_or(lax.bitwise_and(bits, np.array((1 << mant) - 1, itype)),
+                                                   np.array(bias << mant, itype)), dtype)  # in [1, 2)
+    big = lax.gt(frac, _c(x, _SQRT2))
+    frac = lax.select(big, lax.mul(frac, _c(x, 0.5)), frac)
+    e = lax.add(lax.convert_element_type(e, dtype), lax.convert_element_type(big, dtype))
+    f = lax.sub(frac, _c(x, 1.0))
+    s = lax.div(f, lax.add(f, _c(x, 2.0)))
+    z = lax.mul(s, s)
+    R = lax.mul(z, _horner(z, [2.0 / (2 * j + 3) for j in range(nl)]))  # 2 atanh(s) = 2 s + s R
+    y = lax.add(lax.mul(e, _c(x, h)), lax.add(lax.sub(f, lax.mul(s, lax.sub(f, R))), lax.mul(e, _c(x, m + lo))))  # e h exact
+    y = lax.select(lax.gt(x, _c(x, 0.0)), y, lax.select(lax.eq(x, _c(x, 0.0)), lax.full_like(x, -np.inf), lax.full_like(x, np.nan)))
+    return lax.select(lax.eq(x, _c(x, np.inf)), x, y)
 
 
 @log.defjvp

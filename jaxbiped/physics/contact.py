@@ -42,8 +42,9 @@ def safe_pow(delta, p):
 
     The derivative of delta^p (p < 2) is infinite or undefined at 0, and jnp.where alone would still propagate
     NaN from the unused branch into the gradient; so the base is replaced by 1 where delta <= 0 before the
-    power (the "double where" trick). Evaluated as exp(p log delta): XLA's CPU ``pow`` took 28 us per 4096
-    float32 values here, exp and log together 6 us (same value to a few ulp)."""
+    power (the "double where" trick). Evaluated as exp(p log delta) with the vectorized ``algebra.exp`` and
+    ``algebra.log`` (docs/physics.md section 11): XLA's CPU ``pow`` took 28 us per 4096 float32 values here,
+    its exp and log together 6 us, and in float64 its exp and log ~19 ns per value against ~3 ns."""
     pos = delta > 0.0
     safe = jnp.where(pos, delta, 1.0)
     return jnp.where(pos, alg.exp(p * alg.log(safe)), 0.0)

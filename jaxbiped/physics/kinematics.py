@@ -73,9 +73,11 @@ def leg_scalars(robot: Robot, q, qd):
         for k in range(sl.start, sl.stop):
             phi.append(phi[-1] + q[k])
         phis.append(phi)
-    # the 7 absolute angles' cosines and sines, staged (jaxbiped.physics.algebra): every position, Jacobian
-    # and mass-matrix entry reads them, and a stage holding those would compute them again for each
-    trig = alg.stage([alg.sincos(f)[::-1] for f in [pitch] + phis[0][1:] + phis[1][1:]])
+    # the 7 absolute angles' sines and cosines, in one vectorized call on their stack, staged
+    # (jaxbiped.physics.algebra): every position, Jacobian and mass-matrix entry reads them, and a stage
+    # holding those would compute them again for each
+    s, c = alg.stage(alg.sincos(jnp.stack([pitch] + phis[0][1:] + phis[1][1:])))
+    trig = [[c[i], s[i]] for i in range(7)]
     cb, sb = trig[0]
     hip = alg.rot(cb, sb, robot.p_hip[0], robot.p_hip[1])
     out = []
