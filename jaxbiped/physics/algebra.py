@@ -13,6 +13,7 @@ recomputed the whole mass matrix (measured: forward dynamics 6.3k -> 3.9k HLO fl
 """
 from __future__ import annotations
 
+import decimal
 import math
 from typing import NamedTuple
 
@@ -251,15 +252,13 @@ def factor3(A, det_floor=None):
 def _split(value, dtype, bits):
     """``value`` (a decimal string) as hi + mid + lo in ``dtype``, hi and mid with ``bits`` significant bits,
     so that k hi and k mid are exact for integers |k| < 2^(mantissa bits - bits)."""
-    from decimal import Decimal, getcontext
-
-    getcontext().prec = 60
-    rest, parts = Decimal(value), []
-    for _ in range(2):
-        m, e = np.frexp(float(rest))
-        part = float(np.ldexp(np.trunc(m * 2.0 ** bits), e - bits))
-        parts.append(part)
-        rest -= Decimal(part)
+    with decimal.localcontext(prec=60):
+        rest, parts = decimal.Decimal(value), []
+        for _ in range(2):
+            m, e = np.frexp(float(rest))
+            part = float(np.ldexp(np.trunc(m * 2.0 ** bits), e - bits))
+            parts.append(part)
+            rest -= decimal.Decimal(part)
     parts.append(float(dtype(float(rest))))
     return tuple(parts)
 
