@@ -122,7 +122,10 @@ def _compile_evaluator(fn, spec, cols, piece, cfg, lowered=None):
     t0 = time.time()
     try:
         params = engine.pad_rows(build_params(spec, cols, slice(0, min(piece, spec.n_runs))), piece)
-        states = jax.eval_shape(jax.vmap(lambda p: pipeline.initial_state(cfg, p)), params)
+        # the start states' shapes from one run's trace, with the batch axis added (vmap's trace is ~2x longer)
+        one = jax.eval_shape(lambda p: pipeline.initial_state(cfg, p), _row_shapes(params))
+        states = jax.tree_util.tree_map(
+            lambda x: jax.ShapeDtypeStruct((piece,) + x.shape, x.dtype, weak_type=x.weak_type), one)
         carry = jax.eval_shape(jax.vmap(metrics.observer().init), params, states)
         i = jax.ShapeDtypeStruct((piece,), jnp.int32)
         low = fn.lower(params, states, carry, i)
@@ -130,6 +133,11 @@ def _compile_evaluator(fn, spec, cols, piece, cfg, lowered=None):
         if lowered is not None:
             lowered.set()
     return low.compile(), time.time() - t0
+
+
+def _row_shapes(tree):
+    """The shapes of one row of a batched tree (leading axis dropped)."""
+    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype, weak_type=x.weak_type), tree)
 
 
 def check(spec: Spec, cols):
