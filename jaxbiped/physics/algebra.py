@@ -379,3 +379,13 @@ def log(x):
 @log.defjvp
 def _log_jvp(primals, tangents):
     return log(primals[0]), tangents[0] / primals[0]
+
+
+def rsqrt(x):
+    """1 / sqrt(x) of an array x > 0 (float32 or float64). float32: XLA's ``rsqrt`` (0.33 ns per element);
+    float64: sqrt(1 / x), since XLA's float64 ``rsqrt`` (and the ``1 / sqrt`` it rewrites to it) takes
+    4.8 ns per element against 1.2 ns with the MLIR emitters (docs/performance.md section 18). Within 2 ulp
+    in either dtype (tests/physics/test_algebra.py)."""
+    x = jnp.asarray(x)
+    _elem(x)
+    return lax.rsqrt(x) if x.dtype == jnp.float32 else lax.sqrt(lax.div(_c(x, 1.0), x))

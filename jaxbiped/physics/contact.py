@@ -147,7 +147,7 @@ def forces_s(ground: Ground, pts: ContactPoints, anchor, terrain=True) -> Contac
         ground_at = [ground_height(ground, pts.p[leg][i][0]) for leg, i in P]
         h = alg.stage([g[0] for g in ground_at])
         dh = alg.stage([g[1] for g in ground_at])
-        inv = alg.stage([1.0 / jnp.sqrt(1.0 + d * d) for d in dh])
+        inv = alg.stage([alg.rsqrt(1.0 + d * d) for d in dh])
         # below the tangent line, along the normal
         delta = alg.stage([(h[k] - pts.p[leg][i][1]) * inv[k] for k, (leg, i) in enumerate(P)])
     else:
@@ -355,7 +355,7 @@ def readings(q, pts: ContactPoints, R, f) -> ContactMeasurement:
     heel, toe = [pts.p[leg][0] for leg in range(2)], [pts.p[leg][-1] for leg in range(2)]
     d = [(toe[leg][0] - heel[leg][0], toe[leg][1] - heel[leg][1]) for leg in range(2)]  # heel to toe
     sole_angle = jnp.stack([jnp.arctan2(dz, dx) for dx, dz in d])
-    sole_cos = jnp.stack([dx / jnp.sqrt(dx * dx + dz * dz) for dx, dz in d])
+    sole_cos = jnp.stack([dx * alg.rsqrt(dx * dx + dz * dz) for dx, dz in d])
     return ContactMeasurement(pts, R, None, W, None, wrench, x_zmp, x_feet, fz_tot, fz, sole_x, sole_angle,
                               sole_cos)
 

@@ -1,5 +1,5 @@
 """The hot path's entry-wise algebra: stages are the identity, the 3x3 solve is exact, the vectorized
-elementary functions are within 2.5 ulp of numpy's float64 ones."""
+elementary functions (and rsqrt) are within 2.5 ulp of numpy's float64 ones."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -106,6 +106,9 @@ def test_elementary_functions_within_a_few_ulp_of_numpy_in_either_dtype():
                              [1.0, 2.0, np.sqrt(2.0)]]).astype(dtype)
         lg = jax.jit(alg.log)(xl)
         assert lg.dtype == dtype and _ulps(lg, np.log(xl.astype(np.float64)), dtype).max() <= bound
+        xr = np.concatenate([np.exp(rng.uniform(-30.0, 30.0, 40000)), rng.uniform(0.5, 2.0, 20000)]).astype(dtype)
+        rs = jax.jit(alg.rsqrt)(xr)
+        assert rs.dtype == dtype and _ulps(rs, 1.0 / np.sqrt(xr.astype(np.float64)), dtype).max() <= bound
         np.testing.assert_array_equal(alg.log(np.array([0.0, np.inf, -1.0, np.nan], dtype)),
                                       [-np.inf, np.inf, np.nan, np.nan])
         np.testing.assert_array_equal(alg.exp(np.array([np.inf, -np.inf, np.nan, 1e4, -1e4], dtype)),
