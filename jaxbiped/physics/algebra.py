@@ -10,6 +10,9 @@ spent on them, no zero arrays materialized).
 ``stage`` marks where intermediates are materialized: XLA's CPU fusion duplicates cheap producers into every
 kernel that consumes them (an ``optimization_barrier`` stops that), and without it each of the 9 accelerations
 recomputed the whole mass matrix (measured: forward dynamics 6.3k -> 3.9k HLO flops per env-step, 1.3x faster).
+
+``sincos``, ``exp``, ``log`` and ``rsqrt`` are the step's transcendentals as arithmetic that XLA vectorizes
+(its CPU backend evaluates its own one element at a time): docs/physics.md section 11.
 """
 from __future__ import annotations
 
