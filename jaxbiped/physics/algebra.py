@@ -358,25 +358,32 @@ def _exp_jvp(primals, tangents):
 def log(x):
     """ln x of an array x (float32 or float64), vectorized (docs/physics.md section 11): x = 2^e (1 + f) with
     sqrt(1/2) <= 1 + f < sqrt(2) read from the bits, then ln(1 + f) = 2 atanh(f / (2 + f)) by its series.
-    0 gives -inf, inf gives inf, negative x or NaN gives NaN; a subnormal x is 0, as in all of XLA's CPU
-    arithmetic (it flushes subnormals to zero)."""
+    0 (either sign) gives -inf, inf gives inf, negative x or NaN gives NaN; a subnormal x is 0, as in all of
+    XLA's CPU arithmetic (it flushes subnormals to zero). The special cases are read from the bits, and the
+    division is one reciprocal: XLA then fuses the whole function into its consumer's kernel (tested against
+    x, it left the base's select and the division in kernels of their own)."""
     x = jnp.asarray(x)
     _, (h, m, lo), _, _, _, nl, mant, bias, itype, _ = _elem(x)
     dtype = x.dtype
     bits = lax.bitcast_convert_type(x, itype)
-    e = lax.sub(lax.shift_right_arithmetic(bits, np.array(mant, itype)), np.array(bias, itype))
+    field = lax.bitwise_and(lax.shift_right_logical(bits, np.array(mant, itype)), np.array(2 * bias + 1, itype))
     frac = lax.bitcast_convert_type(lax.bitwise_or(lax.bitwise_and(bits, np.array((1 << mant) - 1, itype)),
                                                    np.array(bias << mant, itype)), dtype)  # in [1, 2)
     big = lax.gt(frac, _c(x, _SQRT2))
     frac = lax.select(big, lax.mul(frac, _c(x, 0.5)), frac)
-    e = lax.add(lax.convert_element_type(e, dtype), lax.convert_element_type(big, dtype))
+    e = lax.add(lax.convert_element_type(lax.sub(field, np.array(bias, itype)), dtype),
+                lax.convert_element_type(big, dtype))
     f = lax.sub(frac, _c(x, 1.0))
-    s = lax.div(f, lax.add(f, _c(x, 2.0)))
+    s = lax.mul(f, lax.div(_c(x, 1.0), lax.add(f, _c(x, 2.0))))
     z = lax.mul(s, s)
     R = lax.mul(z, _horner(z, [2.0 / (2 * j + 3) for j in range(nl)]))  # 2 atanh(s) = 2 s + s R
-    y = lax.add(lax.mul(e, _c(x, h)), lax.add(lax.sub(f, lax.mul(s, lax.sub(f, R))), lax.mul(e, _c(x, m + lo))))  # e h exact
-    y = lax.select(lax.gt(x, _c(x, 0.0)), y, lax.select(lax.eq(x, _c(x, 0.0)), lax.full_like(x, -np.inf), lax.full_like(x, np.nan)))
-    return lax.select(lax.eq(x, _c(x, np.inf)), x, y)
+    y = lax.add(lax.mul(e, _c(x, h)), lax.add(lax.sub(f, lax.mul(s, lax.sub(f, R))), lax.mul(e, _c(x, m + lo))))
+    zero, top = np.array(0, itype), np.array(2 * bias + 1, itype)
+    inf_bits = np.array(np.asarray(np.inf, dtype).view(itype), itype)
+    ok = lax.bitwise_and(lax.gt(bits, zero), lax.bitwise_and(lax.ne(field, zero), lax.ne(field, top)))
+    special = lax.select(lax.eq(field, zero), lax.full_like(x, -np.inf),
+                         lax.select(lax.eq(bits, inf_bits), lax.full_like(x, np.inf), lax.full_like(x, np.nan)))
+    return lax.select(ok, y, special)
 
 
 @log.defjvp
