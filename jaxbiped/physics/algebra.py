@@ -269,17 +269,32 @@ def _split(value, dtype, bits):
 _PI_2 = "1.57079632679489661923132169163975144209858469968755291"
 _LN2 = "0.693147180559945309417232121458176568075500134360255254"
 _LOG2E, _SQRT2 = 1.0 / math.log(2.0), math.sqrt(2.0)  # Python floats: weakly typed in any dtype
-# per dtype: (parts of pi/2, parts of ln 2, Taylor terms of sin, of cos, of exp, atanh terms of log,
-#             mantissa bits, exponent bias, integer type, exp's clamp (lo, hi))
+
+
+class _Elem(NamedTuple):
+    """The constants of the elementary functions in one dtype."""
+
+    pi_2: tuple        # pi/2 as hi + mid + lo (``_split``)
+    ln2: tuple         # ln 2 as hi + mid + lo
+    n_sin: int         # Taylor terms of sin r
+    n_cos: int         # Taylor terms of cos r
+    n_exp: int         # Taylor terms of e^r
+    n_log: int         # atanh terms of ln(1 + f)
+    mant: int          # mantissa bits
+    bias: int          # exponent bias
+    itype: object      # the integer type of the same width
+    exp_clamp: tuple   # exp's argument clamp (lo, hi)
+
+
 _ELEM = {
-    "float32": (_split(_PI_2, np.float32, 12), _split(_LN2, np.float32, 16), 5, 6, 8, 5, 23, 127, jnp.int32,
-                (-104.0, 89.0)),
-    "float64": (_split(_PI_2, np.float64, 33), _split(_LN2, np.float64, 32), 9, 9, 14, 10, 52, 1023, jnp.int64,
-                (-746.0, 710.0)),
+    "float32": _Elem(_split(_PI_2, np.float32, 12), _split(_LN2, np.float32, 16), 5, 6, 8, 5, 23, 127, jnp.int32,
+                     (-104.0, 89.0)),
+    "float64": _Elem(_split(_PI_2, np.float64, 33), _split(_LN2, np.float64, 32), 9, 9, 14, 10, 52, 1023,
+                     jnp.int64, (-746.0, 710.0)),
 }
 
 
-def _elem(x):
+def _elem(x) -> _Elem:
     name = jnp.result_type(x).name
     if name not in _ELEM:
         raise TypeError(f"algebra: elementary functions take float32 or float64, not {name}")
@@ -288,15 +303,21 @@ def _elem(x):
 
 def _horner(z, coeffs):
     """sum_i coeffs[i] z^i (coeffs: Python numbers), in lax operations (which trace ~10x faster than jnp's)."""
-    acc = np.asarray(coeffs[-1], z.dtype)
+    acc = _c(z, coeffs[-1])
     for c in coeffs[-2::-1]:
-        acc = lax.add(lax.mul(z, acc), np.asarray(c, z.dtype))
+        acc = lax.add(lax.mul(z, acc), _c(z, c))
     return acc
 
 
 def _c(x, v):
     """The constant v in x's dtype (lax does not promote, and a Python float is float64 under x64)."""
     return np.asarray(v, x.dtype)
+
+
+def _reduce(x, k, parts):
+    """x - k (hi + mid + lo), subtracting the parts in turn (x - k hi exact where |k| fits hi's spare bits)."""
+    hi, mid, lo = parts
+    return lax.sub(lax.sub(lax.sub(x, lax.mul(k, _c(x, hi))), lax.mul(k, _c(x, mid))), lax.mul(k, _c(x, lo)))
 
 
 @jax.custom_jvp
@@ -306,12 +327,13 @@ def sincos(x):
     |x| < ~6e3 rad in float32 and ~1.6e6 rad in float64, and larger arguments lose accuracy gradually), then
     the Taylor series of sin r and cos r and the quadrant k mod 4. NaN or infinite x gives NaN."""
     x = jnp.asarray(x)
-    (h, m, lo), _, ns, nc, _, _, _, _, itype, _ = _elem(x)
+    e = _elem(x)
+    itype = e.itype
     k = lax.round(lax.mul(x, _c(x, 2.0 / math.pi)), lax.RoundingMethod.TO_NEAREST_EVEN)
-    r = lax.sub(lax.sub(lax.sub(x, lax.mul(k, _c(x, h))), lax.mul(k, _c(x, m))), lax.mul(k, _c(x, lo)))  # x - k h exact
+    r = _reduce(x, k, e.pi_2)
     z = lax.mul(r, r)
-    s = lax.mul(r, _horner(z, [(-1.0) ** j / math.factorial(2 * j + 1) for j in range(ns)]))
-    c = _horner(z, [(-1.0) ** j / math.factorial(2 * j) for j in range(nc)])
+    s = lax.mul(r, _horner(z, [(-1.0) ** j / math.factorial(2 * j + 1) for j in range(e.n_sin)]))
+    c = _horner(z, [(-1.0) ** j / math.factorial(2 * j) for j in range(e.n_cos)])
     q = lax.convert_element_type(k, itype)  # the quadrant is q mod 4: its low two bits
     odd = lax.ne(lax.bitwise_and(q, np.array(1, itype)), np.array(0, itype))
     sn, cn = lax.select(odd, c, s), lax.select(odd, s, c)
@@ -326,10 +348,11 @@ def _sincos_jvp(primals, tangents):
     return (s, c), (c * tangents[0], -s * tangents[0])
 
 
-def _pow2(k, itype, mant, bias, dtype):
+def _pow2(k, e: _Elem):
     """2^k for integer-valued float arrays k with |k| <= the exponent bias, built from its bits."""
-    bits = lax.shift_left(lax.add(lax.convert_element_type(k, itype), np.array(bias, itype)), np.array(mant, itype))
-    return lax.bitcast_convert_type(bits, dtype)
+    bits = lax.shift_left(lax.add(lax.convert_element_type(k, e.itype), np.array(e.bias, e.itype)),
+                          np.array(e.mant, e.itype))
+    return lax.bitcast_convert_type(bits, k.dtype)
 
 
 @jax.custom_jvp
@@ -339,13 +362,14 @@ def exp(x):
     overflow limit round as the exact value would). Overflows to inf and underflows to 0 (XLA's CPU arithmetic
     flushes subnormals to zero); NaN gives NaN."""
     x = jnp.asarray(x)
-    _, (h, m, lo), _, _, ne, _, mant, bias, itype, (x_lo, x_hi) = _elem(x)
+    e = _elem(x)
+    x_lo, x_hi = e.exp_clamp
     x = lax.max(lax.min(x, _c(x, x_hi)), _c(x, x_lo))  # (NaN stays NaN)
     k = lax.round(lax.mul(x, _c(x, _LOG2E)), lax.RoundingMethod.TO_NEAREST_EVEN)
-    r = lax.sub(lax.sub(lax.sub(x, lax.mul(k, _c(x, h))), lax.mul(k, _c(x, m))), lax.mul(k, _c(x, lo)))
-    p = _horner(r, [1.0 / math.factorial(j) for j in range(ne)])
+    r = _reduce(x, k, e.ln2)
+    p = _horner(r, [1.0 / math.factorial(j) for j in range(e.n_exp)])
     k1 = lax.floor(lax.mul(k, _c(x, 0.5)))
-    return lax.mul(lax.mul(p, _pow2(k1, itype, mant, bias, x.dtype)), _pow2(lax.sub(k, k1), itype, mant, bias, x.dtype))
+    return lax.mul(lax.mul(p, _pow2(k1, e)), _pow2(lax.sub(k, k1), e))
 
 
 @exp.defjvp
@@ -363,7 +387,8 @@ def log(x):
     division is one reciprocal: XLA then fuses the whole function into its consumer's kernel (tested against
     x, it left the base's select and the division in kernels of their own)."""
     x = jnp.asarray(x)
-    _, (h, m, lo), _, _, _, nl, mant, bias, itype, _ = _elem(x)
+    cst = _elem(x)
+    (h, m, lo), nl, mant, bias, itype = cst.ln2, cst.n_log, cst.mant, cst.bias, cst.itype
     dtype = x.dtype
     bits = lax.bitcast_convert_type(x, itype)
     field = lax.bitwise_and(lax.shift_right_logical(bits, np.array(mant, itype)), np.array(2 * bias + 1, itype))
