@@ -96,6 +96,14 @@ def _step_jit(cfg: StepConfig, params: Params, state: State):
     return _step(cfg, params, state)
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _step_last_jit(cfg: StepConfig, params: Params, state: State):
+    # the batch-last step (``simulate(batch_last=True)``), jitted like ``step``: traced once per StepConfig,
+    # dtype and batch and reused by every program that runs it (XLA inlines it)
+    with jax.numpy_rank_promotion("allow"):
+        return _step(cfg, params, state, trailing=1)
+
+
 def _step(cfg: StepConfig, params: Params, state: State, trailing=0):
     """The step on any batch layout: ``trailing`` batch axes at the end of every leaf (0: one run, or vmapped;
     1: batch-last). The hot path works on nested lists of scalars, staged where many consumers share them
@@ -225,8 +233,7 @@ def simulate(cfg: Config, params: Params, state: State, observer: Observer | Non
         P = _last(params)
 
         def advance(s):
-            with jax.numpy_rank_promotion("allow"):
-                return _step(cfg.step, P, s, trailing=1)
+            return _step_last_jit(cfg.step, P, s)
 
         per_run = start is not None and jnp.ndim(start) == 1
         update = jax.vmap(obs.update, in_axes=(0, 0, 0, 0 if per_run else None)) if obs else None
