@@ -336,9 +336,11 @@ def cmd_bench(args):
             if not p.is_file():
                 raise UsageError(f"--studies: no such file {str(p)!r}")
             specs.load_spec(p)  # a bad file fails now, not after the benchmark
+    if args.mjx and not bench.mjx_available():
+        raise UsageError("--mjx: MJX is not installed (pip install mujoco-mjx)")
     records, errors = bench.run(batches=args.batches, dtypes=args.dtypes or bench.DTYPES, quick=args.quick,
                                 flags=False if args.no_flags else None, log=lambda m: print(m, file=sys.stderr),
-                                studies=studies)
+                                studies=studies, mjx=args.mjx)
     print(bench.format_table(records))
     if path is not None:
         clean = [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()}
@@ -565,6 +567,9 @@ def _add_bench(sub):
     s.add_argument("--studies", default=None, metavar="FILES",
                    help="comma-separated sweep or boundary files whose walks/s to time (default, unless --quick: "
                         "sweeps/default.toml and sweeps/boundary.toml; 'none' for none)")
+    s.add_argument("--mjx", action="store_true",
+                   help="also time MJX (mujoco-mjx) on the MuJoCo task, on JAX's default backend (a GPU where there "
+                        "is one; slow on a CPU)")
     s.set_defaults(func=cmd_bench)
 
 

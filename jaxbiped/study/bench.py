@@ -16,6 +16,10 @@ What is timed
   same time step, Euler), with MuJoCo's own position servos on the 6 leg joints (gains of ``Params.pd``) holding
   the walk's initial pose: a joint-PD standing task, initial base speeds varied over the batch. One ``MjData``
   per thread, ``nthread`` = the CPUs this process may use. MuJoCo computes in float64 only.
+* ``mjx`` (``--mjx``): MJX, MuJoCo's physics in JAX (``mujoco-mjx``, its "jax" implementation), on the same
+  task (model, initial states, servo targets), vmapped over the batch on JAX's default backend, in float32: the
+  comparison for an accelerator. On a CPU it is slow (2-7e3 env-steps/s on the 2-core VM). In float64 its
+  states equal the C rollout's to round-off (``tests/study/test_bench.py``).
 
 The MuJoCo task is a cheaper controller (a PD servo inside the actuator model) than jaxbiped's walking
 controller + compensator + metrics, and MuJoCo's rollout also writes the full physics state of every step to
@@ -49,11 +53,13 @@ vector width, the batch sharded over 2 CPU devices, constant parameters, the PD 
 what the walking controller costs) run each in its own process, XLA_FLAGS being read when JAX starts, and are
 timed in ``FLAG_ROUNDS`` interleaved rounds. The package's flags are not changed.
 
-Run: ``jaxbiped bench [--json PATH] [--quick]``; from Python :func:`run`.
+Run: ``jaxbiped bench [--json PATH] [--quick] [--mjx]``; from Python :func:`run`.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import json
 import math
 import os
@@ -365,19 +371,42 @@ def _cost(compiled, n_env_steps):
 
 
 # ------------------------------------------------------------------------------------------------------ mujoco
+class _ServoTask:
+    """The task both MuJoCo rows time (the C rollout and MJX): the robot exported by ``mjcf.load_model`` (the
+    bench's contact points and time step, Euler) with MuJoCo's position servos on the 6 leg joints (gains of
+    ``Params.pd``) holding the walk's initial pose, from that pose, each env's base starting with its own x speed
+    (``base_speeds``); ``compile_s`` is the MJCF -> MjModel compile."""
+
+    def __init__(self):
+        import mujoco  # optional dependency
+
+        params = pipeline.default_params()
+        tc = time.perf_counter()
+        self.m = mjcf.load_model(params.robot, ground=params.ground, n_contacts=N_CONTACTS, dt=DT,
+                                 actuators="position", kp=np.asarray(params.pd.kp, float),
+                                 kv=np.asarray(params.pd.kd, float))
+        self.compile_s = time.perf_counter() - tc
+        self.q0 = np.asarray(pipeline.walk_initial_pose(params), float)  # (9,) [m, rad]
+        self.d = mujoco.MjData(self.m)
+        self.d.qpos[:] = self.q0
+
+    @staticmethod
+    def base_speeds(batch):
+        """(batch,) the envs' initial base x speeds [m/s], uniform in +-0.3, seeded by the batch size."""
+        return np.random.default_rng(batch).uniform(-0.3, 0.3, batch)
+
+    def targets(self, batch):
+        """(batch, 6) the servos' targets [rad]: the initial pose's leg joints."""
+        return np.tile(self.q0[3:], (batch, 1))
+
+
 def _mujoco_session(spec):
     import mujoco  # optional dependency
     from mujoco import rollout
 
-    params = pipeline.default_params()
-    tc = time.perf_counter()
-    m = mjcf.load_model(params.robot, ground=params.ground, n_contacts=N_CONTACTS, dt=DT, actuators="position",
-                        kp=np.asarray(params.pd.kp, float), kv=np.asarray(params.pd.kd, float))
-    compile_s = time.perf_counter() - tc
-    q0 = np.asarray(pipeline.walk_initial_pose(params), float)
+    task = _ServoTask()
+    m, d = task.m, task.d
     nthread = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    d = mujoco.MjData(m)
-    d.qpos[:] = q0
     sspec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     nstate = mujoco.mj_stateSize(m, sspec)
     x = np.empty(nstate)
@@ -387,10 +416,9 @@ def _mujoco_session(spec):
     pool = rollout.Rollout(nthread=nthread)
 
     def measure(batch):
-        rng = np.random.default_rng(batch)
         x0 = np.tile(x, (batch, 1))
-        x0[:, qvel_adr] = rng.uniform(-0.3, 0.3, batch)  # base x speed [m/s]
-        ctrl = np.tile(q0[3:], (batch, 1, 1))  # servo targets: hold the pose
+        x0[:, qvel_adr] = task.base_speeds(batch)
+        ctrl = task.targets(batch)[:, None, :]  # (batch, 1, 6): the same targets at every step
         fixed = spec.get("n_steps")
         n_steps = fixed or _steps_for(_guess("mujoco", batch), batch, spec["target_s"])
         cap = max(10, int(512e6 / (8 * nstate * batch)))  # the state output array <= 512 MB
@@ -413,7 +441,7 @@ def _mujoco_session(spec):
         med = statistics.median(times)
         fin = np.isfinite(out[:, -1]).all(axis=1)
         rec = dict(engine="mujoco", dtype="float64", batch=batch, env_steps_per_s=batch * n_steps / med,
-                   compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps,
+                   compile_s=task.compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps,
                    first_call_s=first_s, times_s=times,
                    env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu / sum(times),
                    env_steps_per_cpu_s=batch * n_steps * len(times) / cpu, cpu_s=cpu,
@@ -424,6 +452,107 @@ def _mujoco_session(spec):
         return rec
 
     return measure, lambda: {}
+
+
+# --------------------------------------------------------------------------------------------------------- mjx
+def _import_mjx():
+    with contextlib.redirect_stdout(io.StringIO()):  # it prints why its optional Warp backend did not load
+        from mujoco import mjx
+    return mjx
+
+
+def mjx_available():
+    """Whether MJX (``mujoco-mjx``, MuJoCo in JAX) can be imported."""
+    try:
+        _import_mjx()
+    except ImportError:
+        return False
+    return True
+
+
+class _MjxSession:
+    """MJX (``mujoco.mjx``, MuJoCo's physics written in JAX, its "jax" implementation) on the C rollout's task
+    (``_ServoTask``: the same model, initial states and servo targets), vmapped over the batch and jitted on
+    JAX's default backend (a GPU where there is one), in the process's default float (float32; float64 under
+    ``jax_enable_x64``). A call steps every env ``n`` steps (a runtime argument: one compile per batch size)
+    and returns the final (qpos, qvel) (batch, 9) each; the C rollout writes every step's state."""
+
+    def __init__(self, spec):
+        self.spec, self.mjx = spec, _import_mjx()
+        self.task = _ServoTask()
+        self.mx = self.mjx.put_model(self.task.m, impl="jax")
+        self.dx = self.mjx.put_data(self.task.m, self.task.d, impl="jax")
+        self.dtype = jnp.asarray(self.dx.qpos).dtype
+        self.cache = {}  # batch -> (compiled, compile_s)
+
+    def _program(self, batch):
+        if batch not in self.cache:
+            mjx, mx = self.mjx, self.mx
+
+            def one(dx, v0, ctrl, n):
+                def body(_, d):
+                    new = mjx.step(mx, d)  # (put_data's int32 contact indices come back int64 under x64)
+                    return jax.tree_util.tree_map(lambda a, b: b.astype(a.dtype), d, new)
+
+                d = jax.lax.fori_loop(0, n, body, dx.replace(qvel=dx.qvel.at[0].set(v0), ctrl=ctrl))
+                return d.qpos, d.qvel
+
+            fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, None)))
+            tc = time.perf_counter()
+            with jax.numpy_rank_promotion("allow"):  # (MJX's own code broadcasts ranks implicitly)
+                compiled = fn.lower(self.dx, *self._inputs(batch), jnp.int32(1)).compile()
+            self.cache[batch] = compiled, time.perf_counter() - tc
+        return self.cache[batch]
+
+    def _inputs(self, batch):
+        return (jnp.asarray(self.task.base_speeds(batch), self.dtype),
+                jnp.asarray(self.task.targets(batch), self.dtype))
+
+    def run(self, batch, n_steps):
+        """(qpos, qvel), each (batch, 9) numpy, after ``n_steps`` steps of every env."""
+        compiled, _ = self._program(batch)
+        return tuple(np.asarray(x) for x in jax.block_until_ready(
+            compiled(self.dx, *self._inputs(batch), jnp.int32(n_steps))))
+
+    def measure(self, batch):
+        import mujoco
+
+        compiled, compile_s = self._program(batch)
+        args = (self.dx,) + self._inputs(batch)
+        fixed = self.spec.get("n_steps")
+        probe = 10
+        tf = time.perf_counter()
+        jax.block_until_ready(compiled(*args, jnp.int32(probe)))  # the first call, and a rate to size the rest
+        first_s = time.perf_counter() - tf
+        n_steps = fixed or _steps_for(batch * probe / first_s, batch, self.spec["target_s"])
+        jax.block_until_ready(compiled(*args, jnp.int32(n_steps)))  # untimed
+        times = []
+        cpu0 = _cpu_s()
+        for _ in range(self.spec["repeats"]):
+            tr = time.perf_counter()
+            out = jax.block_until_ready(compiled(*args, jnp.int32(n_steps)))
+            times.append(time.perf_counter() - tr)
+        cpu = _cpu_s() - cpu0
+        med = statistics.median(times)
+        fin = np.isfinite(np.asarray(out[0])).all(axis=1) & np.isfinite(np.asarray(out[1])).all(axis=1)
+        dev = jax.local_devices()[0]
+        rec = dict(engine="mjx", dtype=np.dtype(self.dtype).name, batch=batch, env_steps_per_s=batch * n_steps / med,
+                   compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps, first_call_s=first_s,
+                   times_s=times, env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu / sum(times),
+                   env_steps_per_cpu_s=batch * n_steps * len(times) / cpu, cpu_s=cpu,
+                   controller="position servo (PD)", impl="jax", mujoco_version=mujoco.__version__,
+                   backend=jax.default_backend(), device_kind=dev.device_kind, jax_version=jax.__version__,
+                   xla_flags=os.environ.get("XLA_FLAGS", ""), diverged_fraction=float(1.0 - fin.mean()),
+                   experiment="main", loadavg_1m=_loadavg())
+        _log(f"  mjx      {rec['dtype']} batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "
+             f"(n_steps {n_steps}, {rec['backend']}, compile {compile_s:.1f} s, "
+             f"times {', '.join(f'{t:.3f}' for t in times)} s)")
+        return rec
+
+
+def _mjx_session(spec):
+    session = _MjxSession(spec)
+    return session.measure, lambda: {}
 
 
 # ---------------------------------------------------------------------------------------------- orchestration
@@ -577,14 +706,19 @@ def default_studies():
 
 
 def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, target_s=TARGET_S,
-        repeats=REPEATS, log=print, studies=None):
+        repeats=REPEATS, log=print, studies=None, mjx=False):
     """Run the benchmark; returns (records, errors): the list of records (see the module docstring and
     ``RECORD_FIELDS``) and a list of one-line messages of workers that failed (their records are missing).
 
     quick: ``QUICK_BATCHES``, ``QUICK_STEPS`` steps per call, from the initial pose, no variants.
     flags: run the variants (``VARIANTS``) at batch ``FLAG_BATCH`` float32 (default: not quick).
     studies: sweep or boundary files whose throughput (walks/s) is timed in a worker of their own (default:
-    ``default_studies()`` unless quick; [] for none)."""
+    ``default_studies()`` unless quick; [] for none).
+    mjx: also time MJX on the MuJoCo rows' task (``_MjxSession``), in a worker of its own.
+
+    The workers and this process may share one accelerator: each takes its memory as it needs it
+    (``XLA_PYTHON_CLIENT_PREALLOCATE=false``, unless set), not three quarters of a GPU when it starts."""
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     if studies is None:
         studies = [] if quick else default_studies()
     if batches is None:
@@ -602,6 +736,10 @@ def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, t
             workers.append(_Worker("mujoco", dict(base)))
         elif use_mujoco:
             log("mujoco: not installed, skipped")
+        if mjx and mjx_available():
+            workers.append(_Worker("mjx", dict(base)))
+        elif mjx:
+            log("mjx: mujoco-mjx not installed, skipped")
         try:
             for batch in batches:
                 log(f"batch {batch}: " + ", ".join(w.name for w in workers))
@@ -637,11 +775,14 @@ def run(batches=None, dtypes=DTYPES, quick=False, flags=None, use_mujoco=True, t
         r.update(machine)
     mj = {r["batch"]: r["env_steps_per_s"] for r in records if r["engine"] == "mujoco"}
     mj_cpu = {r["batch"]: r["env_steps_per_cpu_s"] for r in records if r["engine"] == "mujoco"}
+    mx = {r["batch"]: r["env_steps_per_s"] for r in records if r["engine"] == "mjx"}
     default = next((r for r in records if r["experiment"] == "variant:package"), None)
     for r in records:
         if r["engine"] == "jaxbiped" and not r["experiment"].startswith("study:"):
             r["ratio"] = r["env_steps_per_s"] / mj[r["batch"]] if r["batch"] in mj else None
             r["ratio_per_cpu_s"] = r["env_steps_per_cpu_s"] / mj_cpu[r["batch"]] if r["batch"] in mj_cpu else None
+            if r["batch"] in mx:
+                r["ratio_mjx"] = r["env_steps_per_s"] / mx[r["batch"]]
             if r["experiment"].startswith("variant:") and default:
                 r["speedup_vs_default_flags"] = r["env_steps_per_s"] / default["env_steps_per_s"]
                 r["speedup_per_cpu_s_vs_default_flags"] = r["env_steps_per_cpu_s"] / default["env_steps_per_cpu_s"]
@@ -660,11 +801,13 @@ def format_table(records):
         lines.append("")
     main = [r for r in records if r["experiment"] == "main"]
     if main:
+        with_mjx = any(r["engine"] == "mjx" for r in main)
         lines.append("| engine | dtype | batch | n_steps/call | env-steps/s (median) | best of repeats | cores busy "
                      "| env-steps per CPU-s | compile s | peak RSS MB | HLO flops/env-step | jaxbiped/mujoco "
-                     "| jaxbiped/mujoco per CPU-s |")
-        lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
-        order = {"jaxbiped": 0, "mujoco": 1}
+                     "| jaxbiped/mujoco per CPU-s |" + (" jaxbiped/mjx |" if with_mjx else ""))
+        lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
+                     + (" ---: |" if with_mjx else ""))
+        order = {"jaxbiped": 0, "mujoco": 1, "mjx": 2}
         for r in sorted(main, key=lambda r: (r["batch"], order[r["engine"]], r["dtype"])):
             ratio = f"{r['ratio']:.2f}x" if r.get("ratio") else ""
             ratio_cpu = f"{r['ratio_per_cpu_s']:.2f}x" if r.get("ratio_per_cpu_s") else ""
@@ -674,7 +817,8 @@ def format_table(records):
             flops = f"{r['hlo_flops_per_env_step']:.0f}" if r.get("hlo_flops_per_env_step") else ""
             lines.append(f"| {r['engine']} | {r['dtype']} | {r['batch']} | {r['n_steps']} | "
                          f"{r['env_steps_per_s']:.3g} | {best} | {util} | {per_cpu} | {r['compile_s']:.2f} | "
-                         f"{r['peak_rss_mb']:.0f} | {flops} | {ratio} | {ratio_cpu} |")
+                         f"{r['peak_rss_mb']:.0f} | {flops} | {ratio} | {ratio_cpu} |"
+                         + (f" {r['ratio_mjx']:.2f}x |" if r.get("ratio_mjx") else " |" if with_mjx else ""))
     fl = [r for r in records if r["experiment"].startswith("variant:")]
     if fl:
         lines.append("")
@@ -726,7 +870,8 @@ def format_table(records):
 def _worker_main(kind, spec_json):
     """Worker loop: one JSON request per stdin line ({"batch": B} or {"extra": true}), one answer per line."""
     spec = json.loads(spec_json)
-    session = {"jaxbiped": _jaxbiped_session, "mujoco": _mujoco_session, "study": _study_session}[kind]
+    session = {"jaxbiped": _jaxbiped_session, "mujoco": _mujoco_session, "mjx": _mjx_session,
+               "study": _study_session}[kind]
     measure, extra = session(spec)
     print(_RESULT + json.dumps("ready"), flush=True)
     for line in sys.stdin:

@@ -4,6 +4,7 @@ import math
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from jaxbiped.study import bench
@@ -71,6 +72,47 @@ def test_format_table_and_ratio_columns():
     text = bench.format_table(recs)
     assert "| jaxbiped | float32 | 64 | 100 | 2e+05 |" in text and "2.00x" in text
     assert "| package | `-` | 3e+05 | 1.00x |" in text
+
+
+@pytest.mark.skipif(not bench.mjx_available(), reason="mujoco-mjx not installed")
+def test_mjx_row_runs_the_mujoco_task():
+    """The MJX row (``--mjx``): MJX steps the C rollout's task (same model, initial states, servo targets), so
+    in float64 (x64 is on in the tests) its states after 30 steps equal MuJoCo's C rollout's to round-off;
+    its record, the ratio column and the CLI's error without MJX."""
+    import mujoco
+    from mujoco import rollout
+
+    batch, n = 3, 30
+    session = bench._MjxSession({"target_s": 0.05, "repeats": 1, "n_steps": n})
+    qpos, qvel = session.run(batch, n)
+    task = session.task
+    sspec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    x = np.empty(mujoco.mj_stateSize(task.m, sspec))
+    mujoco.mj_getState(task.m, task.d, x, sspec)
+    x0 = np.tile(x, (batch, 1))
+    x0[:, 1 + task.m.nq] = task.base_speeds(batch)
+    states, _ = rollout.rollout(task.m, mujoco.MjData(task.m), x0, task.targets(batch)[:, None, :], nstep=n)
+    nq = task.m.nq
+    assert np.abs(states[:, -1, 1 + nq:1 + 2 * nq] - qvel).max() > 0  # the bases moved apart: a real walk of n steps
+    np.testing.assert_allclose(qpos, states[:, -1, 1:1 + nq], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(qvel, states[:, -1, 1 + nq:1 + 2 * nq], rtol=0, atol=1e-7)
+    assert len(set(np.round(qpos[:, 0], 9))) == batch  # each env its own initial speed
+    rec = session.measure(batch)
+    assert rec["engine"] == "mjx" and rec["dtype"] == "float64" and rec["n_steps"] == n
+    assert rec["diverged_fraction"] == 0.0 and rec["backend"] == "cpu" and rec["env_steps_per_s"] > 0
+    for k in bench.RECORD_FIELDS:
+        assert k in rec
+    jb = dict(engine="jaxbiped", dtype="float32", batch=batch, env_steps_per_s=rec["env_steps_per_s"] * 4,
+              compile_s=1.0, peak_rss_mb=1.0, n_steps=n, ratio=2.0, ratio_mjx=4.0, experiment="main")
+    assert "| 2.00x |  | 4.00x |" in bench.format_table([jb, rec])
+
+
+def test_mjx_flag_without_mjx_is_a_usage_error(monkeypatch, capsys):
+    from jaxbiped import cli
+
+    monkeypatch.setattr(bench, "mjx_available", lambda: False)
+    assert cli.main(["bench", "--quick", "--mjx"]) == 2
+    assert "mujoco-mjx" in capsys.readouterr().err
 
 
 def test_study_row_times_a_sweep_through_lane_compaction(lanes_spec):
