@@ -20,8 +20,11 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax._src import compiler  # (a program of several replicas: JAX's API compiles partitioned ones only)
-from jax._src.lib import xla_client as xc
+try:  # private (a program of several replicas: JAX's API compiles partitioned ones only); without them, SPMD
+    from jax._src import compiler
+    from jax._src.lib import xla_client as xc
+except ImportError:
+    compiler = xc = None
 from jax.sharding import Mesh, PartitionSpec as P
 
 from jaxbiped import metrics, pipeline
@@ -161,7 +164,7 @@ def block_map(fn, block=BLOCK, align=ALIGN, batched=False):
 
 
 # JAX's compiler entry points that ``Replicated`` needs (private: a JAX without them takes the SPMD path)
-_REPLICAS = hasattr(compiler, "get_compile_options") and hasattr(compiler, "compile_or_get_cached")
+_REPLICAS = hasattr(compiler, "get_compile_options") and hasattr(compiler, "compile_or_get_cached") and xc is not None
 
 
 def _on_cpu(platform=None):

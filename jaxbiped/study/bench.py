@@ -123,6 +123,15 @@ def _steps_for(rate, batch, target_s, lo=10, hi=200_000):
 
 
 def _peak_rss_mb():
+    """This process's peak resident memory [MB]: Linux's VmHWM, the high-water mark of this program's own
+    memory (``ru_maxrss`` carries over the parent's peak through fork and exec: every worker would report at
+    least the harness's), else ``ru_maxrss``."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0  # kB
+    except (OSError, ValueError, IndexError):
+        pass
     kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kilobytes on Linux
     return kb / 1024.0 if sys.platform != "darwin" else kb / 2**20
 

@@ -1,6 +1,7 @@
 """`jaxbiped bench --quick`: runs end to end and writes valid records; bad arguments exit 2."""
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -105,6 +106,19 @@ def test_mjx_row_runs_the_mujoco_task():
     jb = dict(engine="jaxbiped", dtype="float32", batch=batch, env_steps_per_s=rec["env_steps_per_s"] * 4,
               compile_s=1.0, peak_rss_mb=1.0, n_steps=n, ratio=2.0, ratio_mjx=4.0, experiment="main")
     assert "| 2.00x |  | 4.00x |" in bench.format_table([jb, rec])
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="Linux's /proc")
+def test_peak_rss_is_the_workers_own():
+    """A worker's peak RSS is its own program's (VmHWM): ``ru_maxrss`` carries the parent's peak over through
+    fork and exec, so every worker of a full run reported at least the harness's warm-up walk."""
+    big = np.ones(400_000_000 // 8)
+    big += 1.0  # 400 MB resident in this process
+    code = "from jaxbiped.study import bench; print(bench._peak_rss_mb())"
+    child = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert child.returncode == 0, child.stderr[-2000:]
+    assert float(child.stdout.split()[-1]) < bench._peak_rss_mb() - 300.0
+    del big
 
 
 def test_mjx_flag_without_mjx_is_a_usage_error(monkeypatch, capsys):
