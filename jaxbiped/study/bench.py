@@ -63,11 +63,13 @@ import io
 import json
 import math
 import os
+import queue
 import resource
 import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -88,6 +90,10 @@ FLAG_BATCH = 4096
 # critical-push search.
 STUDIES = ("default.toml", "boundary.toml")
 FLAG_ROUNDS = 3
+WORKER_TIMEOUT_S = 1200.0  # [s] a worker's longest answer (its set-up, or one batch: compile and timed calls)
+# XLA's CPU runtime (jax 0.10.2) deadlocks in MJX's program from batch 1024 on (every thread idle in its
+# second step; 256 runs): MJX rows on a CPU stop at this batch (docs/performance.md section 19)
+MJX_CPU_MAX_BATCH = 256
 VWIDTH = "--xla_cpu_prefer_vector_width=512"
 # Variants of the jaxbiped float32 measurement at FLAG_BATCH, each in its own process: (name, extra environment,
 # spec changes). "package" is what the package runs for a long sweep (its compile options for throughput,
@@ -524,8 +530,13 @@ class _MjxSession:
             compiled(self.dx, *self._inputs(batch), jnp.int32(n_steps))))
 
     def measure(self, batch):
+        """One record, or None for a batch past ``MJX_CPU_MAX_BATCH`` on a CPU."""
         import mujoco
 
+        if jax.default_backend() == "cpu" and batch > MJX_CPU_MAX_BATCH:
+            _log(f"  mjx      batch {batch:6d}: skipped (on a CPU MJX runs batches up to {MJX_CPU_MAX_BATCH}: "
+                 "XLA's CPU runtime deadlocks in its program at larger ones)")
+            return None
         compiled, compile_s = self._program(batch)
         args = (self.dx,) + self._inputs(batch)
         fixed = self.spec.get("n_steps")
@@ -567,31 +578,52 @@ def _mjx_session(spec):
 # ---------------------------------------------------------------------------------------------- orchestration
 class _Worker:
     """A worker process (fresh interpreter) that measures one batch size per request, so that the engines can
-    be measured batch by batch, close in time (under the same load from other processes)."""
+    be measured batch by batch, close in time (under the same load from other processes). A request that
+    gets no answer within ``timeout_s`` (a hung program) ends the worker: its error names the request, and
+    the benchmark goes on without it."""
 
-    def __init__(self, kind, spec, env_extra=None):
+    def __init__(self, kind, spec, env_extra=None, timeout_s=None, cmd=None):
         env = dict(os.environ)
         for k, v in (env_extra or {}).items():
             env[k] = (env.get(k, "") + " " + v).strip() if k == "XLA_FLAGS" else v
         self.name = f"{kind} {spec.get('dtype', '')} {spec.get('experiment', '')}".strip()
         self.error = None
-        cmd = [sys.executable, "-m", "jaxbiped.study.bench", "--worker", kind, json.dumps(spec)]
+        self.timeout_s = WORKER_TIMEOUT_S if timeout_s is None else timeout_s
+        cmd = cmd or [sys.executable, "-m", "jaxbiped.study.bench", "--worker", kind, json.dumps(spec)]
         self.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None,
                                      text=True, bufsize=1)
+        self._lines = queue.Queue()  # the worker's stdout, line by line (None at its end), read by a thread
+        threading.Thread(target=self._read, daemon=True).start()
         self._answer("start")  # wait until it is set up: workers set up one at a time, not during a measurement
 
-    def _answer(self, request):
+    def _read(self):
         try:
             for line in self.proc.stdout:
-                if line.startswith(_RESULT):
-                    return json.loads(line[len(_RESULT):])
-        except OSError:
+                self._lines.put(line)
+        except (OSError, ValueError):
             pass
+        self._lines.put(None)
+
+    def _answer(self, request):
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            try:
+                line = self._lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                self.proc.kill()
+                self.proc.wait()
+                self.error = f"{self.name} worker gave no answer within {self.timeout_s:.0f} s at request {request}"
+                return None
+            if line is None:
+                break
+            if line.startswith(_RESULT):
+                return json.loads(line[len(_RESULT):])
         self.error = f"{self.name} worker exited with status {self.proc.wait()} at request {request}"
         return None
 
     def ask(self, request):
-        """Send one request (dict); returns its answer, or None (and sets ``error``) if the worker died."""
+        """Send one request (dict); returns its answer, or None (and sets ``error``) if the worker died or
+        hung."""
         if self.error:
             return None
         try:

@@ -121,6 +121,17 @@ def test_peak_rss_is_the_workers_own():
     del big
 
 
+def test_a_hung_worker_ends_with_an_error_not_a_hung_benchmark():
+    """A worker that answers its set-up but then never answers (a deadlocked program) is killed after its
+    timeout, and its error names the request."""
+    code = "import time; print(%r, flush=True); time.sleep(60)" % (bench._RESULT + json.dumps("ready"))
+    w = bench._Worker("mjx", {}, timeout_s=2.0, cmd=[sys.executable, "-c", code])
+    assert w.error is None
+    assert w.ask({"batch": 1024}) is None
+    assert "no answer within 2 s at request {'batch': 1024}" in w.error and w.proc.poll() is not None
+    assert w.ask({"batch": 1}) is None  # a failed worker is asked nothing more
+
+
 def test_mjx_flag_without_mjx_is_a_usage_error(monkeypatch, capsys):
     from jaxbiped import cli
 
