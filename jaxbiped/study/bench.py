@@ -18,8 +18,9 @@ What is timed
   per thread, ``nthread`` = the CPUs this process may use. MuJoCo computes in float64 only.
 * ``mjx`` (``--mjx``): MJX, MuJoCo's physics in JAX (``mujoco-mjx``, its "jax" implementation), on the same
   task (model, initial states, servo targets), vmapped over the batch on JAX's default backend, in float32: the
-  comparison for an accelerator. On a CPU it is slow (2-7e3 env-steps/s on the 2-core VM). In float64 its
-  states equal the C rollout's to round-off (``tests/study/test_bench.py``).
+  comparison for an accelerator. On a CPU it is slow (4-7e3 env-steps/s on the 2-core VM) and runs batches up
+  to ``MJX_CPU_MAX_BATCH``. In float64 its states equal the C rollout's to round-off
+  (``tests/study/test_bench.py``).
 
 The MuJoCo task is a cheaper controller (a PD servo inside the actuator model) than jaxbiped's walking
 controller + compensator + metrics, and MuJoCo's rollout also writes the full physics state of every step to
