@@ -157,6 +157,23 @@ def _loadavg():
         return None
 
 
+def _timed(call, batch, n_steps, repeats):
+    """(fields, last result): ``call()`` timed ``repeats`` times, each call ``batch`` envs x ``n_steps`` steps.
+    fields: env_steps_per_s (of the median call), times_s, env_steps_per_s_best (the fastest), cpu_s (this
+    process's over the calls), cpu_util (cores busy) and env_steps_per_cpu_s."""
+    times, out = [], None
+    cpu0 = _cpu_s()
+    for _ in range(repeats):
+        tr = time.perf_counter()
+        out = call()
+        times.append(time.perf_counter() - tr)
+    cpu = _cpu_s() - cpu0
+    work = batch * n_steps
+    return dict(env_steps_per_s=work / statistics.median(times), times_s=times,
+                env_steps_per_s_best=work / min(times), cpu_util=cpu / sum(times),
+                env_steps_per_cpu_s=work * len(times) / cpu, cpu_s=cpu), out
+
+
 def _log(msg):
     print(msg, file=sys.stderr, flush=True)
 
@@ -281,19 +298,10 @@ class _JaxbipedSession:
         if batch not in self.cache:
             self.cache[batch] = self.prepare(batch)
         compiled, args, n_steps, compile_s, first_s, m = self.cache[batch]
-        times = []
-        cpu0 = _cpu_s()
-        for _ in range(self.spec["repeats"]):
-            tr = time.perf_counter()
-            jax.block_until_ready(compiled(*args))
-            times.append(time.perf_counter() - tr)
-        cpu = _cpu_s() - cpu0
-        med = statistics.median(times)
+        timing, _ = _timed(lambda: jax.block_until_ready(compiled(*args)), batch, n_steps, self.spec["repeats"])
         n_dev = self.n_devices(batch)
-        rec = dict(engine="jaxbiped", dtype=self.dtype_name, batch=batch, env_steps_per_s=batch * n_steps / med,
+        rec = dict(engine="jaxbiped", dtype=self.dtype_name, batch=batch, **timing,
                    compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps, first_call_s=first_s,
-                   times_s=times, env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu / sum(times),
-                   env_steps_per_cpu_s=batch * n_steps * len(times) / cpu, cpu_s=cpu,
                    controller=self.controller, xla_flags=os.environ.get("XLA_FLAGS", ""), n_devices=n_dev,
                    emitters="mlir" if engine.compiler_options(True)["xla_cpu_use_fusion_emitters"] else "classic",
                    backend=jax.default_backend(), jax_version=jax.__version__,
@@ -309,7 +317,7 @@ class _JaxbipedSession:
         loop = " while(" in compiled.as_text()
         rec.update({f"hlo_{k}_per_env_step": v for k, v in _cost(compiled, rows * (1 if loop else n_steps)).items()})
         _log(f"  jaxbiped {self.dtype_name:7s} batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "
-             f"(n_steps {n_steps}, compile {compile_s:.1f} s, times {', '.join(f'{t:.3f}' for t in times)} s)")
+             f"(n_steps {n_steps}, compile {compile_s:.1f} s, times {', '.join(f'{t:.3f}' for t in rec['times_s'])} s)")
         return rec
 
     def extra(self):
@@ -447,24 +455,15 @@ def _mujoco_session(spec):
             if fixed or attempt or 0.4 * spec["target_s"] <= first_s <= 2.5 * spec["target_s"]:
                 break
             n_steps = _steps_for(batch * n_steps / first_s, batch, spec["target_s"])
-        times = []
-        cpu0 = _cpu_s()
-        for _ in range(spec["repeats"]):
-            tr = time.perf_counter()
-            pool.rollout(m, datas, x0, ctrl, nstep=n_steps, state=out)
-            times.append(time.perf_counter() - tr)
-        cpu = _cpu_s() - cpu0
-        med = statistics.median(times)
+        timing, _ = _timed(lambda: pool.rollout(m, datas, x0, ctrl, nstep=n_steps, state=out), batch, n_steps,
+                           spec["repeats"])
         fin = np.isfinite(out[:, -1]).all(axis=1)
-        rec = dict(engine="mujoco", dtype="float64", batch=batch, env_steps_per_s=batch * n_steps / med,
-                   compile_s=task.compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps,
-                   first_call_s=first_s, times_s=times,
-                   env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu / sum(times),
-                   env_steps_per_cpu_s=batch * n_steps * len(times) / cpu, cpu_s=cpu,
+        rec = dict(engine="mujoco", dtype="float64", batch=batch, **timing,
+                   compile_s=task.compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps, first_call_s=first_s,
                    controller="position servo (PD)", nthread=nthread, mujoco_version=mujoco.__version__,
                    diverged_fraction=float(1.0 - fin.mean()), experiment="main", loadavg_1m=_loadavg())
         _log(f"  mujoco   float64 batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "
-             f"(n_steps {n_steps}, {nthread} threads, times {', '.join(f'{t:.3f}' for t in times)} s)")
+             f"(n_steps {n_steps}, {nthread} threads, times {', '.join(f'{t:.3f}' for t in rec['times_s'])} s)")
         return rec
 
     return measure, lambda: {}
@@ -547,27 +546,19 @@ class _MjxSession:
         first_s = time.perf_counter() - tf
         n_steps = fixed or _steps_for(batch * probe / first_s, batch, self.spec["target_s"])
         jax.block_until_ready(compiled(*args, jnp.int32(n_steps)))  # untimed
-        times = []
-        cpu0 = _cpu_s()
-        for _ in range(self.spec["repeats"]):
-            tr = time.perf_counter()
-            out = jax.block_until_ready(compiled(*args, jnp.int32(n_steps)))
-            times.append(time.perf_counter() - tr)
-        cpu = _cpu_s() - cpu0
-        med = statistics.median(times)
+        timing, out = _timed(lambda: jax.block_until_ready(compiled(*args, jnp.int32(n_steps))), batch, n_steps,
+                             self.spec["repeats"])
         fin = np.isfinite(np.asarray(out[0])).all(axis=1) & np.isfinite(np.asarray(out[1])).all(axis=1)
         dev = jax.local_devices()[0]
-        rec = dict(engine="mjx", dtype=np.dtype(self.dtype).name, batch=batch, env_steps_per_s=batch * n_steps / med,
+        rec = dict(engine="mjx", dtype=np.dtype(self.dtype).name, batch=batch, **timing,
                    compile_s=compile_s, peak_rss_mb=_peak_rss_mb(), n_steps=n_steps, first_call_s=first_s,
-                   times_s=times, env_steps_per_s_best=batch * n_steps / min(times), cpu_util=cpu / sum(times),
-                   env_steps_per_cpu_s=batch * n_steps * len(times) / cpu, cpu_s=cpu,
                    controller="position servo (PD)", impl="jax", mujoco_version=mujoco.__version__,
                    backend=jax.default_backend(), device_kind=dev.device_kind, jax_version=jax.__version__,
                    xla_flags=os.environ.get("XLA_FLAGS", ""), diverged_fraction=float(1.0 - fin.mean()),
                    experiment="main", loadavg_1m=_loadavg())
         _log(f"  mjx      {rec['dtype']} batch {batch:6d}: {rec['env_steps_per_s']:.3e} env-steps/s "
              f"(n_steps {n_steps}, {rec['backend']}, compile {compile_s:.1f} s, "
-             f"times {', '.join(f'{t:.3f}' for t in times)} s)")
+             f"times {', '.join(f'{t:.3f}' for t in rec['times_s'])} s)")
         return rec
 
 

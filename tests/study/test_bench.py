@@ -94,7 +94,7 @@ def test_mjx_row_runs_the_mujoco_task():
     x0[:, 1 + task.m.nq] = task.base_speeds(batch)
     states, _ = rollout.rollout(task.m, mujoco.MjData(task.m), x0, task.targets(batch)[:, None, :], nstep=n)
     nq = task.m.nq
-    assert np.abs(states[:, -1, 1 + nq:1 + 2 * nq] - qvel).max() > 0  # the bases moved apart: a real walk of n steps
+    assert np.abs(qpos - task.q0).max() > 1e-3  # the robot moved: n steps were taken, not a copy of the start
     np.testing.assert_allclose(qpos, states[:, -1, 1:1 + nq], rtol=0, atol=1e-9)
     np.testing.assert_allclose(qvel, states[:, -1, 1 + nq:1 + 2 * nq], rtol=0, atol=1e-7)
     assert len(set(np.round(qpos[:, 0], 9))) == batch  # each env its own initial speed
