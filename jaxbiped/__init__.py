@@ -1,9 +1,18 @@
 """jaxbiped: a JAX-vectorized batch simulator for robustness studies of planar biped walking.
 
-The package's layout follows the data flow: ``params`` (every pytree type) -> ``physics`` (one module per
-concern of the step) -> ``pipeline`` (the step and its one loop) -> ``metrics`` (fell, margin, the metrics
-observer) -> ``engine`` (compilation, blocks, sharding) -> ``study`` (sweeps, tuning, the paper's study,
-the benchmark) -> ``plots`` (figures from saved results) -> ``cli``.
+The package's layout follows the data flow, bottom up:
+
+* ``params``: every pytree type (robot, ground, gait, gains, compensator, state, step outputs) with its
+  defaults and conventions, and the static ``StepConfig``/``Config``; ``errors``: the errors of bad input;
+* ``physics``: one module per concern of the step (algebra, elementary, kinematics, dynamics, contact, wrench,
+  polynomials, gait, compensator, recovery, controller, push, integrator);
+* ``pipeline``: the step, one call per concern in the paper's order, and ``simulate``, the one loop around it;
+* ``metrics``: the one definition of a fall, a divergence and the support margin, and the metrics observer;
+* ``mjcf``: the robot and ground exported as a MuJoCo model;
+* ``engine``: how programs are compiled and fed (options, batching, devices, lanes, runtime);
+* ``study``: sweeps, the critical push, MFPT, the MuJoCo transfer, tuning, the paper's study, the benchmark;
+* ``plots``: figures from saved results (no JAX);
+* ``cli``: the ``jaxbiped`` command line.
 
 The names below are loaded on first use, so that the plotting and result-reading modules can be used
 without starting JAX.

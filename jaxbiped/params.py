@@ -105,11 +105,9 @@ class Robot:
 def default_robot() -> Robot:
     """The proposed robot of docs/physics.md section 1 (the paper gives no numbers).
 
-    Base 10 kg; per leg thigh 0.9 kg, shank 0.7 kg, foot 0.4 kg (14 kg in all); thigh and shank 0.30 m
-    (0.28 m, the first design, see docs/design-notes.md section 1, leaves the knee within 1.7 cm of full extension at the end of single support, so the
-    compensator's 1.5 cm base rise drove the knee into its singularity and the robot fell; 0.30 m leaves
-    5.8 cm);
-    ankle 0.06 m above a 0.20 m sole, at its centre. Inertias are those of uniform bars (thigh, shank), a
+    Base 10 kg; per leg thigh 0.9 kg, shank 0.7 kg, foot 0.4 kg (14 kg in all); thigh and shank 0.30 m, which
+    leaves the knee 5.8 cm from full extension at the end of single support, room for the compensator's
+    1.5 cm base rise (docs/design-notes.md section 1); ankle 0.06 m above a 0.20 m sole, at its centre. Inertias are those of uniform bars (thigh, shank), a
     0.20 x 0.06 m plate (foot), and a 0.3 x 0.2 m block rounded to 0.1 kg m^2 (base). The base's centre of
     mass is at the hip, so the base height of the gait (Hz = 0.6 m) is the hip height.
     """
@@ -168,13 +166,11 @@ class Ground:
 
 
 def default_ground() -> Ground:
-    """Flat ground. k_n = 2e6 N/m^1.5 (4e6 halved (docs/design-notes.md section 1): sinkage ~0.7 mm per point under the robot's
-    weight on one foot; stable at dt = 1 ms with the controller). Damping is integrated implicitly
-    (``jaxbiped.integrator``), so it is chosen for the physics, not for the explicit stability bound:
+    """Flat ground. k_n = 2e6 N/m^1.5: sinkage ~0.7 mm per point under the robot's weight on one foot, stable
+    at dt = 1 ms with the controller (docs/design-notes.md section 1). Damping is integrated implicitly
+    (``jaxbiped.physics.integrator``), so it is chosen for the physics, not for an explicit stability bound:
     c_n = 4e7 N s/m^2.5 gives c_n delta^1.5 ~ 700 N s/m per point at that sinkage, about critical damping of
-    the robot bouncing on one foot (with the earlier explicit c_n = 2e6 the support foot rocked heel-to-toe
-    at ~50 Hz after every touch-down and the whole robot hopped off the ground after each support switch);
-    c_t = 1e3 N s/m per point (docs/physics.md section 4).
+    the robot bouncing on one foot; c_t = 1e3 N s/m per point (docs/physics.md section 4).
     """
     return Ground(
         k_n=as_float(2e6),
@@ -225,14 +221,12 @@ class GaitParams:
 def default_gait(**overrides) -> GaitParams:
     """Nominal gait of docs/gait.md section 2 (exact forcing), in the default float dtype; keyword overrides allowed.
 
-    t_hold + t_start = 0.8 + 0.4 = 1.2 s: step 0 (left leg swings, right foot supports) then has single support
-    on [1.2, 2.0) s, so the paper's push at t = 1.8-2.0 s happens "while the left leg swings" (walking from
-    1.0 s would put it in DS).
+    t_hold + t_start = 0.8 + 0.4 = 1.2 s: step 0 (left leg swings, right foot supports) has single support on
+    [1.2, 2.0) s, so the paper's push at t = 1.8-2.0 s happens "while the left leg swings".
     t_start = t_stop = 0.4 s: the start / stop quintics are monotone (the base never moves backward) only for
-    t_start <= 2 V0*/|Xdd*(0)| ~ 0.431 s and t_stop <= 2 V0*/Xdd*(T) ~ 0.483 s (their t^3 coefficient at the rest
-    end changes sign there); 0.6 s would swing the base back by ~0.1 mm.  At 0.4 s the base's point-mass ZMP
-    x - xdd/w^2 keeps >= 1.9 cm (start, rear heel) and >= 2.7 cm (stop, front toe) inside the double-support
-    polygon [rear foot - 0.10, front foot + 0.10] (tests/physics/test_gait.py).
+    t_start <= 2 V0*/|Xdd*(0)| ~ 0.431 s and t_stop <= 2 V0*/Xdd*(T) ~ 0.483 s. At 0.4 s the base's point-mass
+    ZMP x - xdd/w^2 keeps >= 1.9 cm (start, rear heel) and >= 2.7 cm (stop, front toe) inside the
+    double-support polygon [rear foot - 0.10, front foot + 0.10] (docs/gait.md, tests/physics/test_gait.py).
     """
     vals = dict(S=0.1, T=1.0, Ts=0.8, Hz=0.6, hf=0.05, M=10.0, m=2.0, g=9.81, exact_forcing=1.0,
                 t_hold=0.8, t_start=0.4, t_stop=0.4)
@@ -317,28 +311,7 @@ SIGN_RULES = {"point_mass": 0.0, "whole_body": 1.0}
 # (the paper's), the base's horizontal position (the paper's strategy 2 without regenerating the gait), or the
 # base's height with the swing foot's (strategy 3 complete).
 CHANNELS = {"base_z": 0.0, "base_x": 1.0, "base_swing_z": 2.0}
-# The compensator variants a sweep or study names: the comp fields each sets (``with_variant``). dcm and
-# footstep select the push-recovery baselines (docs/compensator.md sections 9 and 10): DCM feedback on the ZMP,
-# and the footstep moved to the predicted capture point (with x_step, whose horizontal offset moves the base,
-# the capture point includes the offset).
-_PLAIN = dict(dcm=0.0, footstep=0.0)
-VARIANTS = {"none": dict(kind=0.0, order=5.0, channel=0.0, **_PLAIN),
-            "cubic": dict(kind=1.0, order=3.0, channel=0.0, **_PLAIN),
-            "quintic": dict(kind=1.0, order=5.0, channel=0.0, **_PLAIN),
-            "ref9": dict(kind=2.0, order=3.0, channel=0.0, **_PLAIN),
-            "x_base": dict(kind=1.0, order=5.0, channel=1.0, **_PLAIN),
-            "z_swing": dict(kind=1.0, order=5.0, channel=2.0, **_PLAIN),
-            "x_step": dict(kind=1.0, order=5.0, channel=1.0, dcm=0.0, footstep=1.0),
-            "dcm": dict(kind=0.0, order=5.0, channel=0.0, dcm=1.0, footstep=0.0),
-            "step": dict(kind=0.0, order=5.0, channel=0.0, dcm=0.0, footstep=1.0),
-            "dcm_step": dict(kind=0.0, order=5.0, channel=0.0, dcm=1.0, footstep=1.0)}
-
-
-def with_variant(comp, name):
-    """The compensator ``comp`` with the fields of variant ``name`` (``VARIANTS``) set, as arrays of comp's
-    dtype (the rest of comp kept)."""
-    return dataclasses.replace(comp, **{k: jnp.asarray(v, jnp.result_type(comp.kind))
-                                        for k, v in VARIANTS[name].items()})
+# The named compensator variants (comp.variant) and their fields: jaxbiped.study.variants.
 
 
 @pytree_dataclass
@@ -403,13 +376,11 @@ class Compensator:
 
 
 def default_compensator(kind="none") -> Compensator:
-    """Notes section 4 dead zone and saturation point for a 20 cm sole (d0 = 4 cm, ds = 9 cm); amax = 1 m/s^2,
-    not 3 (docs/design-notes.md section 3): with 3 m/s^2 a 15 N push kept |d| > d0 for 0.15 s, the base rose 5 cm at 0.4 m/s and the
-    robot fell, while it survives the push uncompensated; 1 m/s^2 gives the paper's ~1.5 cm rise. Quintic
-    return over 0.4 s, triggered when the ZMP is back inside d0 or the offset reaches h_max = 1.5 cm,
-    whichever comes first (docs/compensator.md section 5: a height limit bounds the rise, the ZMP trigger avoids returning
-    while the push still acts). Ref. [9]'s boundary is 2 cm inside the toe (8 cm), its acceleration bounded by
-    10 m/s^2."""
+    """The dead zone and saturation point of docs/compensator.md section 3 for a 20 cm sole (d0 = 4 cm,
+    ds = 9 cm); amax = 1 m/s^2, which gives the paper's ~1.5 cm rise (docs/design-notes.md section 3). Quintic
+    return over 0.4 s, triggered when the ZMP is back inside d0 or the offset reaches h_max = 1.5 cm, whichever
+    comes first (docs/compensator.md section 5). Ref. [9]'s boundary is 2 cm inside the toe (8 cm), its
+    acceleration bounded by 10 m/s^2."""
     return Compensator(kind=as_float(KINDS[kind]), d0=as_float(0.04), ds=as_float(0.09), amax=as_float(1.0), order=as_float(5.0),
                        t_return=as_float(0.4), trigger=as_float(2.0), h_max=as_float(0.015), d_boundary=as_float(0.08),
                        a_cancel_max=as_float(10.0), f_min=as_float(20.0), t_enable=as_float(0.05),

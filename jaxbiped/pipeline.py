@@ -199,6 +199,41 @@ def _first(tree):
     return jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), tree)
 
 
+class _Layout(NamedTuple):
+    """How ``simulate`` steps and observes its runs: batch-first (one run, vmapped by the caller) or batch-last."""
+    advance: Callable  # state -> (state, StepOut)
+    update: Callable | None  # the observer's update, vmapped over the batch where the layout needs it
+    to_obs: Callable  # StepOut as the step gives it -> StepOut as the observer sees it
+    freeze: Callable  # (stop, a, b) -> a where the run stopped, else b (state leaves)
+    keep: Callable  # (live, a, b) -> a where the run is live, else b (carry leaves)
+    state: State  # the initial state in the step's layout
+    carry0: object  # the observer's initial carry (or the carry to continue from)
+
+
+def _batch_first_layout(cfg, params, state, obs, carry, start):
+    def advance(s):
+        return step(cfg.step, params, s)
+
+    carry0 = obs.init(params, state) if obs and carry is None else carry
+    return _Layout(advance, obs.update if obs else None, lambda out: out, jnp.where, jnp.where, state, carry0)
+
+
+def _batch_last_layout(cfg, params, state, obs, carry, start):
+    P = _last(params)
+
+    def advance(s):
+        return _step_last_jit(cfg.step, P, s)
+
+    per_run = start is not None and jnp.ndim(start) == 1
+    update = jax.vmap(obs.update, in_axes=(0, 0, 0, 0 if per_run else None)) if obs else None
+    freeze = lambda stop, a, b: jnp.where(jnp.broadcast_to(stop, a.shape), a, b)  # noqa: E731
+    # a per-run flag against a batch-first carry leaf (batch, ...)
+    keep = lambda live, a, b: jnp.where(jnp.reshape(live, live.shape + (1,) * (a.ndim - live.ndim)),  # noqa: E731
+                                        a, b)
+    carry0 = jax.vmap(obs.init)(params, state) if obs and carry is None else carry
+    return _Layout(advance, update, _first, freeze, keep, _last(state), carry0)
+
+
 def simulate(cfg: Config, params: Params, state: State, observer: Observer | None = None, record=None,
              batch_last=False, carry=None, start=None, horizon=None, hold=True):
     """Run ``cfg.n_steps`` steps from ``state`` (not jitted here: jit or vmap the caller).
@@ -227,31 +262,11 @@ def simulate(cfg: Config, params: Params, state: State, observer: Observer | Non
     k = cfg.record_every
     if (carry is not None or start is not None or horizon is not None) and (obs is None or record is not None):
         raise ValueError("simulate: carry, start and horizon continue an observed run without recording")
-    if batch_last:
-        if record is not None:
-            raise ValueError("simulate: batch_last runs do not record")
-        P = _last(params)
-
-        def advance(s):
-            return _step_last_jit(cfg.step, P, s)
-
-        per_run = start is not None and jnp.ndim(start) == 1
-        update = jax.vmap(obs.update, in_axes=(0, 0, 0, 0 if per_run else None)) if obs else None
-        to_obs = _first
-        freeze = lambda stop, a, b: jnp.where(jnp.broadcast_to(stop, a.shape), a, b)  # noqa: E731
-        # a per-run flag against a batch-first carry leaf (batch, ...)
-        keep = lambda live, a, b: jnp.where(jnp.reshape(live, live.shape + (1,) * (a.ndim - live.ndim)),  # noqa: E731
-                                            a, b)
-        carry0 = jax.vmap(obs.init)(params, state) if obs and carry is None else carry
-        state = _last(state)
-    else:
-        def advance(s):
-            return step(cfg.step, params, s)
-
-        update = obs.update if obs else None
-        to_obs = lambda out: out  # noqa: E731
-        freeze = keep = jnp.where
-        carry0 = obs.init(params, state) if obs and carry is None else carry
+    if batch_last and record is not None:
+        raise ValueError("simulate: batch_last runs do not record")
+    lay = (_batch_last_layout if batch_last else _batch_first_layout)(cfg, params, state, obs, carry, start)
+    advance, update, to_obs, freeze, keep = lay.advance, lay.update, lay.to_obs, lay.freeze, lay.keep
+    state, carry0 = lay.state, lay.carry0
     i0 = None if start is None else jnp.asarray(start, jnp.int32)
 
     def one(c, j):

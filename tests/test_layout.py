@@ -9,8 +9,9 @@ import sys
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1] / "jaxbiped"
-# CLI start-up, lazy exports, mujoco, and store.py's xarray (0.5 s a sweep needs only at its end)
-LOCAL_IMPORTS_ALLOWED = {"cli.py", "__init__.py", "mjcf.py", "bench.py", "transfer.py", "store.py"}
+# the packages' lazy exports (__init__.py; the CLI loads a command's handler by importlib, no import statement),
+# mujoco, and store.py's xarray (0.5 s a sweep needs only at its end)
+LOCAL_IMPORTS_ALLOWED = {"__init__.py", "mjcf.py", "bench.py", "transfer.py", "store.py"}
 
 
 def _modules():

@@ -11,19 +11,15 @@ spent on them, no zero arrays materialized).
 kernel that consumes them (an ``optimization_barrier`` stops that), and without it each of the 9 accelerations
 recomputed the whole mass matrix (measured: forward dynamics 6.3k -> 3.9k HLO flops per env-step, 1.3x faster).
 
-``sincos``, ``exp``, ``log`` and ``rsqrt`` are the step's transcendentals as arithmetic that XLA vectorizes
-(its CPU backend evaluates its own one element at a time): docs/physics.md section 11.
+The step's transcendentals (sines, cosines, exponentials, logarithms, reciprocal square roots) are in
+``jaxbiped.physics.elementary``.
 """
 from __future__ import annotations
 
-import decimal
-import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
-from jax import lax
 
 
 # Leaves per stacked group in ``stage``: XLA fuses the producers of a stack of a few leaves into the stack's
@@ -44,7 +40,7 @@ def stage(tree):
     materialized stages it with a partner (``pipeline.simulate`` pairs its stop flag with the flag's
     negation). XLA's CPU loop emitter computes each stacked leaf in its own loop, so a producer that several
     leaves of one stage share, and that is not itself staged, is computed once per leaf: stage such producers
-    a level before (docs/performance.md section 17). Differentiable, vmappable, numerically
+    a level before (docs/performance.md section 5). Differentiable, vmappable, numerically
     the identity."""
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     groups = {}
@@ -242,185 +238,3 @@ def factor3(A, det_floor=None):
     c21 = a[0][2] * a[1][0] - a[0][0] * a[1][2]
     c22 = a[0][0] * a[1][1] - a[0][1] * a[1][0]
     return Factor3([[c00, c01, c02], [c10, c11, c12], [c20, c21, c22]], inv_det)
-
-
-# ------------------------------------------------------------------------- elementary functions, vectorized
-# XLA's CPU backend evaluates sin, cos, exp and log one element at a time (measured per element, float32:
-# sin + cos 7.2 ns, float64 18 ns), while the arithmetic below vectorizes like the rest of the step (float32
-# sin + cos 1.2 ns, float64 2.4-3.6 ns). Each is the textbook method (docs/physics.md section 11): reduce the
-# argument by a multiple of pi/2 or ln 2 split in parts, then a truncated series whose remainder is below
-# half an ulp on the reduced interval. Accuracy against numpy's float64 functions: at most 2.5 ulp in float32,
-# 2 ulp in float64 (tests/physics/test_algebra.py). Derivatives are the analytic ones (``jax.custom_jvp``).
-
-def _split(value, dtype, bits):
-    """``value`` (a decimal string) as hi + mid + lo in ``dtype``, hi and mid with ``bits`` significant bits,
-    so that k hi and k mid are exact for integers |k| < 2^(mantissa bits - bits)."""
-    with decimal.localcontext(prec=60):
-        rest, parts = decimal.Decimal(value), []
-        for _ in range(2):
-            m, e = np.frexp(float(rest))
-            part = float(np.ldexp(np.trunc(m * 2.0 ** bits), e - bits))
-            parts.append(part)
-            rest -= decimal.Decimal(part)
-    parts.append(float(dtype(float(rest))))
-    return tuple(parts)
-
-
-_PI_2 = "1.57079632679489661923132169163975144209858469968755291"
-_LN2 = "0.693147180559945309417232121458176568075500134360255254"
-_LOG2E, _SQRT2 = 1.0 / math.log(2.0), math.sqrt(2.0)  # Python floats: weakly typed in any dtype
-
-
-class _Elem(NamedTuple):
-    """The constants of the elementary functions in one dtype."""
-
-    pi_2: tuple        # pi/2 as hi + mid + lo (``_split``)
-    ln2: tuple         # ln 2 as hi + mid + lo
-    n_sin: int         # Taylor terms of sin r
-    n_cos: int         # Taylor terms of cos r
-    n_exp: int         # Taylor terms of e^r
-    n_log: int         # atanh terms of ln(1 + f)
-    mant: int          # mantissa bits
-    bias: int          # exponent bias
-    itype: object      # the integer type of the same width
-    exp_clamp: tuple   # exp's argument clamp (lo, hi)
-
-
-_ELEM = {
-    "float32": _Elem(_split(_PI_2, np.float32, 12), _split(_LN2, np.float32, 16), 5, 6, 8, 5, 23, 127, jnp.int32,
-                     (-104.0, 89.0)),
-    "float64": _Elem(_split(_PI_2, np.float64, 33), _split(_LN2, np.float64, 32), 9, 9, 14, 10, 52, 1023,
-                     jnp.int64, (-746.0, 710.0)),
-}
-
-
-def _elem(x) -> _Elem:
-    name = jnp.result_type(x).name
-    if name not in _ELEM:
-        raise TypeError(f"algebra: elementary functions take float32 or float64, not {name}")
-    return _ELEM[name]
-
-
-def _horner(z, coeffs):
-    """sum_i coeffs[i] z^i (coeffs: Python numbers), in lax operations (which trace ~10x faster than jnp's)."""
-    acc = _c(z, coeffs[-1])
-    for c in coeffs[-2::-1]:
-        acc = lax.add(lax.mul(z, acc), _c(z, c))
-    return acc
-
-
-def _c(x, v):
-    """The constant v in x's dtype (lax does not promote, and a Python float is float64 under x64)."""
-    return np.asarray(v, x.dtype)
-
-
-def _reduce(x, k, parts):
-    """x - k (hi + mid + lo), subtracting the parts in turn (x - k hi exact where |k| fits hi's spare bits)."""
-    hi, mid, lo = parts
-    return lax.sub(lax.sub(lax.sub(x, lax.mul(k, _c(x, hi))), lax.mul(k, _c(x, mid))), lax.mul(k, _c(x, lo)))
-
-
-@jax.custom_jvp
-def sincos(x):
-    """(sin x, cos x) of an array x [rad] (float32 or float64), vectorized (docs/physics.md section 11).
-    x = k pi/2 + r with |r| <= pi/4 (pi/2 in three parts: the reduction's first product is exact for
-    |x| < ~6e3 rad in float32 and ~1.6e6 rad in float64, and larger arguments lose accuracy gradually), then
-    the Taylor series of sin r and cos r and the quadrant k mod 4. NaN or infinite x gives NaN."""
-    x = jnp.asarray(x)
-    e = _elem(x)
-    itype = e.itype
-    k = lax.round(lax.mul(x, _c(x, 2.0 / math.pi)), lax.RoundingMethod.TO_NEAREST_EVEN)
-    r = _reduce(x, k, e.pi_2)
-    z = lax.mul(r, r)
-    s = lax.mul(r, _horner(z, [(-1.0) ** j / math.factorial(2 * j + 1) for j in range(e.n_sin)]))
-    c = _horner(z, [(-1.0) ** j / math.factorial(2 * j) for j in range(e.n_cos)])
-    q = lax.convert_element_type(k, itype)  # the quadrant is q mod 4: its low two bits
-    odd = lax.ne(lax.bitwise_and(q, np.array(1, itype)), np.array(0, itype))
-    sn, cn = lax.select(odd, c, s), lax.select(odd, s, c)
-    neg_s = lax.ne(lax.bitwise_and(q, np.array(2, itype)), np.array(0, itype))
-    neg_c = lax.ne(lax.bitwise_and(lax.add(q, np.array(1, itype)), np.array(2, itype)), np.array(0, itype))
-    return lax.select(neg_s, lax.neg(sn), sn), lax.select(neg_c, lax.neg(cn), cn)
-
-
-@sincos.defjvp
-def _sincos_jvp(primals, tangents):
-    s, c = sincos(primals[0])
-    return (s, c), (c * tangents[0], -s * tangents[0])
-
-
-def _pow2(k, e: _Elem):
-    """2^k for integer-valued float arrays k with |k| <= the exponent bias, built from its bits."""
-    bits = lax.shift_left(lax.add(lax.convert_element_type(k, e.itype), np.array(e.bias, e.itype)),
-                          np.array(e.mant, e.itype))
-    return lax.bitcast_convert_type(bits, k.dtype)
-
-
-@jax.custom_jvp
-def exp(x):
-    """e^x of an array x (float32 or float64), vectorized (docs/physics.md section 11): x = k ln 2 + r with
-    |r| <= ln 2 / 2, the Taylor series of e^r, times 2^k (as two powers of two, so that results near the
-    overflow limit round as the exact value would). Overflows to inf and underflows to 0 (XLA's CPU arithmetic
-    flushes subnormals to zero); NaN gives NaN."""
-    x = jnp.asarray(x)
-    e = _elem(x)
-    x_lo, x_hi = e.exp_clamp
-    x = lax.max(lax.min(x, _c(x, x_hi)), _c(x, x_lo))  # (NaN stays NaN)
-    k = lax.round(lax.mul(x, _c(x, _LOG2E)), lax.RoundingMethod.TO_NEAREST_EVEN)
-    r = _reduce(x, k, e.ln2)
-    p = _horner(r, [1.0 / math.factorial(j) for j in range(e.n_exp)])
-    k1 = lax.floor(lax.mul(k, _c(x, 0.5)))
-    return lax.mul(lax.mul(p, _pow2(k1, e)), _pow2(lax.sub(k, k1), e))
-
-
-@exp.defjvp
-def _exp_jvp(primals, tangents):
-    y = exp(primals[0])
-    return y, y * tangents[0]
-
-
-@jax.custom_jvp
-def log(x):
-    """ln x of an array x (float32 or float64), vectorized (docs/physics.md section 11): x = 2^e (1 + f) with
-    sqrt(1/2) <= 1 + f < sqrt(2) read from the bits, then ln(1 + f) = 2 atanh(f / (2 + f)) by its series.
-    0 (either sign) gives -inf, inf gives inf, negative x or NaN gives NaN; a subnormal x is 0, as in all of
-    XLA's CPU arithmetic (it flushes subnormals to zero). The special cases are read from the bits, and the
-    division is one reciprocal: XLA then fuses the whole function into its consumer's kernel (tested against
-    x, it left the base's select and the division in kernels of their own)."""
-    x = jnp.asarray(x)
-    cst = _elem(x)
-    (h, m, lo), nl, mant, bias, itype = cst.ln2, cst.n_log, cst.mant, cst.bias, cst.itype
-    dtype = x.dtype
-    bits = lax.bitcast_convert_type(x, itype)
-    field = lax.bitwise_and(lax.shift_right_logical(bits, np.array(mant, itype)), np.array(2 * bias + 1, itype))
-    frac = lax.bitcast_convert_type(lax.bitwise_or(lax.bitwise_and(bits, np.array((1 << mant) - 1, itype)),
-                                                   np.array(bias << mant, itype)), dtype)  # in [1, 2)
-    big = lax.gt(frac, _c(x, _SQRT2))
-    frac = lax.select(big, lax.mul(frac, _c(x, 0.5)), frac)
-    e = lax.add(lax.convert_element_type(lax.sub(field, np.array(bias, itype)), dtype),
-                lax.convert_element_type(big, dtype))
-    f = lax.sub(frac, _c(x, 1.0))
-    s = lax.mul(f, lax.div(_c(x, 1.0), lax.add(f, _c(x, 2.0))))
-    z = lax.mul(s, s)
-    R = lax.mul(z, _horner(z, [2.0 / (2 * j + 3) for j in range(nl)]))  # 2 atanh(s) = 2 s + s R
-    y = lax.add(lax.mul(e, _c(x, h)), lax.add(lax.sub(f, lax.mul(s, lax.sub(f, R))), lax.mul(e, _c(x, m + lo))))
-    zero, top = np.array(0, itype), np.array(2 * bias + 1, itype)
-    inf_bits = np.array(np.asarray(np.inf, dtype).view(itype), itype)
-    ok = lax.bitwise_and(lax.gt(bits, zero), lax.bitwise_and(lax.ne(field, zero), lax.ne(field, top)))
-    special = lax.select(lax.eq(field, zero), lax.full_like(x, -np.inf),
-                         lax.select(lax.eq(bits, inf_bits), lax.full_like(x, np.inf), lax.full_like(x, np.nan)))
-    return lax.select(ok, y, special)
-
-
-@log.defjvp
-def _log_jvp(primals, tangents):
-    return log(primals[0]), tangents[0] / primals[0]
-
-
-def rsqrt(x):
-    """1 / sqrt(x) of an array x > 0 (float32 or float64). float32: XLA's ``rsqrt`` (0.33 ns per element);
-    float64: sqrt(1 / x), since XLA's float64 ``rsqrt`` (and the ``1 / sqrt`` it rewrites to it) takes
-    4.8 ns per element against 1.2 ns with the MLIR emitters (docs/performance.md section 18). Within 2 ulp
-    in either dtype (tests/physics/test_algebra.py)."""
-    x = jnp.asarray(x)
-    _elem(x)
-    return lax.rsqrt(x) if x.dtype == jnp.float32 else lax.sqrt(lax.div(_c(x, 1.0), x))

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 
 from jaxbiped.physics import kinematics as kin_
 from jaxbiped.physics import algebra as alg
+from jaxbiped.physics import elementary as el
 from jaxbiped.params import Ground, Robot
 from jaxbiped.physics.polynomials import smoothstep
 
@@ -29,7 +30,7 @@ def ground_height(ground: Ground, x):
     st, dst = smoothstep((x - ground.step_x) / ground.step_width + 0.5)
     u = (x - ground.bump_x) / ground.bump_width
     inside = jnp.abs(u) < 1.0
-    sb, cb = alg.sincos(jnp.pi * u)
+    sb, cb = el.sin_cos(jnp.pi * u)
     bump = jnp.where(inside, 0.5 * (1.0 + cb), 0.0)
     dbump = jnp.where(inside, -0.5 * jnp.pi * sb, 0.0)
     h = tan_s * x + ground.step_height * st + ground.bump_height * bump
@@ -42,12 +43,12 @@ def safe_pow(delta, p):
 
     The derivative of delta^p (p < 2) is infinite or undefined at 0, and jnp.where alone would still propagate
     NaN from the unused branch into the gradient; so the base is replaced by 1 where delta <= 0 before the
-    power (the "double where" trick). Evaluated as exp(p log delta) with the vectorized ``algebra.exp`` and
-    ``algebra.log`` (docs/physics.md section 11): XLA's CPU ``pow`` took 28 us per 4096 float32 values here,
+    power (the "double where" trick). Evaluated as exp(p log delta) with the vectorized ``elementary.exponential`` and
+    ``elementary.logarithm`` (docs/physics.md section 11): XLA's CPU ``pow`` took 28 us per 4096 float32 values here,
     its exp and log together 6 us, and in float64 its exp and log ~19 ns per value against ~3 ns."""
     pos = delta > 0.0
     safe = jnp.where(pos, delta, 1.0)
-    return jnp.where(pos, alg.exp(p * alg.log(safe)), 0.0)
+    return jnp.where(pos, el.exponential(p * el.logarithm(safe)), 0.0)
 
 
 class ContactPoints(NamedTuple):
@@ -147,7 +148,7 @@ def forces_s(ground: Ground, pts: ContactPoints, anchor, terrain=True) -> Contac
         ground_at = [ground_height(ground, pts.p[leg][i][0]) for leg, i in P]
         h = alg.stage([g[0] for g in ground_at])
         dh = alg.stage([g[1] for g in ground_at])
-        inv = alg.stage([alg.rsqrt(1.0 + d * d) for d in dh])
+        inv = alg.stage([el.inv_sqrt(1.0 + d * d) for d in dh])
         # below the tangent line, along the normal
         delta = alg.stage([(h[k] - pts.p[leg][i][1]) * inv[k] for k, (leg, i) in enumerate(P)])
     else:
@@ -355,7 +356,7 @@ def readings(q, pts: ContactPoints, R, f) -> ContactMeasurement:
     heel, toe = [pts.p[leg][0] for leg in range(2)], [pts.p[leg][-1] for leg in range(2)]
     d = [(toe[leg][0] - heel[leg][0], toe[leg][1] - heel[leg][1]) for leg in range(2)]  # heel to toe
     sole_angle = jnp.stack([jnp.arctan2(dz, dx) for dx, dz in d])
-    sole_cos = jnp.stack([dx * alg.rsqrt(dx * dx + dz * dz) for dx, dz in d])
+    sole_cos = jnp.stack([dx * el.inv_sqrt(dx * dx + dz * dz) for dx, dz in d])
     return ContactMeasurement(pts, R, None, W, None, wrench, x_zmp, x_feet, fz_tot, fz, sole_x, sole_angle,
                               sole_cos)
 

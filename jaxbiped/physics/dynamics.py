@@ -34,6 +34,7 @@ import jax.numpy as jnp
 from jaxbiped.physics import kinematics as kin_
 from jaxbiped.physics import algebra as alg
 from jaxbiped.physics.algebra import dot as _dot, mul as _mul, stage
+from jaxbiped.physics.elementary import inv_sqrt
 from jaxbiped.params import LEG_SLICES, N_Q, Robot
 
 
@@ -125,13 +126,13 @@ def bias_forces(robot: Robot, q, qd):
 # ---------------------------------------------------------------- 3x3 SPD solves, entry by entry
 def chol3(A):
     """Cholesky factor of a 3x3 SPD matrix given as nested lists of scalars: (l10, l20, l21) and the
-    reciprocals of the diagonal (1/l00, 1/l11, 1/l22) (three reciprocal square roots, ``algebra.rsqrt``, then only
-    multiplications)."""
-    i00 = alg.rsqrt(A[0][0])
+    reciprocals of the diagonal (1/l00, 1/l11, 1/l22) (three reciprocal square roots, ``elementary.inv_sqrt``,
+    then only multiplications)."""
+    i00 = inv_sqrt(A[0][0])
     l10, l20 = A[1][0] * i00, A[2][0] * i00
-    i11 = alg.rsqrt(A[1][1] - l10 * l10)
+    i11 = inv_sqrt(A[1][1] - l10 * l10)
     l21 = (A[2][1] - l20 * l10) * i11
-    i22 = alg.rsqrt(A[2][2] - l20 * l20 - l21 * l21)
+    i22 = inv_sqrt(A[2][2] - l20 * l20 - l21 * l21)
     return (i00, l10, i11, l20, l21, i22)
 
 

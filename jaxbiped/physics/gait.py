@@ -12,7 +12,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxbiped.params import GaitParams, Stride
-from jaxbiped.physics.algebra import exp, sincos, stage
+from jaxbiped.physics.algebra import stage
+from jaxbiped.physics.elementary import exponential, sin_cos
 from jaxbiped.physics.polynomials import return_coeffs, return_eval
 
 
@@ -76,7 +77,7 @@ def final_base_x(gp: GaitParams, n_steps):
 
 def _cos13(wf, tau):
     """cos, sin of wf*tau and 3*wf*tau from one sin/cos pair (XLA CPU duplicates transcendental ops)."""
-    sn, cs = sincos(wf * tau)
+    sn, cs = sin_cos(wf * tau)
     return cs, sn, cs * (4.0 * cs * cs - 3.0), sn * (3.0 - 4.0 * sn * sn)
 
 
@@ -93,7 +94,7 @@ def base_in_step(gp: GaitParams, tau, X0, V0):
     w, wf = c.w, c.wf
     a = X0 - c.eta
     # the exponentials and the sine and cosine, staged: each of the three outputs uses all of them
-    ep, ed, (cs, sn, c3, s3) = stage((exp(w * tau), exp(w * (tau - gp.Ts)), _cos13(wf, tau)))
+    ep, ed, (cs, sn, c3, s3) = stage((exponential(w * tau), exponential(w * (tau - gp.Ts)), _cos13(wf, tau)))
     ch, sh = 0.5 * (ep + 1.0 / ep), 0.5 * (ep - 1.0 / ep)
     hom, homd = a * ch + V0 / w * sh, w * a * sh + V0 * ch
     xs = hom + c.eta1 * cs + c.eta3 * c3
@@ -126,7 +127,7 @@ def swing_foot(gp: GaitParams, tau):
     SS (tau <= Ts): x = -S cos(wf tau), z = hf/2 (1 - cos(2 wf tau)); DS: (S, 0), at rest.
     """
     wf = jnp.pi / gp.Ts
-    sn, cs = stage(sincos(wf * tau))  # staged: every output uses them
+    sn, cs = stage(sin_cos(wf * tau))  # staged: every output uses them
     c2, s2 = 2.0 * cs * cs - 1.0, 2.0 * sn * cs
     ss = tau <= gp.Ts
     z0 = jnp.zeros_like(cs)

@@ -14,12 +14,13 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from jaxbiped.physics import algebra as alg
+from jaxbiped.physics import elementary as el
 from jaxbiped.params import LEFT, LEG_SLICES, N_Q, RIGHT, X, Z, Robot
 
 
 def rot(phi, r):
     """R(phi) r for angle(s) phi (...) and vectors r (..., 2); see ``jaxbiped.params``."""
-    s, c = alg.sincos(phi)
+    s, c = el.sin_cos(phi)
     return jnp.stack([c * r[..., 0] + s * r[..., 1], -s * r[..., 0] + c * r[..., 1]], axis=-1)
 
 
@@ -76,7 +77,7 @@ def leg_scalars(robot: Robot, q, qd):
     # the 7 absolute angles' sines and cosines, in one vectorized call on their stack, staged
     # (jaxbiped.physics.algebra): every position, Jacobian and mass-matrix entry reads them, and a stage
     # holding those would compute them again for each
-    s, c = alg.stage(alg.sincos(jnp.stack([pitch] + phis[0][1:] + phis[1][1:])))
+    s, c = alg.stage(el.sin_cos(jnp.stack([pitch] + phis[0][1:] + phis[1][1:])))
     trig = [[c[i], s[i]] for i in range(7)]
     cb, sb = trig[0]
     hip = alg.rot(cb, sb, robot.p_hip[0], robot.p_hip[1])

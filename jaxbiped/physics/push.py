@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from jaxbiped.params import Push
 from jaxbiped.physics import algebra as alg
+from jaxbiped.physics import elementary as el
 from jaxbiped.physics.polynomials import smoothstep
 
 
@@ -20,9 +21,9 @@ def push_force(push: Push, q, t, cs_pitch=None):
     the structural 0.0; the force (F_x, F_z) in W [N]). cs_pitch: (cos, sin) of the base pitch q[2] if
     already computed. Entry by entry (``jaxbiped.physics.algebra``): any batch layout."""
     mag = push.force * push_profile(push, t)
-    sa, ca = alg.sincos(push.angle)
+    sa, ca = el.sin_cos(push.angle)
     F = [mag * ca, mag * sa]
-    c, s = alg.sincos(q[2])[::-1] if cs_pitch is None else cs_pitch
+    c, s = el.sin_cos(q[2])[::-1] if cs_pitch is None else cs_pitch
     rx, rz = alg.rot(c, s, push.point[0], push.point[1])  # the push point relative to the base origin
     tau_pitch = F[0] * rz - F[1] * rx  # F . perp(r)
     return [F[0], F[1], tau_pitch] + [0.0] * 6, F

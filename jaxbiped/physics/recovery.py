@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from jaxbiped.params import Compensator, GaitParams, Stride
-from jaxbiped.physics import algebra as alg
+from jaxbiped.physics import elementary as el
 from jaxbiped.physics.gait import gcipm_constants, stride_at
 
 
@@ -53,7 +53,7 @@ def capture_offset(c: Compensator, omega, e_xi, t_left):
     ``c.step_dead`` [m] (sgn(e) max(|e| - step_dead, 0): the undisturbed walk's millimetre errors, amplified
     up to exp(omega Ts) ~ 25 times, do not move its feet), clipped to [-c.step_back, c.step_fwd] (the leg's
     reach)."""
-    e = e_xi * alg.exp(omega * jnp.maximum(t_left, 0.0))
+    e = e_xi * el.exponential(omega * jnp.maximum(t_left, 0.0))
     e = jnp.sign(e) * jnp.maximum(jnp.abs(e) - c.step_dead, 0.0)
     return jnp.clip(e, -c.step_back, c.step_fwd)
 

@@ -10,13 +10,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxbiped import metrics  # noqa: E402
-
 COLORS = {"jaxbiped": "tab:blue", "mujoco": "tab:red"}
 
 
-def plot_transfer(series, robot, out_dir, cases=None, name="transfer.png"):
-    """series: {(engine, case): (cfg, StepOut numpy)}; robot: the package's Robot. Writes DIR/name."""
+def plot_transfer(series, robot, out_dir, load_threshold, cases=None, name="transfer.png"):
+    """series: {(engine, case): (cfg, StepOut numpy, leading sample axis)}; robot: the package's Robot (its
+    sole_length [m]); load_threshold: the vertical force [N] above which a sole counts as loaded (the tilt row
+    shows loaded soles only; ``metrics.loaded``'s threshold, ``metrics.LOADED`` times the weight). One column
+    per case (default: every case of series, in order). Writes and returns out_dir/name."""
     cases = cases or list(dict.fromkeys(c for _, c in series))
     fig, axes = plt.subplots(3, len(cases), figsize=(3.6 * len(cases), 7.5), sharex=True, squeeze=False)
     for j, case in enumerate(cases):
@@ -31,7 +32,7 @@ def plot_transfer(series, robot, out_dir, cases=None, name="transfer.png"):
             axes[0, j].plot(t, np.asarray(o.cmd.base_ref)[:, 0], color="k", lw=0.6, ls=":")
             dev = np.asarray(o.zmp_feet)[idx, legs] - np.asarray(o.sole_x)[idx, legs]
             axes[1, j].plot(t, 1e3 * dev, color=color, lw=0.7)
-            on = np.asarray(metrics.loaded(np.asarray(o.fz), robot))
+            on = np.asarray(o.fz) > load_threshold
             tilt = np.max(np.where(on, np.abs(np.asarray(o.sole_angle)), 0.0), axis=1)
             axes[2, j].plot(t, tilt, color=color, lw=0.7)
         half = 500.0 * float(robot.sole_length)

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxbiped import engine, pipeline
+from jaxbiped import engine, metrics, pipeline
 from jaxbiped.errors import SpecError
 from jaxbiped.study import runner, stats, validate
 from jaxbiped.study.paths import read_toml, set_path
@@ -159,7 +159,7 @@ def run_mfpt(ms: MfptSpec, out_dir, progress=True, n_devices=None):
     t_fall = np.full(spec.n_runs, np.inf)
 
     def run(cfg, p, s):
-        s, acc = engine.segment(cfg, n_dev)(p, s)
+        s, acc = engine.segment(cfg, metrics.observer, n_dev)(p, s)
         return s, acc.m
 
     ckpt = _Checkpoint(Path(out_dir) / "mfpt_state.npz", spec.text + repr(sorted(spec.defaults.items())))

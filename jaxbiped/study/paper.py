@@ -36,13 +36,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxbiped import engine, metrics, pipeline
-from jaxbiped.params import VARIANTS, with_variant
 from jaxbiped.physics import kinematics
-from jaxbiped.plots import paper as figures
 from jaxbiped.study import paths
+from jaxbiped.study.variants import VARIANTS, with_variant
 
 CASES = ("nominal", "push_none", "push_cubic", "push_quintic", "push_ref9")
-# name: (push force [N], compensator variant, jaxbiped.params.VARIANTS)
+# name: (push force [N], compensator variant of jaxbiped.study.variants.VARIANTS)
 CASE_SPEC = {
     "nominal": (0.0, "none"),
     "push_none": (15.0, "none"),
@@ -58,7 +57,6 @@ T_END = 5.2  # [s] end of the 4th step (the study's window)
 SETTLE_BAND_M = 0.005
 SETTLE_BAND_2MM = 0.002
 RMS_WINDOW_S = 1.0
-
 
 
 def case_params(base=None, cases=CASES, overrides=None):
@@ -130,9 +128,7 @@ def run_study(t_end=T_END, float64=False, record_every=1, overrides=None):
                 t_end=float(cfg.n_steps * cfg.dt))
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Derived quantities (numpy, from the recorded time series)
-# ---------------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------- derived quantities (numpy, from the recorded time series)
 
 
 def _robot(res, i):
@@ -253,9 +249,7 @@ def summarize(res):
     return {name: case_summary(res, i) for i, name in enumerate(CASES)}
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Claims of Sec. 5: the paper's statement next to our number, and a verdict by a criterion fixed here
-# ---------------------------------------------------------------------------------------------------------------
+# --------------- the claims of Sec. 5: the paper's statement next to our number, a verdict by a criterion fixed here
 
 
 def _cm(x):
@@ -472,9 +466,7 @@ def _f3(x):
     return "n/a" if x is None else f"{x:.3f}"
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Output
-# ---------------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------------- output
 
 
 def _config_block(res):
@@ -527,7 +519,10 @@ def write_metrics(res, rows, path, cl=None):
     return path
 
 
-def report_text(res, rows, cl):
+def report_text(res, rows, cl, figures=()):
+    """report.md: the setting, the metrics table, the claims with their verdicts and notes, and the list of
+    ``figures`` ((file name, what it shows) pairs: the figures drawn beside the report, e.g.
+    ``jaxbiped.plots.paper.FIGURES``)."""
     L = []
     full = res["t_end"] >= T_END - 1e-9
     L.append("# jaxbiped reproduce: the paper's simulation study (Sec. 5, Figs. 4-8)\n")
@@ -573,7 +568,7 @@ def report_text(res, rows, cl):
     L.append(f"Summary: {n_hold} of {len(cl)} claims hold as stated; "
              + "; ".join(f"#{k} {c['verdict']}" for k, c in enumerate(cl, 1) if c["verdict"] != "holds") + ".\n")
     L.append("## Figures\n")
-    for f, what in figures.FIGURES:
+    for f, what in figures:
         L.append(f"* `{f}`: {what}")
     L.append("")
     return "\n".join(L)
@@ -583,9 +578,11 @@ def _fmt_cm(v):
     return "-" if v is None else f"{100 * v:.2f}"
 
 
-def reproduce(out_dir, float64=False, t_end=T_END, record_every=1, overrides=None):
-    """Run the study and write metrics.json, report.md and the figures into out_dir. Returns (report text,
-    list of written paths, the results dict)."""
+def reproduce(out_dir, float64=False, t_end=T_END, record_every=1, overrides=None, figures=()):
+    """Run the study and write metrics.json and report.md into out_dir; ``figures``: the (file name, what it
+    shows) pairs report.md lists (drawn by the caller from the results: ``jaxbiped.plots.paper``). Returns
+    (report text, [metrics.json, report.md], the results dict of ``run_study`` with "rows", the per-case
+    summaries, added)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     res = run_study(t_end=t_end, float64=float64, record_every=record_every, overrides=overrides)
@@ -593,8 +590,7 @@ def reproduce(out_dir, float64=False, t_end=T_END, record_every=1, overrides=Non
     res["rows"] = rows
     cl = claims(res, rows)
     files = [write_metrics(res, rows, out_dir / "metrics.json", cl)]
-    text = report_text(res, rows, cl)
+    text = report_text(res, rows, cl, figures)
     (out_dir / "report.md").write_text(text)
     files.append(out_dir / "report.md")
-    files += figures.plot_figures(res, out_dir)
     return text, files, res

@@ -1,7 +1,8 @@
 """Dotted parameter paths (``push.force``, ``imp.K0[1]``, ``comp.d0_cm``, ...), their units, and parameter
 files: the only place where a parameter is named by a string. Paths name any traced leaf of
 ``jaxbiped.params.Params``; an optional unit suffix (``_ms``, ``_mm``, ``_cm``, ``_deg``) converts to SI.
-Derived axis-only names: ``push.phase`` (sets ``push.start``) and ``comp.variant`` (sets kind and order)."""
+Derived axis-only names: ``push.phase`` (sets ``push.start``) and ``comp.variant`` (sets the fields of a
+named variant, ``jaxbiped.study.variants``)."""
 from __future__ import annotations
 
 import dataclasses
@@ -16,8 +17,9 @@ import numpy as np
 
 from jaxbiped.errors import SpecError
 from jaxbiped import pipeline
-from jaxbiped.params import CHANNELS, KINDS, ORDERS, SIGN_RULES, TRIGGERS, VARIANTS
+from jaxbiped.params import CHANNELS, KINDS, ORDERS, SIGN_RULES, TRIGGERS
 from jaxbiped.study.validate import number, validate_values
+from jaxbiped.study.variants import VARIANTS
 
 UNITS = {"ms": 1e-3, "mm": 1e-3, "cm": 1e-2, "deg": math.pi / 180.0}
 DERIVED = ("push.phase", "comp.variant")

@@ -265,7 +265,7 @@ class Evaluator:
         self.seg_cfg = dataclasses.replace(cfg, n_steps=min(SEGMENT_STEPS, cfg.n_steps))
         self.throughput = engine.throughput_bound(spec.n_runs * self.horizon)  # static for the whole sweep
         self.piece, self.n_pieces = engine.lane_shape(spec.chunk_size, self.n_dev, self.throughput, spec.dtype)
-        fn = engine.lanes(self.seg_cfg, self.horizon, self.n_dev, self.throughput, spec.dtype)
+        fn = engine.lanes(self.seg_cfg, self.horizon, metrics.observer, self.n_dev, self.throughput, spec.dtype)
         self._compiling = None
         if compile_now:
             pool = concurrent.futures.ThreadPoolExecutor(1)
@@ -362,7 +362,7 @@ class Evaluator:
         """``engine.LanePool.run`` of the compiled program (waits for the compile, not for the warm start);
         returns the pool."""
         pool = engine.LanePool(self.compiled(), self.piece, self.n_pieces, self.horizon, self.seg_cfg.n_steps,
-                               _fresh_carry)
+                               _fresh_carry, metrics.ended)
         pool.run(feed, on_done, with_states=with_states)
         return pool
 

@@ -32,11 +32,11 @@ import numpy as np
 
 from jaxbiped import pipeline
 from jaxbiped.errors import SpecError
-from jaxbiped.params import VARIANTS
 from jaxbiped.study import validate
 from jaxbiped.study.paths import (DERIVED, apply_overrides, check_path, get_path, parse_overrides, phase_start,
                                   read_toml, set_path, split_unit, value_to_si)
 from jaxbiped.study.validate import number, validate_values
+from jaxbiped.study.variants import VARIANTS
 
 SECTIONS = ("sweep", "defaults", "axis", "ensemble", "boundary")
 SWEEP_FIELDS = ("name", "description", "dtype", "seed", "chunk_size", "dt", "duration", "cycle_step", "mode",
@@ -97,6 +97,31 @@ class Spec:
     def n_runs(self):
         return int(np.prod(self.shape))
 
+
+
+# The kinds of spec file, by the top-level table that marks them (the first found wins; sweeps/*.toml): a tuning
+# spec has [tune], an mfpt study [mfpt], a boundary search [boundary]; a plain sweep has none of them but
+# [sweep], [[axis]] or [ensemble]. Each kind is run by the ``jaxbiped`` command of its name.
+SPEC_KINDS = ("tune", "mfpt", "boundary", "sweep")
+
+
+def spec_kind(d):
+    """The kind of a spec file from its parsed TOML ``d`` (``SPEC_KINDS``): "tune", "mfpt", "boundary" or
+    "sweep"; None if none of the marking tables is there (the loader reports what is wrong)."""
+    for kind in ("tune", "mfpt", "boundary"):
+        if kind in d:
+            return kind
+    return "sweep" if any(k in d for k in ("sweep", "axis", "ensemble")) else None
+
+
+def file_kind(path):
+    """``spec_kind`` of the spec file at ``path``; None if it cannot be read as TOML (its loader then reports
+    why, in its own words)."""
+    try:
+        d, _ = read_toml(path)
+    except SpecError:
+        return None
+    return spec_kind(d)
 
 
 def load_spec(path) -> Spec:

@@ -30,10 +30,10 @@ import numpy as np
 
 from jaxbiped import metrics, mjcf, pipeline
 from jaxbiped.errors import SpecError
-from jaxbiped.params import VARIANTS, with_variant
 from jaxbiped.physics import algebra as alg
 from jaxbiped.study import contact_quality as cq
 from jaxbiped.study import paper, paths
+from jaxbiped.study.variants import VARIANTS, with_variant
 
 ENGINES = ("jaxbiped", "mujoco")
 DEFAULT_SOLREF = (0.02, 1.0)  # MuJoCo's default contact: timeconst [s], dampratio

@@ -1,10 +1,17 @@
-"""The hot path's entry-wise algebra: stages are the identity, the 3x3 solve is exact, the vectorized
-elementary functions (and rsqrt) are within 2.5 ulp of numpy's float64 ones."""
+"""The hot path's entry-wise algebra: stages are the identity, the 3x3 solve is exact; the vectorized
+elementary functions are within 2.5 ulp of numpy's float64 ones, with the analytic derivatives, and are used on
+the CPU backend only (XLA's built-ins elsewhere, or everywhere with JAXBIPED_ELEMENTARY=xla)."""
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxbiped.physics import algebra as alg
+from jaxbiped.physics import elementary as el
 
 
 def test_stage_is_identity_keeps_structure_dtype_and_python_numbers():
@@ -95,34 +102,80 @@ def test_elementary_functions_within_a_few_ulp_of_numpy_in_either_dtype():
     for dtype, bound, e_max in ((np.float32, 2.5, 88.0), (np.float64, 2.0, 709.0)):  # e^-e_max: normal
         x = np.concatenate([rng.uniform(-10.0, 10.0, 40000), rng.uniform(-1e3, 1e3, 20000),
                             rng.uniform(-1e-3, 1e-3, 2000), [0.0, np.pi / 4, np.pi / 2, np.pi, 2 * np.pi]]).astype(dtype)
-        s, c = jax.jit(alg.sincos)(x)
+        s, c = jax.jit(el.sin_cos)(x)
         assert s.dtype == dtype and c.dtype == dtype  # no promotion to float64 (x64 is enabled here)
         assert _ulps(s, np.sin(x.astype(np.float64)), dtype).max() <= bound
         assert _ulps(c, np.cos(x.astype(np.float64)), dtype).max() <= bound
         xe = np.concatenate([rng.uniform(-0.99 * e_max, e_max, 40000), rng.uniform(-1.0, 1.0, 20000), [0.0, 1.0]]).astype(dtype)
-        ex = jax.jit(alg.exp)(xe)
+        ex = jax.jit(el.exponential)(xe)
         assert ex.dtype == dtype and _ulps(ex, np.exp(xe.astype(np.float64)), dtype).max() <= bound
         xl = np.concatenate([np.exp(rng.uniform(-0.99 * e_max, 0.99 * e_max, 40000)), rng.uniform(0.5, 2.0, 20000),
                              [1.0, 2.0, np.sqrt(2.0)]]).astype(dtype)
-        lg = jax.jit(alg.log)(xl)
+        lg = jax.jit(el.logarithm)(xl)
         assert lg.dtype == dtype and _ulps(lg, np.log(xl.astype(np.float64)), dtype).max() <= bound
         xr = np.concatenate([np.exp(rng.uniform(-30.0, 30.0, 40000)), rng.uniform(0.5, 2.0, 20000)]).astype(dtype)
-        rs = jax.jit(alg.rsqrt)(xr)
+        rs = jax.jit(el.inv_sqrt)(xr)
         assert rs.dtype == dtype and _ulps(rs, 1.0 / np.sqrt(xr.astype(np.float64)), dtype).max() <= bound
-        np.testing.assert_array_equal(alg.log(np.array([0.0, np.inf, -1.0, np.nan], dtype)),
+        np.testing.assert_array_equal(el.logarithm(np.array([0.0, np.inf, -1.0, np.nan], dtype)),
                                       [-np.inf, np.inf, np.nan, np.nan])
-        np.testing.assert_array_equal(alg.exp(np.array([np.inf, -np.inf, np.nan, 1e4, -1e4], dtype)),
+        np.testing.assert_array_equal(el.exponential(np.array([np.inf, -np.inf, np.nan, 1e4, -1e4], dtype)),
                                       [np.inf, 0.0, np.nan, np.inf, 0.0])
-        for v in alg.sincos(np.array([np.nan, np.inf, -np.inf], dtype)):
+        for v in el.sin_cos(np.array([np.nan, np.inf, -np.inf], dtype)):
             assert np.isnan(np.asarray(v)).all()
 
 
 def test_elementary_functions_derivatives_are_the_analytic_ones_and_they_vmap():
     x = jnp.linspace(-4.0, 4.0, 9)
-    (s, c), (ds, dc) = jax.jvp(alg.sincos, (x,), (jnp.ones_like(x),))
+    (s, c), (ds, dc) = jax.jvp(el.sin_cos, (x,), (jnp.ones_like(x),))
     np.testing.assert_allclose(ds, np.cos(x), rtol=1e-14, atol=1e-15)
     np.testing.assert_allclose(dc, -np.sin(x), rtol=1e-14, atol=1e-15)
-    np.testing.assert_allclose(jax.vmap(jax.grad(lambda v: alg.exp(v) + alg.log(v * v + 1.0)))(x),
+    np.testing.assert_allclose(jax.vmap(jax.grad(lambda v: el.exponential(v) + el.logarithm(v * v + 1.0)))(x),
                                np.exp(x) + 2 * x / (x * x + 1), rtol=1e-14)
-    g = jax.grad(lambda v: alg.sincos(v)[0] * alg.sincos(v)[1])(0.3)  # d(sin cos)/dx = cos 2x
+    g = jax.grad(lambda v: el.sin_cos(v)[0] * el.sin_cos(v)[1])(0.3)  # d(sin cos)/dx = cos 2x
     np.testing.assert_allclose(g, np.cos(0.6), rtol=1e-14)
+
+
+_ELEMENTARY = [(el.sin_cos, el._sin_cos_vector, lambda x: (jnp.sin(x), jnp.cos(x))),
+               (el.exponential, el._exponential_vector, jnp.exp), (el.logarithm, el._logarithm_vector, jnp.log),
+               (el.inv_sqrt, el._inv_sqrt_vector, jax.lax.rsqrt)]
+
+
+def _same(a, b):
+    for u, v in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+
+
+def test_elementary_functions_are_vectorized_on_the_cpu_only(monkeypatch):
+    """On the CPU backend the functions are the vectorized arithmetic, bit for bit; a program lowered for a GPU
+    gets XLA's built-ins (its StableHLO has the built-in op, the CPU's does not); with the switch off (``MODE``
+    "xla") the built-ins run on the CPU too, bit for bit."""
+    x = jnp.linspace(0.5, 4.0, 7)
+    ops = {el.sin_cos: "stablehlo.sine", el.exponential: "stablehlo.exponential", el.logarithm: "stablehlo.log",
+           el.inv_sqrt: "stablehlo.rsqrt"}
+    assert el.MODE == "vector"
+    for public, vector, builtin in _ELEMENTARY:
+        _same(jax.jit(public)(x), jax.jit(vector)(x))
+        text = {p: jax.export.export(jax.jit(public), platforms=[p])(x).mlir_module() for p in ("cpu", "cuda")}
+        assert ops[public] in text["cuda"] and ops[public] not in text["cpu"], public
+    monkeypatch.setattr(el, "MODE", "xla")  # (fresh functions: JAX reuses a function's earlier traces)
+    for public, _, builtin in _ELEMENTARY:
+        _same(jax.jit(lambda v: public(v))(x), jax.jit(builtin)(x))
+        assert "cond" not in str(jax.make_jaxpr(lambda v: public(v))(x))
+
+
+def test_elementary_switch_is_read_from_the_environment():
+    assert el.read_mode({}) == el.read_mode({"JAXBIPED_ELEMENTARY": ""}) == "vector"
+    assert el.read_mode({"JAXBIPED_ELEMENTARY": " XLA "}) == "xla"
+    with pytest.raises(ValueError, match="JAXBIPED_ELEMENTARY"):
+        el.read_mode({"JAXBIPED_ELEMENTARY": "fast"})
+
+
+@pytest.mark.slow
+def test_elementary_switch_off_in_a_fresh_process_uses_xlas_functions():
+    """JAXBIPED_ELEMENTARY=xla (read when the module is imported): ``exponential`` is XLA's ``exp``, bit for bit."""
+    code = ("import jax, jax.numpy as jnp, numpy as np; from jaxbiped.physics import elementary as el; "
+            "x = jnp.linspace(-3.0, 3.0, 101); assert el.MODE == 'xla'; "
+            "assert np.array_equal(jax.jit(el.exponential)(x), jax.jit(jnp.exp)(x)); print('ok')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, JAXBIPED_ELEMENTARY="xla"))
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]

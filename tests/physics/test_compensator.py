@@ -197,8 +197,9 @@ def test_channels_move_the_zmp_toward_the_sole_centre_by_eq11(seed):
     """Each channel's command (docs/compensator.md section 8), applied to a random set of point masses (mass 0
     the base, mass 1 the swing leg), moves Eq. (11)'s ZMP toward the sole centre x_c; along the base's
     horizontal channel by exactly -m0 z0 a / SF (Eq. (11) is linear in xdd_0)."""
-    from jaxbiped.params import default_compensator, with_variant
+    from jaxbiped.params import default_compensator
     from jaxbiped.physics.compensator import channel_lever, command
+    from jaxbiped.study.variants import with_variant
 
     rng = np.random.default_rng(seed)
     m = np.array([10.0, 2.0, 1.5, 0.5])

@@ -129,11 +129,13 @@ def test_both_feet_held_realize_their_shares(support, seed):
     _, l_heel, l_toe, f_min = controller.sole_limits(imp, robot)
     pair = wrench.pair_cone_rows(imp.mu_c, l_heel, l_toe, f_min, r[0], lo, hi, r[1], 0.5)
     assert float(wrench.violation(list(total), pair)) <= 1e-7
+    # the projection moves the rigid-foot law's wrench only if it has to: a feasible one is kept exactly with
+    # no active cone constraint, an infeasible one is moved onto at least one
     if float(wrench.violation(list(sup.h_free), pair)) <= 0.0:
         np.testing.assert_allclose(total, sup.h_free, atol=1e-8)
-    # with the rigid-foot law's wrench: forward dynamics at the commanded a0 needs exactly the total
-    # (the projection only moved it if it had to)
-    assert float(sup.active) >= 0.0
+        assert int(sup.active) == 0
+    else:
+        assert int(sup.active) >= 1
 
 
 @pytest.mark.parametrize("support", [0.0, 1.0])

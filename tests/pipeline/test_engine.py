@@ -1,5 +1,5 @@
 """The engine's plumbing: blocked evaluation equals plain vmap, blocks are aligned where cheap, Pieces equal
-one call, and the CLI's CPU-device default obeys the user."""
+one call, the lane pool schedules its runs, and the CLI's CPU-device default obeys the user."""
 import os
 
 import jax
@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxbiped import engine
+from jaxbiped import engine, metrics, pipeline
+from jaxbiped.engine import batching, devices, options, runtime, segments
 from jaxbiped.errors import UsageError
 
 
@@ -70,26 +71,25 @@ def test_pieces_equal_one_call():
 
 
 def test_cpu_devices_flag():
-    assert "count=3" in engine.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": "3"})
-    assert engine.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": "1"}) == ""
+    assert "count=3" in runtime.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": "3"})
+    assert runtime.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": "1"}) == ""
     user = "--xla_force_host_platform_device_count=5"
-    assert engine.cpu_devices_flag({"XLA_FLAGS": user, "JAXBIPED_CPU_DEVICES": "2"}) == user  # the user's flag wins
-    assert engine.cpu_devices_flag({"XLA_FLAGS": "--xla_foo=1", "JAXBIPED_CPU_DEVICES": "2"}).startswith("--xla_foo=1 ")
+    assert runtime.cpu_devices_flag({"XLA_FLAGS": user, "JAXBIPED_CPU_DEVICES": "2"}) == user  # the user's flag wins
+    assert runtime.cpu_devices_flag({"XLA_FLAGS": "--xla_foo=1", "JAXBIPED_CPU_DEVICES": "2"}).startswith("--xla_foo=1 ")
     for bad in ("0", "two", "-1"):
         with pytest.raises(UsageError, match="JAXBIPED_CPU_DEVICES"):
-            engine.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": bad})
+            runtime.cpu_devices_flag({"JAXBIPED_CPU_DEVICES": bad})
 
 
 class _Toy:
     """A stand-in segment program for ``engine.LanePool``: a lane's state counts its steps, and its run
     falls after ``life`` steps (its parameter); the carry is ``metrics``' accumulator, so ``metrics.ended``
-    reads it. Records every call's live lanes."""
+    (the pool's ``ended``) reads it. Records every call's live lanes."""
 
     def __init__(self, seg):
         self.seg, self.calls = seg, []
 
     def __call__(self, p, s, carry, i):
-        from jaxbiped import metrics
         live = ~np.asarray(metrics.ended(carry))
         n = np.where(live, np.minimum(self.seg, np.maximum(p["life"] - s["n"], 0)), 0)
         s = {"n": s["n"] + n}
@@ -100,7 +100,6 @@ class _Toy:
 
 
 def _toy_carry(p, s):
-    from jaxbiped import metrics
     one = metrics.init(np.float64)
     n = len(p["life"])
     return jax.tree_util.tree_map(lambda a: np.repeat(np.asarray(a)[None], n, 0), one)
@@ -115,7 +114,7 @@ def test_lane_pool_refills_and_packs_lanes(batch):
     horizon, seg, piece, n_pieces = 300, 50, 4, 3
     life = rng.integers(20, 600, 41)  # lives beyond the horizon: the run reaches its end
     toy = _Toy(seg)
-    pool = engine.LanePool(toy, piece, n_pieces, horizon, seg, _toy_carry)
+    pool = engine.LanePool(toy, piece, n_pieces, horizon, seg, _toy_carry, metrics.ended)
     got = {}
 
     def done(ids, carry):
@@ -164,11 +163,11 @@ def test_lane_pool_feed_makes_runs_from_ended_ones():
             if len(chains[c]) < c + 2:
                 start(c)
 
-    pool = engine.LanePool(_Toy(seg), 2, 2, horizon, seg, _toy_carry)
+    pool = engine.LanePool(_Toy(seg), 2, 2, horizon, seg, _toy_carry, metrics.ended)
     pool.run(feed(), done)
     assert chains == {c: [60.0 * (k + 1) for k in range(c + 2)] for c in chains}
     with pytest.raises(RuntimeError, match="nothing ready"):
-        engine.LanePool(_Toy(seg), 2, 2, horizon, seg, _toy_carry).run(iter([None]), done)
+        engine.LanePool(_Toy(seg), 2, 2, horizon, seg, _toy_carry, metrics.ended).run(iter([None]), done)
 
 
 REPLICATED = r"""
@@ -176,6 +175,7 @@ import os, sys
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
 import jax, jax.numpy as jnp, numpy as np
 from jaxbiped import engine
+from jaxbiped.engine import batching, devices
 engine.enable_compilation_cache(sys.argv[1])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
@@ -204,8 +204,8 @@ try:
 except ValueError as e:
     assert "does not split over 2 devices" in str(e)
 # the accelerators' path (one SPMD program over the devices, unblocked), taken here on the CPU devices
-spmd = engine._sharded(lambda a, b: f(a, b), 2, platform="gpu")
-assert not isinstance(spmd, engine.Pieces) and engine._block_rows(2, "gpu") > 1 << 40
+spmd = devices.sharded(lambda a, b: f(a, b), 2, platform="gpu")
+assert not isinstance(spmd, devices.Pieces) and batching.block_rows(2, "gpu") == batching.UNBLOCKED
 got = spmd(a, b)
 for k in ref:
     np.testing.assert_allclose(np.asarray(got[k]), np.asarray(ref[k]), rtol=1e-6, atol=1e-6, err_msg=k)
@@ -220,7 +220,7 @@ def test_replicated_runs_each_share_on_its_device_and_loads_from_the_cache(tmp_p
     """engine.Replicated on 2 CPU devices (a fresh interpreter): the results equal the function's, each
     device's share computed as the function on that share alone; JAX's persistent cache holds the program,
     and a second process that loads it from there gets the same results bit for bit. The accelerators' path
-    of ``engine._sharded`` (SPMD, unblocked, results left on the devices) gives the same values."""
+    of ``engine.devices.sharded`` (SPMD, unblocked, results left on the devices) gives the same values."""
     import subprocess
     import sys
 
@@ -254,3 +254,30 @@ def test_compiler_options_follow_the_workload_unless_forced(monkeypatch):
     monkeypatch.setenv("JAXBIPED_EMITTERS", "fast")
     with pytest.raises(UsageError, match="JAXBIPED_EMITTERS"):
         engine.compiler_options()
+
+
+def test_the_package_face_re_exports_its_modules_names():
+    """``jaxbiped.engine`` re-exports its modules' public names (the same objects, none private)."""
+    assert engine.cpu_devices_flag is runtime.cpu_devices_flag and engine.jit is options.jit
+    assert engine.compilation_cache_dir is runtime.compilation_cache_dir
+    assert engine.enable_compilation_cache is runtime.enable_compilation_cache
+    assert engine.lanes is segments.lanes and engine.LanePool is segments.LanePool
+    assert engine.PROGRAMS is segments.PROGRAMS and engine.segment is segments.segment
+    assert engine.pad_rows is batching.pad_rows and engine.Replicated is devices.Replicated
+    for name in engine.__all__:
+        assert not name.startswith("_") and hasattr(engine, name), name
+
+
+def test_a_programs_cache_key_holds_its_observer():
+    """``lanes`` and ``segment`` are cached per observer: the same factory shares a program, another does not
+    (nothing is traced or compiled here)."""
+    cfg = pipeline.Config(dt=1e-3, n_steps=10, record_every=10)
+
+    def other():
+        return metrics.observer(freeze=False)
+
+    a = engine.lanes(cfg, 30, metrics.observer, 1)
+    assert engine.lanes(cfg, 30, metrics.observer, 1) is a
+    assert engine.lanes(cfg, 30, other, 1) is not a
+    assert engine.segment(cfg, metrics.observer, 1) is engine.segment(cfg, metrics.observer, 1)
+    assert engine.segment(cfg, metrics.observer, 1) is not engine.segment(cfg, other, 1)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from jaxbiped.study import bench
+from jaxbiped.study.bench import harness, measure, mjx_rollout, studies
 
 
 def _cli(*args, timeout=170):
@@ -16,6 +17,7 @@ def _cli(*args, timeout=170):
                           timeout=timeout)
 
 
+@pytest.mark.slow
 def test_quick_bench_writes_valid_json(tmp_path):
     """`--quick` for both dtypes (each in its own worker process, as the benchmark runs them)."""
     path = tmp_path / "bench.json"
@@ -84,7 +86,7 @@ def test_mjx_row_runs_the_mujoco_task():
     from mujoco import rollout
 
     batch, n = 3, 30
-    session = bench._MjxSession({"target_s": 0.05, "repeats": 1, "n_steps": n})
+    session = mjx_rollout.MjxSession({"target_s": 0.05, "repeats": 1, "n_steps": n})
     qpos, qvel = session.run(batch, n)
     task = session.task
     sspec = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -108,24 +110,26 @@ def test_mjx_row_runs_the_mujoco_task():
     assert "| 2.00x |  | 4.00x |" in bench.format_table([jb, rec])
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="Linux's /proc")
 def test_peak_rss_is_the_workers_own():
     """A worker's peak RSS is its own program's (VmHWM): ``ru_maxrss`` carries the parent's peak over through
     fork and exec, so every worker of a full run reported at least the harness's warm-up walk."""
     big = np.ones(400_000_000 // 8)
     big += 1.0  # 400 MB resident in this process
-    code = "from jaxbiped.study import bench; print(bench._peak_rss_mb())"
+    code = "from jaxbiped.study.bench import measure; print(measure.peak_rss_mb())"
     child = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert child.returncode == 0, child.stderr[-2000:]
-    assert float(child.stdout.split()[-1]) < bench._peak_rss_mb() - 300.0
+    assert float(child.stdout.split()[-1]) < measure.peak_rss_mb() - 300.0
     del big
 
 
+@pytest.mark.slow
 def test_a_hung_worker_ends_with_an_error_not_a_hung_benchmark():
     """A worker that answers its set-up but then never answers (a deadlocked program) is killed after its
     timeout, and its error names the request."""
-    code = "import time; print(%r, flush=True); time.sleep(60)" % (bench._RESULT + json.dumps("ready"))
-    w = bench._Worker("mjx", {}, timeout_s=2.0, cmd=[sys.executable, "-c", code])
+    code = "import time; print(%r, flush=True); time.sleep(60)" % (measure.RESULT_PREFIX + json.dumps("ready"))
+    w = harness.Worker("mjx", {}, timeout_s=2.0, cmd=[sys.executable, "-c", code])
     assert w.error is None
     assert w.ask({"batch": 1024}) is None
     assert "no answer within 2 s at request {'batch': 1024}" in w.error and w.proc.poll() is not None
@@ -144,8 +148,8 @@ def test_study_row_times_a_sweep_through_lane_compaction(lanes_spec):
     """The study row (``--studies``): a sweep file's walks, timed apart from its compile, with the lane-steps
     lane compaction ran (fewer than full-length walks: most of these pushes fall); and its line in the
     table."""
-    measure, _ = bench._study_session({})
-    rec = measure({"study": str(lanes_spec)})
+    measure_study, _ = studies.study_session({})
+    rec = measure_study({"study": str(lanes_spec)})
     assert rec["walks"] == 24 and rec["study_kind"] == "sweep" and rec["experiment"] == "study:lanes"
     assert rec["walks_per_s"] == pytest.approx(24 / rec["simulate_s"])
     assert 0.0 < rec["lane_steps_fraction"] < 1.0 and rec["compile_s"] > 0.0

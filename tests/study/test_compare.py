@@ -135,7 +135,7 @@ def test_ensemble_draws_are_paired_across_variants_and_within_cells(tmp_path):
         specs.load_spec(f)
 
 
-def test_shipped_specs_parse():
+def test_shipped_specs_load_with_their_designs():
     """Every sweep, boundary and mfpt file in sweeps/ parses (what the README runs)."""
     from jaxbiped.study import mfpt
 

@@ -7,13 +7,14 @@ import dataclasses
 import jax
 import numpy as np
 
-from jaxbiped import engine
+from jaxbiped import engine, metrics
+from jaxbiped.engine import options, segments
 from jaxbiped.study import runner
 from jaxbiped.study import spec as specs
 
 
 def _pool_run(ev, program, params, states, order, batch, piece, n_pieces, seg):
-    pool = engine.LanePool(program, piece, n_pieces, ev.horizon, seg, runner._fresh_carry)
+    pool = engine.LanePool(program, piece, n_pieces, ev.horizon, seg, runner._fresh_carry, metrics.ended)
     got = {}
 
     def done(ids, carry):
@@ -51,7 +52,7 @@ def test_a_walk_in_the_pool_is_bit_identical_to_the_walk_alone(lanes_spec):
         np.testing.assert_array_equal(alone[0].astype(float), ref[r].astype(float), err_msg=f"run {r}")
     # one segment of the whole horizon: the same arithmetic as 200 + 200 + 200 + 50
     whole = dataclasses.replace(ev.seg_cfg, n_steps=ev.horizon)
-    once = runner._compile_evaluator(engine.lanes(whole, ev.horizon, 1), spec, cols, 12, runner.config(spec))[0]
+    once = runner._compile_evaluator(engine.lanes(whole, ev.horizon, metrics.observer, 1), spec, cols, 12, runner.config(spec))[0]
     one, _ = _pool_run(ev, once, params, states, np.arange(n), 12, 12, 1, ev.horizon)
     np.testing.assert_array_equal(one.astype(float), ref.astype(float))
 
@@ -65,10 +66,10 @@ def test_a_throughput_bound_sweep_compiles_for_throughput_with_the_same_outcomes
     all_p = runner.check(spec, cols)
     res = {}
     for big in (False, True):
-        monkeypatch.setattr(engine, "THROUGHPUT_LANE_STEPS", 1 if big else 1e18)
+        monkeypatch.setattr(options, "THROUGHPUT_LANE_STEPS", 1 if big else 1e18)
         ev = runner.Evaluator(spec, cols, all_p, progress=False)
         assert ev.throughput is big
-        assert ("lanes", ev.seg_cfg, ev.horizon, ev.n_dev, big, "float32") in engine._EVAL_CACHE
+        assert ("lanes", ev.seg_cfg, ev.horizon, metrics.observer, ev.n_dev, big, "float32") in segments.PROGRAMS
         got = {}
         ev.run(cols, [slice(0, 12), slice(12, 24)], lambda k, m: got.update({k: m}))
         res[big] = {m: np.concatenate([got[0][m], got[1][m]]) for m in runner.FIELDS}

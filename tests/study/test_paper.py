@@ -24,9 +24,9 @@ def study():
 def test_no_infeasible_wrench_is_requested_and_contact_stays_clean(study):
     """Through the push and two support switches, in every case: the controller never asks the support foot
     (nor, with both feet held in double support, the other foot) for a wrench the ground cannot give (F_z <= 0
-    or the centre of pressure off the sole), although the rigid-foot law alone would have at switches; and the contact meets issue 18's targets (loaded soles tilt
-    < 0.05 rad, support ZMP within 2 mm of a sole end <= 5 ms per stance, slide < 5 mm per stance, peak normal
-    force < 3 body weights)."""
+    or the centre of pressure off the sole), although the rigid-foot law alone would have at switches; and the
+    contact stays within these limits: loaded soles tilt < 0.05 rad, support ZMP within 2 mm of a sole end
+    <= 5 ms per stance, slide < 5 mm per stance, peak normal force < 3 body weights."""
     robot = jax.tree_util.tree_map(lambda x: x[0], study["params"].robot)
     out = study["out"]
     free_bad = 0

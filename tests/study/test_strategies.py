@@ -6,9 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxbiped import pipeline
-from jaxbiped.params import VARIANTS, with_variant
 from jaxbiped.physics import gait
 from jaxbiped.study import paths
+from jaxbiped.study.variants import VARIANTS, with_variant
 
 NAMES = ("none", "quintic", "z_swing", "x_base", "x_step", "dcm", "step", "dcm_step")
 

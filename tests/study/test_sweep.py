@@ -121,7 +121,7 @@ def test_resume_equals_uninterrupted_and_compiles_once(tmp_path, monkeypatch):
     real = runner._compile_evaluator
     monkeypatch.setattr(runner, "_compile_evaluator", lambda *a: compiles.append(1) or real(*a))
     full = _arrays(runner.run_sweep(spec, tmp_path / "full.zarr", progress=False))
-    n_compiled = len(engine._EVAL_CACHE)
+    n_compiled = len(engine.PROGRAMS)
     assert len(compiles) == 1  # four chunks, one compiled program
     assert runner.run_sweep(spec, tmp_path / "part.zarr", progress=False, max_chunks=2) is None
     assert store.Store(tmp_path / "part.zarr", spec, resume=True).done().tolist() == [True, True, False, False]
@@ -133,7 +133,7 @@ def test_resume_equals_uninterrupted_and_compiles_once(tmp_path, monkeypatch):
     # one evaluator per static Config: the partial and resumed sweeps (new values, same Config and chunk
     # size) reuse the first's, and each sweep compiles its program once, not once per chunk (a repeated
     # compile of the same program is a hit in the compilation cache, tests below)
-    assert len(engine._EVAL_CACHE) == n_compiled
+    assert len(engine.PROGRAMS) == n_compiled
     assert len(compiles) == 3
 
 

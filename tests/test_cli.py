@@ -1,0 +1,48 @@
+"""The command line's start-up: the parser is built without JAX or matplotlib, the commands that read saved
+results never import JAX, every plots module imports without JAX, and each command has its handler module."""
+import importlib
+import subprocess
+import sys
+
+import pytest
+
+from jaxbiped import cli, plots
+from jaxbiped.cli import parsers
+
+
+def _modules_after(code):
+    """The heavy modules (jax, matplotlib, the study's simulation) a fresh interpreter has after ``code``."""
+    probe = (code + "\nimport sys\nprint(sorted(m for m in sys.modules if m in ('jax', 'matplotlib', "
+             "'jaxbiped.pipeline', 'jaxbiped.study.runner')))")
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    return r.stdout.strip().splitlines()[-1]
+
+
+def test_every_command_has_a_parser_and_a_handler():
+    names = [n for n, _ in parsers.COMMANDS]
+    sub = next(a for a in cli.build_parser()._actions if a.dest == "command")
+    assert list(sub.choices) == names
+    for n in names:
+        assert callable(importlib.import_module(f"jaxbiped.cli.{n}").run), n
+    assert cli.JAX_FREE <= set(names)
+
+
+@pytest.mark.slow
+def test_the_parser_and_help_start_neither_jax_nor_matplotlib():
+    assert _modules_after("from jaxbiped import cli\ncli.build_parser()") == "[]"
+    assert _modules_after("from jaxbiped import cli\ntry:\n    cli.main(['sweep', '--help'])\n"
+                          "except SystemExit:\n    pass") == "[]"
+
+
+@pytest.mark.slow
+def test_result_reading_commands_do_not_import_jax(tmp_path):
+    code = (f"from jaxbiped import cli\nassert cli.main(['compare', {str(tmp_path / 'missing.zarr')!r}, '--a', "
+            f"'none', '--b', 'quintic']) == 2\nassert cli.main(['summary', {str(tmp_path / 'missing.zarr')!r}]) == 2")
+    assert "jax'" not in _modules_after(code)
+
+
+@pytest.mark.slow
+def test_every_plots_module_imports_without_jax():
+    code = "\n".join(f"import jaxbiped.plots.{m}" for m in plots.MODULES)
+    assert _modules_after(code) == "['matplotlib']"
