@@ -466,27 +466,19 @@ class StepConfig:
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    """Static configuration of a run (hashable; a new value recompiles): the step's (``step``, a
-    ``StepConfig``) and the run's own, n_steps (steps per run) and record_every (one recorded sample every
-    this many steps; n_steps must be a multiple)."""
+    """Static configuration of a run (hashable; a new value recompiles): the step's, ``step`` (a
+    ``StepConfig``), and the run's own: n_steps (steps per run) and record_every (one recorded sample every
+    this many steps; n_steps must be a multiple). ``Config(n_steps=3000)`` runs the default step."""
 
-    dt: float = 1e-3
+    step: StepConfig = StepConfig()
     n_steps: int = 1000
     record_every: int = 10
-    n_contacts: int = 4
-    controller: str = "walk"
-    recovery: bool = True
-    refinements: bool = True
-    terrain: bool = True
 
     def __post_init__(self):
-        self.step  # validates the step's fields
+        if not isinstance(self.step, StepConfig):
+            raise TypeError(f"Config.step must be a StepConfig, got {type(self.step).__name__}")
         if self.n_steps % self.record_every:
             raise ValueError(f"n_steps={self.n_steps} must be a multiple of record_every={self.record_every}")
-
-    @property
-    def step(self) -> StepConfig:
-        return StepConfig(self.dt, self.n_contacts, self.controller, self.recovery, self.refinements, self.terrain)
 
 
 @pytree_dataclass

@@ -55,6 +55,10 @@ def walk_initial_pose(params: Params):
     return kinematics.standing_pose(params.robot, gp.Hz, x=x0, dx_feet=(-gp.S - x0, -x0))
 
 
+def _step_config(cfg: Config | StepConfig) -> StepConfig:
+    return cfg if isinstance(cfg, StepConfig) else cfg.step
+
+
 def initial_state(cfg: Config | StepConfig, params: Params, q0=None, qd0=None) -> State:
     """State at t = 0 (at rest at the walk's initial pose, sunk by the static sinkage, unless q0 (9,) is given)
     with the anchors at the sole
@@ -67,11 +71,11 @@ def initial_state(cfg: Config | StepConfig, params: Params, q0=None, qd0=None) -
         # tangential damper) flips on round-off, and the first step then amplified a 1e-16 difference to
         # ~1e-4 (docs/design-notes.md section 9).
         g, r = params.ground, params.robot
-        share = r.total_mass * r.gravity / (2.0 * cfg.n_contacts)
+        share = r.total_mass * r.gravity / (2.0 * _step_config(cfg).n_contacts)
         q0 = q0.at[1].add(-(share / g.k_n) ** (1.0 / g.p))
     q0 = jnp.asarray(q0, dtype=jnp.result_type(params.robot.m_base))
     qd0 = jnp.zeros_like(q0) if qd0 is None else jnp.asarray(qd0, q0.dtype)
-    pts = contact.sole_points(params.robot, q0, qd0, None, cfg.n_contacts)
+    pts = contact.sole_points(params.robot, q0, qd0, None, _step_config(cfg).n_contacts)
     p_ref = kinematics.feet(params.robot, q0, qd0).x[:, :2]
     wrench = contact.foot_wrench(pts, contact.forces(params.ground, pts, pts.p).f, p_ref)
     return State(jnp.zeros((), q0.dtype), q0, qd0, pts.p, jnp.zeros((), q0.dtype), wrench,
@@ -88,7 +92,7 @@ def canonical(tree, dtype):
 def step(cfg: Config | StepConfig, params: Params, state: State):
     """One time step: (new State, StepOut). Jitted per ``StepConfig``: JAX traces the step once per such key
     and dtype and reuses it in every program that calls it (inlined there by XLA)."""
-    return _step_jit(cfg if isinstance(cfg, StepConfig) else cfg.step, params, state)
+    return _step_jit(_step_config(cfg), params, state)
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -256,7 +260,7 @@ def simulate(cfg: Config, params: Params, state: State, observer: Observer | Non
     hold (static): freeze a run's state where the observer stops it or past its horizon (default). False
     keeps only the observer's carry as it is there and lets the state go on: for a caller that discards the
     states of ended runs (``engine.lanes``), one select per state leaf and step less (~10 % of the step's
-    time, docs/performance.md section 16). A lane's arithmetic is its own, so the other runs are unchanged,
+    time, docs/performance.md section 9). A lane's arithmetic is its own, so the other runs are unchanged,
     and XLA's CPU runtime flushes denormals, so a fallen run's state cannot slow them down."""
     obs = observer
     k = cfg.record_every

@@ -15,7 +15,7 @@ from jaxbiped.engine import XLA_OPTIONS  # noqa: E402  (imports JAX, creates no 
 # optimizations off (xla_backend_optimization_level=0) and without its expensive passes: most of the suite's
 # time is XLA compiling programs that then run for a second or less, and at level 0 they compile in about half
 # the time and run about 3x slower (measured: suite 24 -> 15 minutes on 2 cores, docs/performance.md
-# section 6). The arithmetic is the same IEEE arithmetic either way (no fast-math reassociation at any level),
+# section 14). The arithmetic is the same IEEE arithmetic either way (no fast-math reassociation at any level),
 # and every comparison in the suite is between programs compiled with the same flags or within a tolerance.
 # Set before JAX creates its backend, and inherited by the CLI processes the tests start.
 os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0",

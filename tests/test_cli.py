@@ -1,5 +1,6 @@
-"""The command line's start-up: the parser is built without JAX or matplotlib, the commands that read saved
-results never import JAX, every plots module imports without JAX, and each command has its handler module."""
+"""The command line's start-up: the overall parser and help start neither JAX nor matplotlib, the commands
+that read saved results never import JAX, every plots module imports without JAX, and each command's module
+holds its parser and its handler."""
 import importlib
 import subprocess
 import sys
@@ -7,7 +8,6 @@ import sys
 import pytest
 
 from jaxbiped import cli, plots
-from jaxbiped.cli import parsers
 
 
 def _modules_after(code):
@@ -20,19 +20,24 @@ def _modules_after(code):
 
 
 def test_every_command_has_a_parser_and_a_handler():
-    names = [n for n, _ in parsers.COMMANDS]
+    names = list(cli.COMMANDS)
     sub = next(a for a in cli.build_parser()._actions if a.dest == "command")
     assert list(sub.choices) == names
     for n in names:
-        assert callable(importlib.import_module(f"jaxbiped.cli.{n}").run), n
+        module = importlib.import_module(f"jaxbiped.cli.{n}")
+        assert callable(module.run), n
+        full = next(a for a in cli.build_parser(n, module)._actions if a.dest == "command").choices[n]
+        assert any(a.option_strings for a in full._actions if a.dest != "help"), n  # its own options
     assert cli.JAX_FREE <= set(names)
 
 
 @pytest.mark.slow
-def test_the_parser_and_help_start_neither_jax_nor_matplotlib():
+def test_the_overall_parser_and_help_start_neither_jax_nor_matplotlib():
     assert _modules_after("from jaxbiped import cli\ncli.build_parser()") == "[]"
-    assert _modules_after("from jaxbiped import cli\ntry:\n    cli.main(['sweep', '--help'])\n"
+    assert _modules_after("from jaxbiped import cli\ntry:\n    cli.main(['--help'])\n"
                           "except SystemExit:\n    pass") == "[]"
+    assert "jax'" not in _modules_after("from jaxbiped import cli\ntry:\n    cli.main(['compare', '--help'])\n"
+                                        "except SystemExit:\n    pass")
 
 
 @pytest.mark.slow

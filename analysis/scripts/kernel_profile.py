@@ -63,7 +63,7 @@ def main():
     params = jax.tree_util.tree_map(np.asarray, engine.pad_rows(runner.build_params(spec, cols, slice(0, piece)),
                                                                 piece))
     states = jax.vmap(lambda p: pipeline.initial_state(cfg, p))(params)
-    carry = runner._fresh_carry(params, states)
+    carry = runner.fresh_carry(params, states)
     i = np.zeros(piece, np.int32)
     compiled = fn.lower(params, states, carry, i).compile()
     jax.block_until_ready(compiled(params, states, carry, i))

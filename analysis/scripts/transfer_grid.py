@@ -27,7 +27,7 @@ def one(setting):
     for name, p in rows.items():
         t0 = time.time()
         cfg, o = transfer.MujocoWalk(p, solref=(tc, 1.0), friction=mu).walk(p, 5.2)
-        r = transfer._record(name, "mujoco", p, o, cfg, dict(solref_timeconst_s=tc, friction=mu,
+        r = transfer.outcome_record(name, "mujoco", p, o, cfg, dict(solref_timeconst_s=tc, friction=mu,
                                                                wall_s=round(time.time() - t0, 1)))
         out.append(r)
         print(tc, mu, name, "fell" if r["fell"] else "walked", r["wall_s"], flush=True)

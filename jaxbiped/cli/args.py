@@ -85,3 +85,12 @@ def out_dir(path):
     except OSError as e:
         raise UsageError(f"--out: cannot create {str(out)!r}: {e.strerror}")
     return out
+
+
+def add_study(sub, name, table, help, description):
+    """A study command over a sweep file with a ``[table]`` section: SPEC, --out DIR, --params, --quiet."""
+    s = sub.add_parser(name, help=help, description=description)
+    s.add_argument("spec", help=f"{name} spec (a sweep file with a [{table}] table), e.g. sweeps/{name}.toml")
+    s.add_argument("--out", required=True, help=f"output folder, e.g. out/{name}")
+    s.add_argument("--params", default=None, help="parameter file applied under the spec's [defaults]")
+    s.add_argument("--quiet", action="store_true", help="no progress lines")

@@ -7,10 +7,31 @@ import math
 import sys
 from pathlib import Path
 
-from jaxbiped.cli import inputs
+from jaxbiped.cli import COMMANDS, inputs
+from jaxbiped.cli.args import dtype_list, int_list
 from jaxbiped.errors import UsageError
 from jaxbiped.study import bench
 from jaxbiped.study import spec as specs
+
+
+def add(sub):
+    """``jaxbiped bench``'s parser: the throughput benchmark."""
+    s = sub.add_parser("bench", help=COMMANDS["bench"],
+                       description="Env-steps/s of the full closed-loop sweep step at batch 1..16384 in float32 and "
+                                   "float64 (each dtype in a fresh process), MuJoCo's multithreaded rollout of the "
+                                   "exported robot alongside, and variants (XLA options, device count, constant parameters, PD controller) at batch 4096.")
+    s.add_argument("--json", default=None, metavar="PATH", help="also write the records as a JSON list to PATH")
+    s.add_argument("--quick", action="store_true", help="batch 64, 20 steps per call (a smoke test of the harness)")
+    s.add_argument("--batches", type=int_list("--batches"), default=None,
+                   help="comma-separated batch sizes (default 1,64,256,1024,4096,16384)")
+    s.add_argument("--dtypes", type=dtype_list, default=None, help="float32,float64 (default both)")
+    s.add_argument("--no-flags", action="store_true", help="skip the variants at batch 4096")
+    s.add_argument("--studies", default=None, metavar="FILES",
+                   help="comma-separated sweep or boundary files whose walks/s to time (default, unless --quick: "
+                        "sweeps/default.toml and sweeps/boundary.toml; 'none' for none)")
+    s.add_argument("--mjx", action="store_true",
+                   help="also time MJX (mujoco-mjx) on the MuJoCo task, on JAX's default backend (a GPU where there "
+                        "is one; slow on a CPU)")
 
 
 def run(args):

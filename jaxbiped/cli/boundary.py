@@ -5,12 +5,21 @@ from __future__ import annotations
 import sys
 import time
 
-from jaxbiped.cli import inputs, process
-from jaxbiped.cli.args import out_dir
+from jaxbiped.cli import COMMANDS, inputs, process
+from jaxbiped.cli.args import add_study, out_dir
 from jaxbiped.errors import UsageError
 from jaxbiped.plots import boundary as plots
 from jaxbiped.study import boundary
 from jaxbiped.study import spec as specs
+
+
+def add(sub):
+    """``jaxbiped boundary``'s parser: the critical push by batched bisection."""
+    add_study(sub, "boundary", "boundary",
+               help=COMMANDS["boundary"],
+               description="For each point of the spec's axes, the value of [boundary] name (push.force) at which "
+                           "the ensemble's success crosses 50 %, by bisection of all points at once (one compiled "
+                           "batch per iteration); writes DIR/boundary.json and boundary.png.")
 
 
 def run(args):

@@ -6,12 +6,30 @@ import json
 import sys
 from pathlib import Path
 
-from jaxbiped.cli.args import out_dir
+from jaxbiped.cli import COMMANDS
+from jaxbiped.cli.args import out_dir, positive
 from jaxbiped.errors import UsageError
 from jaxbiped.plots import compare as plots
 from jaxbiped.plots import maps
 from jaxbiped.study import compare
 from jaxbiped.study.store import open_results
+
+
+def add(sub):
+    """``jaxbiped compare``'s parser: the paired comparison of two values of one axis."""
+    s = sub.add_parser("compare", help=COMMANDS["compare"],
+                       description="Per cell and overall: the paired difference of success (b - a) on the same "
+                                   "pushes, the discordant pairs, the exact McNemar p-value, Holm's correction "
+                                   "across cells; a table on stdout, compare.json and a difference map.")
+    s.add_argument("path", metavar="STORE", help="sweep result store (the --out of `jaxbiped sweep`)")
+    s.add_argument("--axis", default="comp.variant", help="the axis compared along (default comp.variant)")
+    s.add_argument("--a", required=True, help="the reference value, e.g. none")
+    s.add_argument("--b", required=True, help="the value compared with it, e.g. quintic")
+    s.add_argument("--x", default=None, help="cell axis on the map's horizontal (default: every other axis)")
+    s.add_argument("--y", default=None, help="cell axis on the map's vertical; axes not kept are pooled")
+    s.add_argument("--alpha", type=positive("--alpha"), default=0.05, help="family-wise level (default 0.05)")
+    s.add_argument("--all-cells", action="store_true", help="list every cell, also those without a discordant pair")
+    s.add_argument("--out", default=None, help="folder for compare.json and the map (default: next to STORE)")
 
 
 def run(args):

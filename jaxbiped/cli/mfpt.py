@@ -2,10 +2,20 @@
 (``jaxbiped.study.mfpt``): DIR/mfpt.json, and DIR/survival.png (``jaxbiped.plots.mfpt``)."""
 from __future__ import annotations
 
-from jaxbiped.cli import inputs, process
-from jaxbiped.cli.args import out_dir
+from jaxbiped.cli import COMMANDS, inputs, process
+from jaxbiped.cli.args import add_study, out_dir
 from jaxbiped.plots import mfpt as plots
 from jaxbiped.study import mfpt
+
+
+def add(sub):
+    """``jaxbiped mfpt``'s parser: the mean first-passage time under random pushes."""
+    add_study(sub, "mfpt", "mfpt",
+               help=COMMANDS["mfpt"],
+               description="Long walks under random pushes (at most one per gait step, seeded, the same sequences "
+                           "for every compensator setting); the mean number of steps before a fall with its "
+                           "interval (survivors censored at the horizon), the paired comparison of the settings, "
+                           "DIR/mfpt.json and DIR/survival.png.")
 
 
 def run(args):

@@ -3,8 +3,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from jaxbiped.cli import COMMANDS
 from jaxbiped.errors import UsageError
 from jaxbiped.plots import maps
+
+
+def add(sub):
+    """``jaxbiped plot``'s parser: stability maps from a finished store."""
+    s = sub.add_parser("plot", help=COMMANDS["plot"],
+                       description="Stability maps (PNG and PDF) from a finished sweep store.")
+    s.add_argument("path", help="sweep result store (the --out of `jaxbiped sweep`)")
+    s.add_argument("--out", default=None, help="folder for the figures (default: next to PATH)")
+    s.add_argument("--x", default=None, help="axis on the horizontal (default push.phase)")
+    s.add_argument("--y", default=None, help="axis on the vertical (default push.force)")
+    s.add_argument("--facet", default=None, help="axis of the small multiples (default: the remaining axis)")
 
 
 def run(args):

@@ -4,11 +4,25 @@ from __future__ import annotations
 
 import json
 
-from jaxbiped.cli import inputs, process
-from jaxbiped.cli.args import out_dir
+from jaxbiped.cli import COMMANDS, inputs, process
+from jaxbiped.cli.args import finite, out_dir, positive
 from jaxbiped.errors import UsageError
 from jaxbiped.plots import single as plots
 from jaxbiped.study import single
+
+
+def add(sub):
+    """``jaxbiped simulate``'s parser: one run with a push, its figures and summary.json."""
+    s = sub.add_parser("simulate", help=COMMANDS["simulate"])
+    s.add_argument("--out", default="out/simulate", help="output folder (default: out/simulate)")
+    s.add_argument("--params", default=None, help="parameter file (TOML [params] of dotted paths, e.g. from "
+                                                  "`jaxbiped tune`; set \"comp.kind\" = 1 to switch the compensator on)")
+    s.add_argument("--steps", type=positive("--steps"), default=4, help="walking steps (default 4)")
+    s.add_argument("--push-force", type=finite("--push-force"), default=0.0, help="push from behind [N] (default 0)")
+    s.add_argument("--push-start", type=finite("--push-start"), default=1.8, help="push start [s]")
+    s.add_argument("--push-duration", type=positive("--push-duration"), default=0.2, help="push duration [s]")
+    s.add_argument("--float64", action="store_true", help="simulate in float64 (default float32)")
+    s.add_argument("--gif", action="store_true", help="also write a stick-figure animation, OUT/walk.gif")
 
 
 def run(args):

@@ -6,9 +6,29 @@ import sys
 import time
 from pathlib import Path
 
-from jaxbiped.cli import inputs, mapworker, process
+from jaxbiped.cli import COMMANDS, inputs, mapworker, process
 from jaxbiped.study import runner
 from jaxbiped.study import spec as specs
+
+
+def add(sub):
+    """``jaxbiped sweep``'s parser: a sweep file into a result store, then its maps."""
+    s = sub.add_parser("sweep", help=COMMANDS["sweep"],
+                       description="Run a declarative sweep (see sweeps/default.toml) and write labeled results "
+                                   "(xarray.open_zarr(PATH)) and stability maps next to PATH.")
+    s.add_argument("spec", help="sweep file (TOML), e.g. sweeps/default.toml")
+    s.add_argument("--out", required=True, help="result store, e.g. out/default.zarr")
+    s.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
+    s.add_argument("--no-plot", action="store_true", help="do not draw the maps at the end")
+    s.add_argument("--quiet", action="store_true", help="no progress line")
+    s.add_argument("--params", default=None,
+                   help="parameter file (TOML [params] of dotted paths, e.g. from `jaxbiped tune`) applied under "
+                        "the sweep file's [defaults]")
+    s.add_argument("--coordinator", default=None,
+                   help="HOST:PORT of process 0, to split the sweep over several processes (jax.distributed); "
+                        "each process takes every n-th chunk and writes into the same store")
+    s.add_argument("--num-processes", type=int, default=None, help="number of processes (with --coordinator)")
+    s.add_argument("--process-id", type=int, default=None, help="this process's index (with --coordinator)")
 
 
 def run(args):

@@ -7,11 +7,32 @@ import sys
 import time
 from pathlib import Path
 
-from jaxbiped.cli import inputs, process
-from jaxbiped.cli.args import out_dir
+from jaxbiped.cli import COMMANDS, inputs, process
+from jaxbiped.cli.args import out_dir, positive
 from jaxbiped.errors import UsageError
 from jaxbiped.plots import tuning
 from jaxbiped.study import tune
+
+
+def add(sub):
+    """``jaxbiped tune``'s parser: gradient tuning of the compensator's gains."""
+    s = sub.add_parser("tune", help=COMMANDS["tune"],
+                       description="Minimize a smooth push-robustness objective over a batch of pushes by optax "
+                                   "(gradients through the closed-loop rollout), write DIR/tuned_params.toml (for "
+                                   "--params), DIR/objective.png, DIR/history.json, and evaluate default vs tuned "
+                                   "gains on held-out pushes: DIR/evaluation.json, DIR/stability_map.png.")
+    s.add_argument("spec", help="tuning spec (TOML), e.g. sweeps/tune.toml")
+    s.add_argument("--out", required=True, help="output folder, e.g. out/tune (its tune outputs are replaced)")
+    s.add_argument("--iterations", type=positive("--iterations"), default=None,
+                   help="optimizer iterations (default: the spec's tune.iterations)")
+    s.add_argument("--lr", type=positive("--lr"), default=None, help="learning rate (default: the spec's)")
+    s.add_argument("--optimizer", choices=("adam", "adamw", "sgd", "rmsprop", "adabelief", "lion"), default=None,
+                   help="optax optimizer (default: the spec's tune.optimizer, adam)")
+    s.add_argument("--no-heldout", action="store_true", help="skip the held-out evaluation and the stability map")
+    s.add_argument("--grad", choices=("ad", "fd"), default=None,
+                   help="gradient of every tuned gain: ad = forward-mode automatic differentiation through the "
+                        "rollout, fd = central differences of the objective (h_max is always fd: its automatic "
+                        "gradient is 0); default: the spec's")
 
 
 def run(args):

@@ -233,6 +233,20 @@ def pressing_force(imp: Impedance, weight, walking, in_ds, u_ds, x_c, x_u, p_ref
     return jnp.where(walking, jnp.where(in_ds, walk_ds, walk_ss), stand)
 
 
+def support_rows(imp: Impedance, robot, both, x_c, x_u, bounds):
+    """The cone rows that bound the wrench the support law asks for: the support sole's (``sole_cone``), or,
+    with both feet held (``both``), the pair's (``wrench.pair_cone_rows`` with ``bounds`` = (lo, hi, back)).
+    x_c, x_u: the support and the other foot's reference points (x, z, angle) [m, rad]. Also returns the other
+    foot's offset (r_x, r_z) [m] from the support foot and the sole's (l_heel, l_toe) [m]."""
+    mu, l_heel, l_toe, f_min = sole_limits(imp, robot)
+    r_x, r_z = x_u[0] - x_c[0], x_u[1] - x_c[1]
+    lo, hi, back = bounds
+    rows_pair = wrench_.pair_cone_rows(mu, l_heel, l_toe, f_min, r_x, lo, hi, r_z, back)
+    rows = [(tuple(alg.where(both, list(a2), list(a1))), alg.where(both, b2, b1))
+            for (a1, b1), (a2, b2) in zip(sole_cone(imp, robot), rows_pair)]
+    return rows, (r_x, r_z), (l_heel, l_toe)
+
+
 def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_ref, w_press,
                       force_press=0.0, blk=None, feet=None, both=None, bounds=(0.0, 1.0, 1.0), x_accel=None):
     """Joint torques (6,) [N m] ordered as q[3:] (left hip, knee, ankle, right hip, knee, ankle).
@@ -300,15 +314,9 @@ def impedance_control(robot, imp: Impedance, q, qd, support, h, base_ref, foot_r
     _, _, h_free = legs(a0, alg.where(both, zero, h_u))
     h_free = alg.stage(h_free)
     Lam = alg.stage(support_wrench_map(part, J_c, J_u, Jc_f, Ju_f, Pc_f))
-    mu, l_heel, l_toe, f_min = sole_limits(imp, robot)
-    x_c, x_u = pick_c(feet.x), pick_u(feet.x)
-    r_x, r_z = x_u[0] - x_c[0], x_u[1] - x_c[1]
-    lo, hi, back = bounds
-    rows_pair = wrench_.pair_cone_rows(mu, l_heel, l_toe, f_min, r_x, lo, hi, r_z, back)
-    rows = [(tuple(alg.where(both, list(a2), list(a1))), alg.where(both, b2, b1))
-            for (a1, b1), (a2, b2) in zip(sole_cone(imp, robot), rows_pair)]
+    rows, (r_x, r_z), (l_heel, l_toe) = support_rows(imp, robot, both, pick_c(feet.x), pick_u(feet.x), bounds)
     a0, h_star, active = feasible_base_acceleration(imp, rows, Lam, a0, h_free)
-    _, h_share_u = wrench_.distribute(h_star, r_x, l_heel, l_toe, lo, hi, r_z)
+    _, h_share_u = wrench_.distribute(h_star, r_x, l_heel, l_toe, bounds[0], bounds[1], r_z)
     h_in = alg.stage(alg.where(both, h_share_u, h_u))
     tau_u, tau_c, h_c = legs(alg.stage(a0), h_in)
     tau_u, tau_c = alg.stage((tau_u, tau_c))
@@ -348,6 +356,31 @@ def scheduled_support(gp, t, n_steps, p_ref=None, shift=0.0):
     return jnp.where(jnp.mod(k, 2.0) < 0.5, 1.0, 0.0).astype(t.dtype)
 
 
+def offset_references(channel, ref, cs: CompState, swing_right):
+    """The base's and the feet's references with the compensator's offset (cs.u, cs.ud, cs.udd) [m, m/s,
+    m/s^2] added along its ``channel`` (docs/compensator.md section 8): the base's height (0, 2), the base's
+    horizontal position (1), and with channel 2 the swing foot's height too. ref: the gait's
+    ``WalkReference``; swing_right: () bool, the right foot swings. Returns (base_ref, foot_ref): base_ref
+    (x0, xd0, xdd0) each (3,) over (x, z, pitch); foot_ref (x, xd, xdd) each [left, right] of (x, z, angle)
+    scalars."""
+    zero = jnp.zeros_like(ref.base_x)
+    ch = channel
+    on_x, on_z, on_foot = (ch > 0.5) & (ch < 1.5), (ch < 0.5) | (ch > 1.5), ch > 1.5
+    off = [jnp.where(on_x, v, 0.0) for v in (cs.u, cs.ud, cs.udd)]
+    offz = [jnp.where(on_z, v, 0.0) for v in (cs.u, cs.ud, cs.udd)]
+    base_ref = (jnp.stack([ref.base_x + off[0], ref.base_z + offz[0], ref.base_pitch]),
+                jnp.stack([ref.base_xd + off[1], ref.base_zd + offz[1], ref.base_pitchd]),
+                jnp.stack([ref.base_xdd + off[2], ref.base_zdd + offz[2], ref.base_pitchdd]))
+    lift = [jnp.where(on_foot, v, 0.0) for v in (cs.u, cs.ud, cs.udd)]
+
+    def foot(f, a, b, k, is_swing):  # (x, z, angle) as scalars
+        return [getattr(f, a), getattr(f, b) + jnp.where(is_swing, lift[k], 0.0), zero]
+
+    foot_ref = tuple([foot(ref.left, a, b, k, ~swing_right), foot(ref.right, a, b, k, swing_right)]
+                     for k, (a, b) in enumerate((("x", "z"), ("xd", "zd"), ("xdd", "zdd"))))
+    return base_ref, foot_ref
+
+
 def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d, ss, ref=None, blk=None,
                     recovery=True):
     """The paper's impedance controller following the GCIPM walk, its base height offset by the compensator.
@@ -374,24 +407,7 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     sched = scheduled_support(gp, state.t, params.walk_steps, p_ref, mid_shift)
     fz_new = jnp.where(sched > 0.5, wrench[1][1], wrench[0][1])
     support = jnp.where(fz_new > params.imp.f_confirm, sched, state.support)
-    zero = jnp.zeros_like(ref.base_x)
-    # the compensator's offset along its channel (docs/compensator.md section 8): the base's height (0, 2),
-    # the base's horizontal position (1), and with channel 2 the swing foot's height too
-    ch = params.comp.channel
-    on_x, on_z, on_foot = (ch > 0.5) & (ch < 1.5), (ch < 0.5) | (ch > 1.5), ch > 1.5
-    off = [jnp.where(on_x, v, 0.0) for v in (cs.u, cs.ud, cs.udd)]
-    offz = [jnp.where(on_z, v, 0.0) for v in (cs.u, cs.ud, cs.udd)]
-    base_ref = (jnp.stack([ref.base_x + off[0], ref.base_z + offz[0], ref.base_pitch]),
-                jnp.stack([ref.base_xd + off[1], ref.base_zd + offz[1], ref.base_pitchd]),
-                jnp.stack([ref.base_xdd + off[2], ref.base_zdd + offz[2], ref.base_pitchdd]))
-    swing_right = state.support < 0.5
-    lift = [jnp.where(on_foot, v, 0.0) for v in (cs.u, cs.ud, cs.udd)]
-
-    def foot(f, a, b, k, is_swing):  # (x, z, angle) as scalars
-        return [getattr(f, a), getattr(f, b) + jnp.where(is_swing, lift[k], 0.0), zero]
-
-    foot_ref = tuple([foot(ref.left, a, b, k, ~swing_right), foot(ref.right, a, b, k, swing_right)]
-                     for k, (a, b) in enumerate((("x", "z"), ("xd", "zd"), ("xdd", "zdd"))))
+    base_ref, foot_ref = offset_references(params.comp.channel, ref, cs, state.support < 0.5)
     right = support > 0.5
     x_c = jnp.where(right, feet.x[1][0], feet.x[0][0])
     x_u = jnp.where(right, feet.x[0][0], feet.x[1][0])

@@ -193,6 +193,20 @@ class WalkRef(NamedTuple):
     phase: PhaseInfo
 
 
+def with_transitions(gp: GaitParams, t, t0, t_end, before, walking, xs, vs, acc):
+    """The base's (x, xd, xdd) [m, m/s, m/s^2] at time t [s]: the walk's (xs, vs, acc) while walking, else the
+    start or stop transition's. The transitions are quintics to/from rest at ``rest`` (the start one runs in
+    reversed time s = t0 - t, so it is at rest for s >= t_start, i.e. during the hold). The rest points lie
+    half a transition at the boundary speed behind / ahead of the boundary state: start X0* - V0* t_start/2,
+    stop x_T + v_T t_stop/2. before: () bool, t < t0 (the walk's start); t_end [s]: the walk's end."""
+    rev = jnp.where(before, -1.0, 1.0)
+    s = jnp.where(before, t0 - t, t - t_end)
+    Tr = jnp.where(before, gp.t_start, gp.t_stop)
+    rest = xs + 0.5 * rev * vs * Tr
+    u, ud, udd = return_eval(stage(return_coeffs(xs - rest, rev * vs, acc, Tr, 5.0)), s, Tr)
+    return jnp.where(walking, xs, rest + u), jnp.where(walking, vs, rev * ud), jnp.where(walking, acc, udd)
+
+
 def walk_reference(gp: GaitParams, t, n_steps, stride: Stride | None = None, t_lock=0.0, t_shift=1.0) -> WalkRef:
     """Whole walk at time t [s]: standing hold, start transition, n_steps GCIPM steps, stop transition, standing.
 
@@ -253,17 +267,7 @@ def walk_reference(gp: GaitParams, t, n_steps, stride: Stride | None = None, t_l
     fxd = fxd + (pv + de) * dsw / gp.Ts
     fxdd = fxdd + (pv + de) * ddsw / (gp.Ts * gp.Ts)
 
-    # Transitions: quintics to/from rest at `rest` (the start one runs in reversed time s = t0 - t, so it is at
-    # rest for s >= t_start, i.e. during the hold).  The rest points lie half a transition at the boundary speed
-    # behind / ahead of the boundary state: start X0* - V0* t_start/2, stop x_T + v_T t_stop/2.
-    rev = jnp.where(before, -1.0, 1.0)
-    s = jnp.where(before, t0 - t, t - t_end)
-    Tr = jnp.where(before, gp.t_start, gp.t_stop)
-    rest = xs + 0.5 * rev * vs * Tr
-    u, ud, udd = return_eval(stage(return_coeffs(xs - rest, rev * vs, acc, Tr, 5.0)), s, Tr)
-    bx = jnp.where(walking, xs, rest + u)
-    bxd = jnp.where(walking, vs, rev * ud)
-    bxdd = jnp.where(walking, acc, udd)
+    bx, bxd, bxdd = with_transitions(gp, t, t0, t_end, before, walking, xs, vs, acc)
 
     # Feet: support foot at kS on the ground; swing foot kS + relative motion; at rest outside the walk.
     mv = jnp.where(walking, 1.0, 0.0)

@@ -143,7 +143,8 @@ def segment_points(kin: LegKin, seg: int, r_local):
 
 def sole_x_local(robot: Robot, n: int):
     """x [m] of the n contact points from heel to toe in the foot frame (n static, >= 2), as n scalars
-    (elementwise in the robot's parameters: also for a batch-last step, see ``alg.batch_last``)."""
+    (elementwise in the robot's parameters: also for a batch-last step,
+    ``jaxbiped.pipeline.simulate(batch_last=True)``)."""
     # heel to toe at fractions k/(n-1) - 1/2, computed in the robot's dtype (jnp.linspace would compute in
     # float64 when x64 is enabled and round, so a float32 run would depend on the global x64 flag)
     dt = robot.sole_length.dtype

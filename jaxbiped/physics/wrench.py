@@ -105,7 +105,7 @@ def project(w_d, rows, weights=(1.0, 1.0, 1.0), tol=None, metric_inv=None):
     chosen one (docs/controller.md section 8). The levels are staged (``algebra.stage``): the rows and the
     metric; G, r and M^-1 A^T; the sets' determinants; their multipliers; their costs; the chosen set; its
     multipliers. Each is then computed once instead of once per value of the next level that uses it
-    (docs/performance.md section 17)."""
+    (docs/performance.md section 5)."""
     if metric_inv is None:
         metric_inv = [[1.0 / weights[i] if i == j else 0.0 for j in range(3)] for i in range(3)]
     if tol is None:

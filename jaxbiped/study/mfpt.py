@@ -149,8 +149,9 @@ def run_mfpt(ms: MfptSpec, out_dir, progress=True, n_devices=None):
     pad_to = engine.padded_batch(spec.n_runs, n_dev)
     dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
     options = runner.step_options(params)  # the code the runs use, no more
-    lead = pipeline.Config(dt=spec.dt, n_steps=int(round(t0 / spec.dt)), record_every=1, **options)
-    seg = pipeline.Config(dt=spec.dt, n_steps=int(round(T / spec.dt)), record_every=1, **options)
+    step = pipeline.StepConfig(dt=spec.dt, **options)
+    lead = pipeline.Config(step, n_steps=int(round(t0 / spec.dt)), record_every=1)
+    seg = pipeline.Config(step, n_steps=int(round(T / spec.dt)), record_every=1)
     state = jax.vmap(lambda p: pipeline.initial_state(lead, p))(params)
     params = engine.pad_rows(params, pad_to)
     state = engine.pad_rows(state, pad_to)

@@ -83,7 +83,7 @@ def case_params(base=None, cases=CASES, overrides=None):
 
 def study_config(t_end=T_END, dt=1e-3, record_every=1):
     n = int(round(t_end / dt / record_every)) * record_every
-    return pipeline.Config(dt=dt, n_steps=n, record_every=record_every)
+    return pipeline.Config(pipeline.StepConfig(dt=dt), n_steps=n, record_every=record_every)
 
 
 def _one(cfg, params):
@@ -125,7 +125,7 @@ def run_study(t_end=T_END, float64=False, record_every=1, overrides=None):
                  settle_band_m=SETTLE_BAND_M, settle_band_2mm_m=SETTLE_BAND_2MM)
     return dict(cfg=cfg, params=to_np(params_b), out=to_np(out), metrics=to_np(m), feet=np.asarray(feet),
                 hull=to_np(hull), study=study, wall_s=wall, wall_run_s=wall_run, dtype=np.dtype(dtype).name,
-                t_end=float(cfg.n_steps * cfg.dt))
+                t_end=float(cfg.n_steps * cfg.step.dt))
 
 
 # --------------------------------------------------------- derived quantities (numpy, from the recorded time series)
@@ -472,7 +472,7 @@ def _f3(x):
 def _config_block(res):
     p, cfg = res["params"], res["cfg"]
     r6 = lambda x: float(f"{float(x):.6g}")
-    return dict(t_end_s=res["t_end"], dt_s=cfg.dt, record_every=cfg.record_every, dtype=res["dtype"],
+    return dict(t_end_s=res["t_end"], dt_s=cfg.step.dt, record_every=cfg.record_every, dtype=res["dtype"],
                 walk_steps=WALK_STEPS, push=dict(force_N=PUSH_FORCE, angle_rad=0.0, start_s=PUSH_START,
                                                   duration_s=PUSH_DURATION, point="base centre"),
                 compensator=dict(d0_m=r6(p.comp.d0[2]), ds_m=r6(p.comp.ds[2]), amax=r6(p.comp.amax[2]),

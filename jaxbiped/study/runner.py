@@ -42,8 +42,8 @@ DERIVED = {"success": lambda a: metrics.success(a["fell"], a["diverged"]).astype
 def config(spec: Spec, params=None) -> pipeline.Config:
     """The run configuration of a sweep's evaluator (one compile per such value). params: the sweep's batched
     Params (all runs) or None (everything compiled in): see ``step_options``."""
-    return pipeline.Config(dt=spec.dt, n_steps=int(round(spec.duration / spec.dt)), record_every=1,
-                           **step_options(params))
+    return pipeline.Config(pipeline.StepConfig(dt=spec.dt, **step_options(params)),
+                           n_steps=int(round(spec.duration / spec.dt)), record_every=1)
 
 
 def step_options(params) -> dict:
@@ -94,7 +94,7 @@ class WarmStarts:
     """The start states of a warm-started sweep: the undisturbed walk's state every ``grid`` steps, simulated
     in the sweep's own compiled program (no second program is compiled). The walk is a chain of runs of one
     segment each (``engine.LanePool`` with first = horizon - grid), each from the last one's final state: the
-    same arithmetic as one run from standing (docs/performance.md section 14).
+    same arithmetic as one run from standing (docs/performance.md section 10).
 
     states: a State, numpy, leading axis k (the state at step j grid, j < k); d_max: the largest |d| in the
     compensator's gate on the walk (``metrics.gate_deviation``)."""
@@ -110,7 +110,7 @@ class WarmStarts:
 
 # Steps per segment of lane compaction (``engine.LanePool``): between segments the ended runs' lanes are
 # refilled. Shorter segments waste fewer steps of ended runs, longer ones make fewer calls; measured on the
-# default map (docs/performance.md section 11).
+# default map (docs/performance.md section 9).
 SEGMENT_STEPS = 200
 
 
@@ -362,7 +362,7 @@ class Evaluator:
         """``engine.LanePool.run`` of the compiled program (waits for the compile, not for the warm start);
         returns the pool."""
         pool = engine.LanePool(self.compiled(), self.piece, self.n_pieces, self.horizon, self.seg_cfg.n_steps,
-                               _fresh_carry, metrics.ended)
+                               fresh_carry, metrics.ended)
         pool.run(feed, on_done, with_states=with_states)
         return pool
 
@@ -373,7 +373,7 @@ class Evaluator:
         return res
 
 
-def _fresh_carry(params, states):
+def fresh_carry(params, states):
     """The metrics observer's carry of fresh runs (numpy, batched). It depends on the dtype alone
     (``metrics.init``), so it is computed once per dtype: the lane pool asks for it at every refill."""
     n = jax.tree_util.tree_leaves(params)[0].shape[0]

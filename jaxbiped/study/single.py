@@ -48,7 +48,7 @@ def run_single(duration=None, push_force=15.0, push_start=1.8, push_duration=0.2
     if duration is None:
         duration = float(gp.t_hold + gp.t_start + walk_steps * gp.T + gp.t_stop) + t_stand
     n = int(round(duration / dt / record_every)) * record_every
-    cfg = pipeline.Config(dt=dt, n_steps=n, record_every=record_every)
+    cfg = pipeline.Config(pipeline.StepConfig(dt=dt), n_steps=n, record_every=record_every)
     validate.check(jax.tree_util.tree_map(np.asarray, params), dt, duration=duration)
     params = pipeline.canonical(params, dtype)
     out, m, hull, feet, stick = _run(cfg, params)

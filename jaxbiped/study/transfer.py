@@ -88,7 +88,7 @@ def _falls(params, out):
     return jax.vmap(lambda o: metrics.fall_test(params, o))(out)
 
 
-def _record(name, engine, params, out, cfg, extra=None):
+def outcome_record(name, engine, params, out, cfg, extra=None):
     """One transfer record from a walk's StepOut (numpy, leading sample axis)."""
     fell, div = (np.asarray(x) for x in _falls(params, out))
     bad = fell | div
@@ -96,12 +96,12 @@ def _record(name, engine, params, out, cfg, extra=None):
     cut = jax.tree_util.tree_map(lambda x: np.asarray(x)[:k_end], out)  # up to the fall
     gp = params.gait
     t_fall = float(np.asarray(out.t)[k_end]) if bad.any() else None
-    t_last = t_fall if bad.any() else float(np.asarray(out.t)[-1]) + cfg.dt
+    t_last = t_fall if bad.any() else float(np.asarray(out.t)[-1]) + cfg.step.dt
     t0 = float(gp.t_hold + gp.t_start)
     steps = int(np.clip(np.floor((t_last - t0) / float(gp.T) + 1e-6), 0, float(params.walk_steps)))
     rec = dict(case=name, engine=engine, fell=bool(fell.any()), diverged=bool(div.any()), t_fall_s=t_fall,
-               steps_completed=steps, duration_s=float(cfg.n_steps * cfg.dt))
-    rec.update(cq.summary(cq.from_stepout(cut), params.robot, cfg.dt))
+               steps_completed=steps, duration_s=float(cfg.n_steps * cfg.step.dt))
+    rec.update(cq.summary(cq.from_stepout(cut), params.robot, cfg.step.dt))
     rec.update(extra or {})
     return rec
 
@@ -109,7 +109,7 @@ def _record(name, engine, params, out, cfg, extra=None):
 def run_jaxbiped(rows, t_end, dt=1e-3):
     """Every row on the package's own physics from the walk's initial pose, recorded every step: {name: (cfg,
     StepOut numpy)}. One compiled program for all rows (vmapped)."""
-    cfg = pipeline.Config(dt=dt, n_steps=int(round(t_end / dt)), record_every=1)
+    cfg = pipeline.Config(pipeline.StepConfig(dt=dt), n_steps=int(round(t_end / dt)), record_every=1)
     names = list(rows)
     stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[rows[n] for n in names])
     out = jax.tree_util.tree_map(np.asarray, _rollouts(cfg, stacked))
@@ -145,7 +145,7 @@ class MujocoWalk:
                                      actuators="motor", solref=solref)
         self.data = self.mj.MjData(self.model)
         self.n = n_contacts
-        self.cfg = pipeline.Config(dt=dt, n_contacts=n_contacts)
+        self.cfg = pipeline.Config(pipeline.StepConfig(dt=dt, n_contacts=n_contacts))
         self.sole = {}  # geom id -> (leg, point)
         for leg, s in enumerate(mjcf.LEG_NAMES):
             for k in range(n_contacts):
@@ -176,7 +176,7 @@ class MujocoWalk:
         axis). The state between steps is MuJoCo's; the controller's own state (support, filter, compensator,
         t) is the package's."""
         mj, m, d = self.mj, self.model, self.data
-        n_steps = int(round(t_end / self.cfg.dt))
+        n_steps = int(round(t_end / self.cfg.step.dt))
         cfg = dataclasses.replace(self.cfg, n_steps=n_steps)
         params = pipeline.canonical(params, jnp.float64)
         state = pipeline.initial_state(cfg, params)
@@ -219,7 +219,7 @@ class MujocoWalk:
 def run_transfer(out_dir, engines=ENGINES, cases=None, forces=None, phases=None, variants=("none", "quintic"),
                  solref=DEFAULT_SOLREF, friction=None, t_end=None, progress=True):
     """Walk the paper's study cases (or, with ``forces`` and ``phases``, a small push map) on each engine;
-    write DIR/transfer.json (meta and one record per walk and engine, ``_record``) and return (doc, series),
+    write DIR/transfer.json (meta and one record per walk and engine, ``outcome_record``) and return (doc, series),
     series {(engine, name): (cfg, StepOut)} for the figure."""
     if (forces is None) != (phases is None):
         raise SpecError("the grid mode needs both --forces and --phases")
@@ -242,7 +242,7 @@ def run_transfer(out_dir, engines=ENGINES, cases=None, forces=None, phases=None,
     t0 = time.time()
     if "jaxbiped" in engines:
         for name, (cfg, out) in run_jaxbiped(rows, t_end).items():
-            records.append(_record(name, "jaxbiped", rows[name], out, cfg))
+            records.append(outcome_record(name, "jaxbiped", rows[name], out, cfg))
             series[("jaxbiped", name)] = (cfg, out)
         if progress:
             print(f"jaxbiped: {len(rows)} walks in {time.time() - t0:.1f} s", flush=True)
@@ -251,7 +251,7 @@ def run_transfer(out_dir, engines=ENGINES, cases=None, forces=None, phases=None,
             t1 = time.time()
             walker = MujocoWalk(p, solref=solref, friction=friction)
             cfg, out = walker.walk(p, t_end)
-            records.append(_record(name, "mujoco", p, out, cfg))
+            records.append(outcome_record(name, "mujoco", p, out, cfg))
             series[("mujoco", name)] = (cfg, out)
             if progress:
                 r = records[-1]

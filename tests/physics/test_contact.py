@@ -22,13 +22,13 @@ def _straight_stance(cfg, params, lift=0.0):
 
 
 def test_standing_robot_settles_at_analytic_sinkage():
-    cfg = pipeline.Config(n_steps=3000, record_every=100, n_contacts=4, controller="pd")
+    cfg = pipeline.Config(pipeline.StepConfig(n_contacts=4, controller="pd"), n_steps=3000, record_every=100)
     params, s0 = _straight_stance(cfg, pipeline.default_params(), lift=0.0)
     sf, out = pipeline.rollout(cfg, params, s0)
     r, g = params.robot, params.ground
-    load = float(r.total_mass * r.gravity) / (2 * cfg.n_contacts)
+    load = float(r.total_mass * r.gravity) / (2 * cfg.step.n_contacts)
     delta = (load / float(g.k_n)) ** (1.0 / float(g.p))
-    pts = contact.sole_points(r, sf.q, sf.qd, None, cfg.n_contacts)
+    pts = contact.sole_points(r, sf.q, sf.qd, None, cfg.step.n_contacts)
     np.testing.assert_allclose(-pts.p[..., 1], delta, rtol=1e-3)
     np.testing.assert_allclose(float(jnp.sum(out.fz[-1])), float(r.total_mass * r.gravity), rtol=1e-6)
     assert abs(float(sf.q[1]) - (float(r.l_thigh + r.l_shank + r.ankle_height) - delta)) < 1e-6
@@ -36,7 +36,7 @@ def test_standing_robot_settles_at_analytic_sinkage():
 
 def test_zmp_of_a_static_pose_is_the_com_ground_projection():
     """A bent-knee, leaning pose held by stiff joint servos: once at rest, ZMP == CoM x within 1 mm."""
-    cfg = pipeline.Config(n_steps=3000, record_every=100, controller="pd")
+    cfg = pipeline.Config(pipeline.StepConfig(controller="pd"), n_steps=3000, record_every=100)
     params = pipeline.default_params()
     r = params.robot
     q0 = kinematics.standing_pose(r, 0.58, x=0.3, dx_feet=(-0.04, 0.05))
@@ -50,7 +50,7 @@ def test_zmp_of_a_static_pose_is_the_com_ground_projection():
 
 def test_sliding_robot_decelerates_at_mu_g():
     """Stance on low-friction ground, launched forward at 1 m/s: Coulomb friction decelerates the CoM at mu g."""
-    cfg = pipeline.Config(n_steps=400, record_every=1, controller="pd")
+    cfg = pipeline.Config(pipeline.StepConfig(controller="pd"), n_steps=400, record_every=1)
     params = pipeline.default_params()
     mu = 0.05  # low enough that the friction moment cannot tip the robot onto its toes
     params = dataclasses.replace(params, ground=dataclasses.replace(params.ground, mu=jnp.array(mu)))

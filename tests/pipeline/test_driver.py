@@ -44,7 +44,7 @@ def test_observer_recording_and_freeze(params):
         tol = dict(t_fall=dict(rtol=0, atol=6e-3)).get(name, dict(rtol=2e-2, atol=2e-3))
         np.testing.assert_allclose(np.asarray(a, float)[1], np.asarray(b, float)[1], err_msg=name, **tol)
     t_fall = float(acc_frozen.m.t_fall[1])
-    k = int(np.ceil((t_fall + 1e-9) / (cfg.dt * cfg.record_every)))  # first recorded sample after the fall
+    k = int(np.ceil((t_fall + 1e-9) / (cfg.step.dt * cfg.record_every)))  # first recorded sample after the fall
     q = np.asarray(q_frozen[1])
     assert np.all(q[k + 1:] == q[k])  # frozen
     assert not np.all(np.asarray(q_free[1])[k + 1:] == np.asarray(q_free[1])[k])  # not frozen: the fall goes on

@@ -271,7 +271,7 @@ def test_the_package_face_re_exports_its_modules_names():
 def test_a_programs_cache_key_holds_its_observer():
     """``lanes`` and ``segment`` are cached per observer: the same factory shares a program, another does not
     (nothing is traced or compiled here)."""
-    cfg = pipeline.Config(dt=1e-3, n_steps=10, record_every=10)
+    cfg = pipeline.Config(pipeline.StepConfig(dt=1e-3), n_steps=10, record_every=10)
 
     def other():
         return metrics.observer(freeze=False)

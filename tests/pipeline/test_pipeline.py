@@ -13,7 +13,8 @@ from jaxbiped import params as jparams
 
 
 def _free_flight(dt, t_end=0.4):
-    cfg = pipeline.Config(dt=dt, n_steps=int(round(t_end / dt)), record_every=1, controller="pd")
+    cfg = pipeline.Config(pipeline.StepConfig(dt=dt, controller="pd"), n_steps=int(round(t_end / dt)),
+                          record_every=1)
     params = pipeline.default_params()
     params = dataclasses.replace(params, pd=jparams.PDGains(jnp.zeros(6), jnp.zeros(6), jnp.zeros(6)))
     q0 = jnp.array([0.0, 3.0, 0.2, 0.3, 0.5, -0.2, -0.4, 0.8, 0.1])
@@ -37,7 +38,7 @@ def _stand(cfg):
 
 
 def test_vmapped_batch_equals_python_loop():
-    cfg = pipeline.Config(n_steps=300, record_every=30, controller="pd")
+    cfg = pipeline.Config(pipeline.StepConfig(controller="pd"), n_steps=300, record_every=30)
     params, s0 = _stand(cfg)
     forces = jnp.array([0.0, 20.0, -35.0, 50.0])
     push = dataclasses.replace(params.push, start=jnp.array(0.05), duration=jnp.array(0.1))
@@ -53,7 +54,7 @@ def test_vmapped_batch_equals_python_loop():
 
 
 def test_new_values_do_not_recompile():
-    cfg = pipeline.Config(n_steps=20, record_every=10, controller="pd")
+    cfg = pipeline.Config(pipeline.StepConfig(controller="pd"), n_steps=20, record_every=10)
     params, s0 = _stand(cfg)
     pipeline.rollout(cfg, params, s0)
     before = pipeline.rollout._cache_size()
@@ -64,7 +65,7 @@ def test_new_values_do_not_recompile():
 
 
 def test_float32_rollout_runs_and_agrees_with_float64():
-    cfg = pipeline.Config(n_steps=500, record_every=50, controller="pd")
+    cfg = pipeline.Config(pipeline.StepConfig(controller="pd"), n_steps=500, record_every=50)
     params, s0 = _stand(cfg)
     ref = pipeline.rollout(cfg, params, s0)[0].q
     cast = lambda tree: jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), tree)
@@ -115,7 +116,7 @@ def _hetero_batch(n):
     pb = paths.set_path(pb, "push.start", jnp.asarray(np.linspace(1.5, 1.7, n)))
     pb = paths.set_path(pb, "comp.kind", jnp.asarray(np.arange(n) % 3, float))
     pb = paths.set_path(pb, "comp.order", jnp.asarray(np.where(np.arange(n) % 2, 3.0, 5.0)))
-    cfg = pipeline.Config(dt=1e-3, n_steps=1, record_every=1)
+    cfg = pipeline.Config(pipeline.StepConfig(dt=1e-3), n_steps=1, record_every=1)
     s0 = jax.vmap(lambda q: pipeline.initial_state(cfg, q, pipeline.walk_initial_pose(q)))(pb)
     return pb, s0
 
@@ -130,7 +131,7 @@ def test_batch_last_evaluate_equals_vmapped_evaluate():
 
     n = 5
     pb, s0 = _hetero_batch(n)
-    cfg = pipeline.Config(dt=1e-3, n_steps=2200, record_every=1)
+    cfg = pipeline.Config(pipeline.StepConfig(dt=1e-3), n_steps=2200, record_every=1)
     ref = jax.jit(jax.vmap(lambda p, s: metrics.evaluate(cfg, p, s)))(pb, s0)
     got = jax.jit(lambda p, s: metrics.evaluate_batch(cfg, p, s))(pb, s0)
     assert bool(np.any(np.asarray(ref.fell))) and not bool(np.all(np.asarray(ref.fell)))  # a mixed batch
@@ -158,7 +159,7 @@ def test_hold_false_keeps_the_carry_and_lets_an_ended_runs_state_go_on():
     from jaxbiped import metrics
 
     pb, s0 = _hetero_batch(5)
-    cfg = pipeline.Config(dt=1e-3, n_steps=2200, record_every=1)
+    cfg = pipeline.Config(pipeline.StepConfig(dt=1e-3), n_steps=2200, record_every=1)
 
     def run(hold, horizon=None):
         return jax.jit(lambda p, s: pipeline.simulate(cfg, p, s, metrics.observer(), batch_last=True,

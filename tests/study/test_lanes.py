@@ -14,7 +14,7 @@ from jaxbiped.study import spec as specs
 
 
 def _pool_run(ev, program, params, states, order, batch, piece, n_pieces, seg):
-    pool = engine.LanePool(program, piece, n_pieces, ev.horizon, seg, runner._fresh_carry, metrics.ended)
+    pool = engine.LanePool(program, piece, n_pieces, ev.horizon, seg, runner.fresh_carry, metrics.ended)
     got = {}
 
     def done(ids, carry):

@@ -1,6 +1,6 @@
 """The shipped sweep and boundary specs (sweeps/, analysis/specs/) parse, and the model-error study's nominal
-twin draws the same pushes as it (the paired comparison of analysis/uncertainty_pairs.py); every shipped spec
-has its kind (``spec.file_kind``), and a spec given to the wrong command is answered with the right one."""
+twin draws the same pushes as it (the paired comparison of analysis/scripts/uncertainty_pairs.py); every
+shipped spec has its kind (``spec.file_kind``), and a spec given to the wrong command is answered with the right one."""
 from pathlib import Path
 
 import numpy as np

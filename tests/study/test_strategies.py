@@ -18,7 +18,7 @@ def test_variants_in_one_batch_equal_separate_runs_and_offset_their_channel():
                                                             "push.start": 1.5, "push.duration": 0.2})
     rows = [pipeline.canonical(jax.tree_util.tree_map(jnp.asarray, base), jnp.float64) for _ in NAMES]
     rows = [type(r)(**{**r.__dict__, "comp": with_variant(r.comp, n)}) for r, n in zip(rows, NAMES)]
-    cfg = pipeline.Config(dt=1e-3, n_steps=2200, record_every=10)
+    cfg = pipeline.Config(pipeline.StepConfig(dt=1e-3), n_steps=2200, record_every=10)
 
     def one(p):
         return pipeline.simulate(cfg, p, pipeline.initial_state(cfg, p), record=lambda s, o: (o, s.comp.stride))[2]
@@ -71,9 +71,9 @@ def test_the_baselines_code_is_static_and_left_out_where_no_run_uses_it():
                            ("analysis/specs/refinements.toml", False, True)):
         spec = specs.load_spec(name)
         cfg = runner.config(spec, specs.build_params(spec, specs.point_table(spec), slice(None)))
-        assert (cfg.recovery, cfg.refinements) == (rec, ref), name
+        assert (cfg.step.recovery, cfg.step.refinements) == (rec, ref), name
     p = pipeline.canonical(jax.tree_util.tree_map(jnp.asarray, pipeline.default_params()), jnp.float64)
-    cfg = pipeline.Config(dt=1e-3, n_steps=1, record_every=1)
+    cfg = pipeline.Config(pipeline.StepConfig(dt=1e-3), n_steps=1, record_every=1)
     s = pipeline.initial_state(cfg, p)
     s = dataclasses.replace(s, t=jnp.asarray(1.45))  # in step 0's single support, off its reference
     out, flops = {}, {}

@@ -99,7 +99,8 @@ def test_sweep_equals_python_loop(tmp_path):
     assert len(np.unique(j.values)) == 4 and json.loads(ds4.attrs["paired_axes"]) == ["comp.variant"]
     # a Python loop over the same points, one run at a time
     cols = specs.point_table(spec4)
-    cfg = pipeline.Config(dt=spec4.dt, n_steps=int(round(spec4.duration / spec4.dt)), record_every=1)
+    cfg = pipeline.Config(pipeline.StepConfig(dt=spec4.dt), n_steps=int(round(spec4.duration / spec4.dt)),
+                          record_every=1)
     one = jax.jit(lambda p: metrics.evaluate_from_params(cfg, p))
     batched = specs.build_params(spec4, cols, slice(0, 8))
     for i in range(8):

@@ -29,7 +29,7 @@ def walk():
 def test_contact_forces_are_read_in_the_package_convention(walk):
     p, w, cfg, out = walk
     # standing at rest before the walk starts: the ground carries the weight, pushing up, on both feet
-    k = int(0.7 / cfg.dt)
+    k = int(0.7 / cfg.step.dt)
     weight = float(p.robot.total_mass * p.robot.gravity)
     assert out.fz[k].sum() == pytest.approx(weight, rel=0.02)
     assert np.all(out.fz[k] > 0.2 * weight)

@@ -21,7 +21,8 @@ def warm_state_file(path, quick):
     """Write the batch's start state (npz of the State's leaves, float32): mid-walk after a warm-up rollout, or
     the walk's initial standing pose in quick mode."""
     params = pipeline.default_params()
-    cfg = pipeline.Config(dt=DT, n_steps=int(round(WARM_T / DT)), record_every=100, n_contacts=N_CONTACTS)
+    cfg = pipeline.Config(pipeline.StepConfig(dt=DT, n_contacts=N_CONTACTS), n_steps=int(round(WARM_T / DT)),
+                          record_every=100)
     s0 = jax.jit(lambda p: pipeline.initial_state(cfg, p))(params)
     if not quick:
         s0, _ = pipeline.rollout(cfg, params, s0)
@@ -48,8 +49,9 @@ class JaxbipedSession:
         self.params = pipeline.canonical(dataclasses.replace(params, walk_steps=jnp.asarray(WALK_STEPS)), self.dtype)
         # the step of a sweep without the push-recovery baselines and the compensator's refinements, on flat
         # ground (the default map's): StepConfig.recovery, .refinements and .terrain off
-        self.cfg0 = pipeline.Config(dt=DT, n_steps=1, record_every=1, n_contacts=N_CONTACTS, controller=self.controller,
-                                    recovery=False, refinements=False, terrain=False)
+        step = pipeline.StepConfig(dt=DT, n_contacts=N_CONTACTS, controller=self.controller, recovery=False,
+                                   refinements=False, terrain=False)
+        self.cfg0 = pipeline.Config(step, n_steps=1, record_every=1)
         template = jax.eval_shape(lambda p: pipeline.initial_state(self.cfg0, p), self.params)
         with np.load(spec["state_file"]) as z:
             leaves = [z[f"arr_{i}"] for i in range(len(z.files))]

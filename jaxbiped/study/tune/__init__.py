@@ -12,7 +12,8 @@ Modules: ``spec`` (the spec, the tunable gains, the reparametrization value = lo
 optimizer, the jitted update, the loop), ``heldout`` (the held-out sweeps, their summaries and paired test,
 the parameter file of the tuned gains).
 
-What the gradient can and cannot see (measured; see docs/performance.md and the README's tuning section): J
+What the gradient can and cannot see (measured; docs/studies.md, "Tuning the compensator", and
+docs/results.md section 8): J
 is piecewise smooth in the gains, with a jump (~0.17 for 24 runs) wherever a run starts or stops falling.
 Automatic differentiation gives the exact derivative of the smooth pieces (checked against central
 differences in float64); it does not see the jumps.

@@ -134,7 +134,7 @@ def _prefix_fn(dt, n_max, options=()):
     key = (dt, n_max, options)
     if key in _PREFIX_CACHE:
         return _PREFIX_CACHE[key]
-    cfg = pipeline.Config(dt=dt, n_steps=n_max, record_every=1, **dict(options))
+    cfg = pipeline.Config(pipeline.StepConfig(dt=dt, **dict(options)), n_steps=n_max, record_every=1)
 
     def one(p, n):
         s0 = pipeline.canonical(pipeline.initial_state(cfg, p), p.comp.d0.dtype)
@@ -148,8 +148,8 @@ def _prefix_fn(dt, n_max, options=()):
 def make_run_objective(spec: TuneSpec):
     """J_i(z, params_i, state_i) -> (J_i, (terms_i (3,), fell_i)) for ONE run (unbatched); not jitted. The
     step carries the code the training runs use (``runner.step_options``)."""
-    cfg = pipeline.Config(dt=spec.dt, n_steps=spec.n_window, record_every=1,
-                          **runner.step_options(batch_params(spec, "train")[0]))
+    step = pipeline.StepConfig(dt=spec.dt, **runner.step_options(batch_params(spec, "train")[0]))
+    cfg = pipeline.Config(step, n_steps=spec.n_window, record_every=1)
     n_chunks = spec.n_window // spec.chunk
     ob = spec.objective
     w = term_weights(ob)

@@ -7,7 +7,7 @@ Gradient handling:
   state is stored, so memory does not grow with the window. For the few gains a spec tunes (at most 8) it
   is cheaper than reverse mode in every way: on the paper compensator's spec (24 runs, 4 gains by AD, 0.8 s
   windows) an iteration takes 1.5 s against 6.3 s and the update compiles in about a third of the time,
-  with the same iterates to round-off (docs/performance.md section 5).
+  with the same iterates to round-off (docs/performance.md section 11).
 * Per-run gradients (vmapped over the runs) are norm-clipped at ``clip_run`` before the batch mean, so no
   single run near a fall (norms up to ~20 against a median ~0.05) steers the update; optax then clips the
   mean's norm (``clip_by_global_norm``) and skips a non-finite update (``apply_if_finite``).
