@@ -51,8 +51,8 @@ programs are compiled with the package's options for a throughput-bound program
 study files as the CLI does (compile-bound: the classic emitters).
 
 The variants (full run; ``VARIANTS`` at batch ``FLAG_BATCH`` float32: the classic fusion emitters, a wider
-vector width, the batch sharded over 2 CPU devices, constant parameters, the PD controller as a reference for
-what the walking controller costs) run each in its own process, XLA_FLAGS being read when JAX starts, and are
+vector width, XLA's elementary functions instead of the vectorized ones (``JAXBIPED_ELEMENTARY=xla``), the batch
+on one CPU device, constant parameters, the PD controller as a reference for what the walking controller costs) run each in its own process, XLA_FLAGS being read when JAX starts, and are
 timed in ``FLAG_ROUNDS`` interleaved rounds. The package's flags are not changed.
 
 Run: ``jaxbiped bench [--json PATH] [--quick] [--mjx]``; from Python :func:`run`.

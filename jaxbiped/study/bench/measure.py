@@ -30,6 +30,7 @@ VARIANTS = (
     ("package", {}, {}),
     ("classic_emitters", {"JAXBIPED_EMITTERS": "classic"}, {}),
     ("vector_width_512", {"XLA_FLAGS": VWIDTH}, {}),
+    ("xla_elementary", {"JAXBIPED_ELEMENTARY": "xla"}, {}),  # XLA's sin/cos/exp/log/rsqrt (physics/elementary.py)
     ("one_cpu_device", {}, {"n_devices": 1}),
     ("one_cpu_device_classic", {"JAXBIPED_EMITTERS": "classic"}, {"n_devices": 1}),
     ("constant_params", {}, {"params": "constant"}),
