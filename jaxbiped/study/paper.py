@@ -164,7 +164,7 @@ def _sign_changes(x, h):
 def case_summary(res, i):
     """Everything reported about case i: the metrics.py numbers plus the derived ones (see the module doc)."""
     out, m, p = res["out"], res["metrics"], res["params"]
-    dt = res["cfg"].dt * res["cfg"].record_every
+    dt = res["cfg"].step.dt * res["cfg"].record_every
     t = out.t[i]
     cmd, cmd0 = out.cmd, out.cmd
     d, d_nom = cmd.d[i], cmd0.d[0]
@@ -437,7 +437,7 @@ def _claim_accel_jump(c):
     return _claim("The cubic's desired acceleration jumps, the quintic's does not",
         "Fig. 6: \"continuous desired acceleration of the base cannot be obtained with 3rd-order polynomial "
         "returning path\"",
-        f"largest step-to-step change of the desired base vertical acceleration (dt = {1000 * res['cfg'].dt:g} ms): "
+        f"largest step-to-step change of the desired base vertical acceleration (dt = {1000 * res['cfg'].step.dt:g} ms): "
         f"cubic {_f3(jc)} m/s^2, quintic {_f3(jq)} m/s^2", ok6, note6)
 
 
@@ -530,7 +530,7 @@ def report_text(res, rows, cl, figures=()):
         L.append(f"**REDUCED HORIZON: this run ends at t = {res['t_end']:.2f} s, not {T_END} s (a testing "
                  f"option). The numbers below are not the study's.**\n")
     L.append(f"Walk of {WALK_STEPS} steps (ends at t = {T_END} s), simulated to t = {res['t_end']:.2f} s in "
-             f"{res['dtype']}, dt = {1000 * res['cfg'].dt:g} ms, recorded every {res['cfg'].record_every} step(s). "
+             f"{res['dtype']}, dt = {1000 * res['cfg'].step.dt:g} ms, recorded every {res['cfg'].record_every} step(s). "
              f"The simulation stops at the end of the 4th step (the stop transition after it is not part of "
              f"the paper's study). Push: {PUSH_FORCE:g} N from behind at the base centre, "
              f"t = {PUSH_START}-{PUSH_START + PUSH_DURATION:.1f} s, in the single support of step 0 (the left "

@@ -149,33 +149,28 @@ def apply_overrides(params, overrides):
     return params
 
 
+# the compensator fields a spec may give by name: path -> (what the name is, name -> the field's value)
+_NAMED = {"comp.channel": ("compensator channel", CHANNELS), "comp.kind": ("compensator kind", KINDS),
+          "comp.sign_rule": ("sign rule", SIGN_RULES), "comp.trigger": ("trigger", TRIGGERS)}
+
 
 def value_to_si(path, v, scale, field):
+    """A spec's value v for ``path`` in SI: a compensator field's name as its number, a number times ``scale``
+    (the unit suffix's factor); a one-line SpecError naming ``field`` otherwise."""
     if path == "comp.variant":
         if v not in VARIANTS:
             raise SpecError(f"{field}: unknown compensator variant {v!r} (allowed: {', '.join(VARIANTS)})")
         return v
-    if path == "comp.channel" and isinstance(v, str):
-        if v not in CHANNELS:
-            raise SpecError(f"{field}: unknown compensator channel {v!r} (allowed: {', '.join(CHANNELS)})")
-        return CHANNELS[v]
-    if path == "comp.kind" and isinstance(v, str):
-        if v not in KINDS:
-            raise SpecError(f"{field}: unknown compensator kind {v!r} (allowed: {', '.join(KINDS)})")
-        return KINDS[v]
+    if path in _NAMED and isinstance(v, str):
+        what, names = _NAMED[path]
+        if v not in names:
+            raise SpecError(f"{field}: unknown {what} {v!r} (allowed: {', '.join(names)})")
+        return names[v]
     if path == "comp.order":
         v = ORDERS.get(v, v) if isinstance(v, str) else v
         if v not in (3, 5, 3.0, 5.0):
             raise SpecError(f"{field}: polynomial order must be 3, 5, 'cubic' or 'quintic', got {v!r}")
         return float(v)
-    if path == "comp.sign_rule" and isinstance(v, str):
-        if v not in SIGN_RULES:
-            raise SpecError(f"{field}: unknown sign rule {v!r} (allowed: {', '.join(SIGN_RULES)})")
-        return SIGN_RULES[v]
-    if path == "comp.trigger" and isinstance(v, str):
-        if v not in TRIGGERS:
-            raise SpecError(f"{field}: unknown trigger {v!r} (allowed: {', '.join(TRIGGERS)})")
-        return TRIGGERS[v]
     return number(field, v) * scale
 
 

@@ -40,7 +40,7 @@ def test_contact_forces_are_read_in_the_package_convention(walk):
 def test_nominal_walk_on_mujoco_meets_the_targets(walk):
     p, w, cfg, out = walk
     assert len(out.t) == cfg.n_steps  # no fall cut the walk short
-    rec = transfer._record("nominal", "mujoco", p, out, cfg)
+    rec = transfer.outcome_record("nominal", "mujoco", p, out, cfg)
     assert not rec["fell"] and not rec["diverged"]
     assert rec["steps_completed"] == 1  # step 0 (1.2-2.2 s) completed
     switches = np.flatnonzero(np.diff(out.cmd.support) != 0)
