@@ -25,6 +25,9 @@ def add(sub):
     s.add_argument("--forces", type=float_list("--forces"), default=None, help="grid mode: push forces [N]")
     s.add_argument("--phases", type=float_list("--phases"), default=None,
                    help="grid mode: push phases in the gait cycle, 0..1")
+    s.add_argument("--variants", default=None,
+                   help="grid mode: comma-separated compensator variants (default none,quintic; any of "
+                        "comp.variant's, e.g. step)")
     s.add_argument("--solref-timeconst", type=positive("--solref-timeconst"), default=0.02,
                    help="MuJoCo contact solref time constant [s] (default 0.02)")
     s.add_argument("--dampratio", type=positive("--dampratio"), default=1.0,
@@ -42,7 +45,9 @@ def run(args):
     out = out_dir(args.out)
     engines = ("jaxbiped", args.engine) if args.engine == "mujoco" else ("jaxbiped",)
     cases = None if args.cases is None else [c for c in args.cases.split(",") if c]
+    variants = None if args.variants is None else [v for v in args.variants.split(",") if v]
     doc, series = transfer.run_transfer(out, engines=engines, cases=cases, forces=args.forces, phases=args.phases,
+                                        variants=variants,
                                         solref=(args.solref_timeconst, args.dampratio), friction=args.friction,
                                         t_end=args.t_end, progress=not args.quiet)
     print(transfer.table(doc))

@@ -1,7 +1,7 @@
 """``boundary.png``: the critical push F50 against push phase (or the search's first numeric axis), one line
 per value of the other axes (e.g. compensator variant), with its 95 % band, double support shaded, the
-impulse normalized by the robot's scale on a second axis, and the linear-inverted-pendulum ankle-only bound
-as a reference line (reads boundary.json and boundary_meta.json; never simulates)."""
+impulse normalized by the robot's scale on a second axis, and the linear-inverted-pendulum bounds (the ankle
+alone, 1 step, as many steps as it takes) as reference lines (reads boundary.json and boundary_meta.json; never simulates)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -53,8 +53,8 @@ def _curves(ax, groups, x, meta, legend):
 def plot_boundary(recs, meta, out_dir):
     """Write ``out_dir/boundary.png`` from the records and metadata of ``study.boundary.run_boundary``: F50
     and its band per group against the first numeric axis (push.phase), zoomed on the data; for a force
-    search, above it a full-scale strip with the LIP ankle-only bound, and the normalized impulse
-    J / (m w l) on the right axis."""
+    search, above it a full-scale strip with the LIP bounds (the ankle alone, 1 step, as many steps as it
+    takes), and the normalized impulse J / (m w l) on the right axis."""
     axes = [k for k in recs[0] if k not in RESULT_KEYS]
     num = [a for a in axes if isinstance(recs[0][a], float)]
     if not num:
@@ -78,10 +78,16 @@ def plot_boundary(recs, meta, out_dir):
     if force:
         _curves(top, groups, x, meta, legend=False)
         lip = meta["lip_bound_N"]
+        steps = meta.get("lip_step_bounds_N", {})  # the N-step bounds (absent in older boundary_meta.json)
+        text = f"LIP bounds, {meta['push_duration_s']:g} s push from standing: the ankle alone {lip:.1f} N (dotted)"
         top.axhline(lip, color="k", ls=":", lw=1)
-        top.text(0.01, lip, f"LIP ankle-only bound from standing, {meta['push_duration_s']:g} s push: {lip:.1f} N",
-                 transform=top.get_yaxis_transform(), va="bottom", fontsize=8)
-        top.set_ylim(0.0, 1.15 * max(lip, hi))
+        for n, f in steps.items():
+            top.axhline(f, color="k", ls="--" if n == "1" else "-.", lw=0.8)
+        if steps:
+            text += (f";\nwith {meta['lip_swing_s']:g} s steps of {100 * meta['lip_reach_m']:g} cm reach: one step "
+                     f"{steps['1']:.1f} N (dashed), as many as it takes {steps['inf']:.1f} N (dash-dot)")
+        top.text(0.01, 0.97, text, transform=top.transAxes, va="top", fontsize=7)
+        top.set_ylim(0.0, 1.45 * max([lip, hi] + list(steps.values())))
         top.set_ylabel("full scale [N]", fontsize=8)
         top.set_title(title, fontsize=9)
         scale = meta["impulse_scale_Ns"] / meta["push_duration_s"]  # N per unit of J / (m w l)

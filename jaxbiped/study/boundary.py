@@ -316,17 +316,30 @@ class Journal:
         self.dirty = False
 
 
-def lip_bound(params, duration):
-    """The linear-inverted-pendulum estimate of the largest push [N] of ``duration`` [s] that the ankle alone
-    absorbs, from standing with the divergent component of motion over the sole centre (docs/metrics.md
-    section 8): F_max = (m g l / z_c) e^{w T} / (e^{w T} - 1), w = sqrt(g / z_c), with m the total mass, z_c
-    the gait's CoM height, l the half sole length and T the push duration. Also returns the impulse scale
-    m w l [N s] that normalizes J = F T."""
+# The step of the N-step bounds drawn beside the critical push (``lip_bound``): the capture step's reach
+# (comp.step_fwd's default) and a swing of 0.3 s (the N-step table of docs/metrics.md section 7; the swing
+# time the legs can track within their torque limits is still to be measured)
+LIP_REACH_M = 0.15
+LIP_SWING_S = 0.3
+
+
+def lip_bound(params, duration, n_steps=0, swing_time=LIP_SWING_S, reach=LIP_REACH_M):
+    """The linear-inverted-pendulum estimate of the largest push [N] of ``duration`` [s] that the robot absorbs
+    from standing with the divergent component of motion over the sole centre, holding its ZMP at the toe and
+    then taking ``n_steps`` steps (0: the ankle alone; ``math.inf``: as many as it takes) of ``swing_time`` [s],
+    each landing up to ``reach`` [m] ahead of the last (docs/metrics.md section 7):
+    F_max = m w^2 (l + d_N / (e^{w T} - 1)), d_N = l + reach sum_{i=1..N} e^{-i w swing_time} (N-step
+    capturability), w = sqrt(g / z_c), with m the total mass, z_c the gait's CoM height, l the half sole length
+    and T the push duration. For N = 0 this is (m g l / z_c) e^{w T} / (e^{w T} - 1). Also returns the impulse
+    scale m w l [N s] that normalizes J = F T."""
     r, g = params.robot, float(params.robot.gravity)
     m, zc, half = float(r.total_mass), float(params.gait.Hz), 0.5 * float(r.sole_length)
     w = math.sqrt(g / zc)
     c = math.exp(w * duration)
-    return m * g * half / zc * c / (c - 1.0), m * w * half
+    b = math.exp(-w * swing_time)
+    steps = b / (1.0 - b) if math.isinf(n_steps) else sum(b ** i for i in range(1, int(n_steps) + 1))
+    d_n = half + reach * steps
+    return m * g / zc * (half + d_n / (c - 1.0)), m * w * half
 
 
 def _records(spec, cols, res):
@@ -377,12 +390,14 @@ def run_boundary(spec: Spec, out_dir, progress=True, n_devices=None):
     base = resolved_defaults(spec)
     duration = float(base.push.duration)
     lip, imp = lip_bound(base, duration)
+    lip_steps = {str(n): lip_bound(base, duration, n)[0] for n in (1, math.inf)}
     n_grid_values = int(math.floor((b.hi - b.lo) / b.tolerance)) + 1
     meta = dict(name=spec.name, searched=b.path, range=[b.lo, b.hi], tolerance=b.tolerance,
                 points=spec.n_runs // spec.ensemble_n, members=spec.ensemble_n,
                 iterations=max(len(p) for p in res["probes"]), walks=int(res["n_runs"].sum()),
                 grid_walks_same_resolution=int(n_grid_values * spec.n_runs), wall_s=wall,
                 compile_s=ev.compile_s, push_duration_s=duration, lip_bound_N=lip, impulse_scale_Ns=imp,
+                lip_step_bounds_N=lip_steps, lip_swing_s=LIP_SWING_S, lip_reach_m=LIP_REACH_M,
                 ts_ratio=float(base.gait.Ts) / float(base.gait.T), dtype=spec.dtype, jax_version=jax.__version__)
     (out / "boundary.json").write_text(json.dumps(recs, indent=1) + "\n")
     (out / "boundary_meta.json").write_text(json.dumps(meta, indent=1) + "\n")

@@ -58,7 +58,10 @@ def case_rows(cases):
     return {c: jax.tree_util.tree_map(lambda x: x[i], stacked) for i, c in enumerate(cases)}
 
 
-def grid_rows(forces, phases, variants=("none", "quintic"), cycle_step=2, walk_steps=6):
+GRID_VARIANTS = ("none", "quintic")  # the grid mode's variants unless --variants names others
+
+
+def grid_rows(forces, phases, variants=GRID_VARIANTS, cycle_step=2, walk_steps=6):
     """{name: Params} of a small push map: a push from behind of each force [N] at each phase of the gait
     cycle that starts at step ``cycle_step`` (``push.phase``'s definition in the sweeps: start =
     t_hold + t_start + (cycle_step + 2 phase) T), 0.2 s long, for each compensator variant."""
@@ -216,13 +219,16 @@ class MujocoWalk:
         return cfg, out
 
 
-def run_transfer(out_dir, engines=ENGINES, cases=None, forces=None, phases=None, variants=("none", "quintic"),
+def run_transfer(out_dir, engines=ENGINES, cases=None, forces=None, phases=None, variants=None,
                  solref=DEFAULT_SOLREF, friction=None, t_end=None, progress=True):
-    """Walk the paper's study cases (or, with ``forces`` and ``phases``, a small push map) on each engine;
-    write DIR/transfer.json (meta and one record per walk and engine, ``outcome_record``) and return (doc, series),
+    """Walk the paper's study cases (or, with ``forces`` and ``phases``, a small push map of each of
+    ``variants``, default ``GRID_VARIANTS``: any name of ``study.variants.VARIANTS``) on each engine; write
+    DIR/transfer.json (meta and one record per walk and engine, ``outcome_record``) and return (doc, series),
     series {(engine, name): (cfg, StepOut)} for the figure."""
     if (forces is None) != (phases is None):
         raise SpecError("the grid mode needs both --forces and --phases")
+    if variants is not None and forces is None:
+        raise SpecError("--variants needs the grid mode (--forces and --phases); the study cases set their own")
     for e in engines:
         if e not in ENGINES:
             raise SpecError(f"unknown engine {e!r} (engines: {', '.join(ENGINES)})")
@@ -233,7 +239,7 @@ def run_transfer(out_dir, engines=ENGINES, cases=None, forces=None, phases=None,
         rows = case_rows(cases)
         t_end = paper.T_END if t_end is None else t_end
     else:
-        rows = grid_rows(forces, phases, variants)
+        rows = grid_rows(forces, phases, GRID_VARIANTS if variants is None else tuple(variants))
         last = max(float(p.push.start + p.push.duration) for p in rows.values())
         t_end = last + float(metrics.WINDOW_AFTER) if t_end is None else t_end
     if not t_end > 0:
@@ -258,6 +264,7 @@ def run_transfer(out_dir, engines=ENGINES, cases=None, forces=None, phases=None,
                 print(f"mujoco {name}: {'fell at %.2f s' % r['t_fall_s'] if r['fell'] else 'walked'} "
                       f"({time.time() - t1:.1f} s)", flush=True)
     meta = dict(engines=list(engines), mode="cases" if forces is None else "grid", t_end_s=t_end,
+                variants=None if forces is None else list(GRID_VARIANTS if variants is None else variants),
                 solref_timeconst_s=float(solref[0]), solref_dampratio=float(solref[1]),
                 friction=float(friction) if friction is not None else float(next(iter(rows.values())).ground.mu),
                 dtype="float64", wall_s=time.time() - t0,

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from jaxbiped import cli
+from jaxbiped import cli, pipeline
 from jaxbiped.errors import SpecError
 from jaxbiped.study import boundary, runner, spec as specs
 
@@ -214,3 +214,25 @@ def test_interrupted_search_resumes_from_its_journal(tmp_path):
     calls.clear()
     boundary.search(spec, probe, boundary.Journal(path, "spec B", False), progress=False)
     assert len(calls) == n_total and (path.parent / "boundary_probes.old.npz").exists()
+
+
+def test_lip_bounds_against_their_closed_forms():
+    """The linear-inverted-pendulum bounds drawn beside the critical push (docs/metrics.md section 7): the
+    ankle alone is (m g l / z_c) e^{wT} / (e^{wT} - 1); steps of zero reach or of an endless swing add nothing;
+    as many steps as it takes is the geometric series' limit; and the default robot's 0.2 s bounds are those of
+    the N-step table (1.67 l after one 0.2 s step; 53.6 N with one step, 63.4 N with as many as it takes)."""
+    p = pipeline.default_params()
+    m, g, zc, half = float(p.robot.total_mass), 9.81, float(p.gait.Hz), 0.5 * float(p.robot.sole_length)
+    w = math.sqrt(g / zc)
+    c = math.exp(0.2 * w)
+    ankle, scale = boundary.lip_bound(p, 0.2)
+    assert math.isclose(ankle, m * g * half / zc * c / (c - 1.0), rel_tol=1e-12)
+    assert math.isclose(scale, m * w * half, rel_tol=1e-12)
+    assert math.isclose(ankle, 41.3, abs_tol=0.05)
+    assert boundary.lip_bound(p, 0.2, 3, reach=0.0)[0] == pytest.approx(ankle, rel=1e-12)
+    assert boundary.lip_bound(p, 0.2, math.inf, swing_time=50.0)[0] == pytest.approx(ankle, rel=1e-12)
+    assert boundary.lip_bound(p, 0.2, 400, 0.2)[0] == pytest.approx(boundary.lip_bound(p, 0.2, math.inf, 0.2)[0])
+    one, inf = boundary.lip_bound(p, 0.2, 1, 0.2)[0], boundary.lip_bound(p, 0.2, math.inf, 0.2)[0]
+    d1 = (one * zc / (m * g) - half) * (c - 1.0)  # d_1 back from the bound
+    assert d1 / half == pytest.approx(1.0 + 1.5 * math.exp(-0.2 * w), rel=1e-12)
+    assert round(d1 / half, 2) == 1.67 and round(one, 1) == 53.6 and round(inf, 1) == 63.4

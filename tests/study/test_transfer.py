@@ -2,6 +2,8 @@
 contact settings on a short horizon (two support switches), its records and their assertions; the one-line
 errors."""
 
+import json
+
 import jax
 import numpy as np
 import pytest
@@ -61,6 +63,10 @@ def test_transfer_errors_are_one_line(tmp_path, capsys, monkeypatch):
     assert "--phases must lie in [0, 1)" in capsys.readouterr().err
     assert cli.main(["transfer", "--out", str(tmp_path), "--cases", "nominal,flying"]) == 2
     assert "unknown case 'flying'" in capsys.readouterr().err
+    assert cli.main(["transfer", "--out", str(tmp_path), "--variants", "step"]) == 2
+    assert "--variants needs the grid mode" in capsys.readouterr().err
+    assert cli.main(["transfer", "--out", str(tmp_path), "--forces", "10", "--phases", "0", "--variants", "leap"]) == 2
+    assert "unknown variant 'leap'" in capsys.readouterr().err
 
     def missing():
         raise transfer.SpecError("the mujoco engine needs the optional package 'mujoco'")
@@ -69,3 +75,16 @@ def test_transfer_errors_are_one_line(tmp_path, capsys, monkeypatch):
     assert cli.main(["transfer", "--out", str(tmp_path), "--cases", "nominal"]) == 2
     err = capsys.readouterr().err
     assert "optional package 'mujoco'" in err and len(err.strip().splitlines()) == 1
+
+
+def test_any_variant_walks_on_both_engines_in_grid_mode(tmp_path, capsys):
+    """``--variants`` runs the named variants' walks of the push grid on both engines (here the capture step on
+    a short horizon, its push not yet started): one record per walk and engine, named by the variant."""
+    rc = cli.main(["transfer", "--out", str(tmp_path), "--forces", "30", "--phases", "0", "--variants", "step",
+                   "--t-end", "0.3", "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    doc = json.loads((tmp_path / "transfer.json").read_text())
+    assert doc["meta"]["variants"] == ["step"] and doc["meta"]["mode"] == "grid"
+    recs = {(r["engine"], r["case"]) for r in doc["records"]}
+    assert recs == {("jaxbiped", "step_F30_ph0"), ("mujoco", "step_F30_ph0")}
+    assert not any(r["fell"] for r in doc["records"])  # standing still for 0.3 s on either engine
