@@ -2,6 +2,7 @@
 that read saved results never import JAX, every plots module imports without JAX, and each command's module
 holds its parser and its handler."""
 import importlib
+import os
 import subprocess
 import sys
 
@@ -51,3 +52,19 @@ def test_result_reading_commands_do_not_import_jax(tmp_path):
 def test_every_plots_module_imports_without_jax():
     code = "\n".join(f"import jaxbiped.plots.{m}" for m in plots.MODULES)
     assert _modules_after(code) == "['matplotlib']"
+
+
+@pytest.mark.slow
+def test_a_bad_environment_is_a_one_line_error():
+    """A bad JAXBIPED_ELEMENTARY (read when the physics is imported) or JAXBIPED_EMITTERS stops a simulating
+    command with one line and exit status 2, before any work."""
+    import os
+
+    for var, value in (("JAXBIPED_ELEMENTARY", "fast"), ("JAXBIPED_EMITTERS", "fast")):
+        env = {**os.environ, var: value}
+        r = subprocess.run([sys.executable, "-m", "jaxbiped", "sweep", "sweeps/default.toml", "--out",
+                            "/nonexistent/x"], capture_output=True, text=True, timeout=120, env=env)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.strip().splitlines() == [f"jaxbiped sweep: error: {var} must be "
+                                                 f"{'vector or xla' if 'ELEM' in var else 'classic or mlir'}, "
+                                                 f"not 'fast'"], r.stderr

@@ -52,10 +52,12 @@ def test_import_graph_has_no_cycle():
     for n in g:
         if n not in state:
             visit(n, [n])
-    # the layers: physics needs only params (and itself); nothing below the study layer imports it or plots
+    # the layers: physics needs only params and the error types (and itself); nothing below the study layer
+    # imports it or plots
     for n, deps in g.items():
         if n.startswith("jaxbiped.physics") or n == "jaxbiped.params":
-            assert all(d.startswith("jaxbiped.physics") or d == "jaxbiped.params" for d in deps), (n, deps)
+            assert all(d.startswith("jaxbiped.physics") or d in ("jaxbiped.params", "jaxbiped.errors")
+                       for d in deps), (n, deps)
         if n in ("jaxbiped.pipeline", "jaxbiped.metrics", "jaxbiped.engine") or n.startswith("jaxbiped.physics"):
             assert not any(d.startswith(("jaxbiped.study", "jaxbiped.plots", "jaxbiped.cli")) for d in deps), (n, deps)
 

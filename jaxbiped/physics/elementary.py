@@ -34,16 +34,18 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from jaxbiped.errors import UsageError
+
 MODES = ("vector", "xla")
 
 
 def read_mode(environ=None):
     """``JAXBIPED_ELEMENTARY`` of ``environ`` (default ``os.environ``): "vector" (also when unset or empty)
-    or "xla"; ValueError for anything else."""
+    or "xla"; a one-line UsageError for anything else (the CLI reports it with exit status 2)."""
     env = os.environ if environ is None else environ
     raw = env.get("JAXBIPED_ELEMENTARY", "").strip().lower() or "vector"
     if raw not in MODES:
-        raise ValueError(f"JAXBIPED_ELEMENTARY must be vector or xla, not {raw!r}")
+        raise UsageError(f"JAXBIPED_ELEMENTARY must be vector or xla, not {raw!r}")
     return raw
 
 

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxbiped.errors import UsageError
 from jaxbiped.physics import algebra as alg
 from jaxbiped.physics import elementary as el
 
@@ -166,7 +167,7 @@ def test_elementary_functions_are_vectorized_on_the_cpu_only(monkeypatch):
 def test_elementary_switch_is_read_from_the_environment():
     assert el.read_mode({}) == el.read_mode({"JAXBIPED_ELEMENTARY": ""}) == "vector"
     assert el.read_mode({"JAXBIPED_ELEMENTARY": " XLA "}) == "xla"
-    with pytest.raises(ValueError, match="JAXBIPED_ELEMENTARY"):
+    with pytest.raises(UsageError, match="JAXBIPED_ELEMENTARY"):
         el.read_mode({"JAXBIPED_ELEMENTARY": "fast"})
 
 
