@@ -249,9 +249,10 @@ class Impedance:
     the support foot [N]; cop_margin: () how far inside each sole end the support foot's centre of pressure
     must stay [m]; give_way: (3,) weights of the base's x, z, pitch accelerations when they give way to keep
     the support wrench feasible [kg, kg, kg m^2] (docs/controller.md section 9).
-    hold_both: () 1.0 (> 0.5): in the walk's double support, once the landing foot is confirmed, both feet are
-    held and share the wrench the base needs (docs/controller.md section 11); 0.0: the landing foot presses
-    with w_t ramped to f_transfer of the weight (section 5).
+    hold_both: () 2.0 (> 1.5): in every double support (the standing hold, the start and stop transitions,
+    the walk's, the last one's included, once its landing foot is confirmed) both feet are held and share the
+    wrench the base needs (docs/controller.md section 11); 1.0: only in the walk's double supports before the
+    last; 0.0: the unconstrained foot presses with the force of section 5 everywhere.
     """
 
     M0: jax.Array
@@ -299,7 +300,7 @@ def default_impedance() -> Impedance:
         f_min=as_float(10.0),
         cop_margin=as_float(0.01),
         give_way=as_float([14.0, 14.0, 0.5]),
-        hold_both=as_float(1.0),
+        hold_both=as_float(2.0),
     )
 
 

@@ -16,10 +16,12 @@ Constrained (supporting) leg c, unconstrained leg u, base a_0 = qdd[:3] (x, z, p
   poses, docs/controller.md section 1), then tau_c from Eq. (1). With the same h, forward dynamics then returns a_0 = a_0,des
   exactly (tested at round-off). The push is not measured: it is the disturbance.
 
-Double support in the walk (``imp.hold_both``, the default): once the landing foot is confirmed, both feet are
-held and the wrench the base needs is shared between them by the lever rule (``wrench.distribute``), the
-landing foot's share rising to f_transfer by the switch (docs/controller.md section 11). Otherwise (before
-the confirmation, the last step's double support, the transitions, or hold_both = 0):
+Double support (``imp.hold_both`` = 2, the default): wherever both feet are down by the plan (the standing
+hold, the start and stop transitions) and in the walk's double supports once the landing foot is confirmed,
+both feet are held and the wrench the base needs is shared between them by the lever rule
+(``wrench.distribute``), within bounds that hand the load over to the next support foot
+(``double_support``, docs/controller.md section 11). Otherwise (the swing foot, a landing foot before the
+confirmation, and with hold_both = 1 the transitions and the last step's double support, with 0 everywhere):
 
 Weight in double support: the pressing force of the unconstrained foot is w = max(w_t, lever share), where the
 lever share is the load that puts the reference's point-mass ZMP x_ref - xdd_ref/omega^2 between the feet
@@ -172,18 +174,51 @@ def sole_cone(imp: Impedance, robot):
     return wrench_.cone_rows(*sole_limits(imp, robot))
 
 
-def share_bounds(imp: Impedance, weight, u_ds):
-    """(lo, hi, back): the share of the load the unconstrained foot may take when both feet are held in the
-    walk's double support (``wrench.distribute``; weight [N]), and how much of the support foot's sole behind
-    the lever's end the feet's centre of pressure may use (``wrench.pair_cone_rows``). The landing foot keeps
-    at least the paper's target weight w_t (above f_confirm, so the hold, which starts once the landing foot
-    carries f_confirm, does not chatter), the support foot at least f_min. Over the last ``transfer_window``
-    fraction of the double support (u_ds: () its elapsed fraction) the transfer s rises (C1 smoothstep) from 0
-    to 1: lo rises to ``f_transfer`` and back falls to 0, so the load and the centre of pressure are on the
-    new support foot when the support switches (docs/controller.md section 11)."""
+def share_bounds(imp: Impedance, weight, u_ds, floor=None):
+    """(lo, hi, back): the share of the load the unconstrained foot may take when both feet are held
+    (``wrench.distribute``; weight [N]), and how much of the support foot's sole behind the lever's end the
+    feet's centre of pressure may use (``wrench.pair_cone_rows``). The unconstrained foot keeps at least
+    ``floor`` [N] (default the paper's target weight w_t, above f_confirm, so that the walk's hold, which
+    starts once the landing foot carries f_confirm, does not chatter), the support foot at least f_min. Over
+    the last ``transfer_window`` fraction of a double support that hands the load over (u_ds: () its elapsed
+    fraction; 0 for one that does not) the transfer s rises (C1 smoothstep) from 0 to 1: lo rises to
+    ``f_transfer`` and back falls to 0, so the load and the centre of pressure are on the new support foot
+    when the support switches (docs/controller.md section 11)."""
     u = jnp.clip((u_ds - 1.0) / imp.transfer_window + 1.0, 0.0, 1.0)
     s = u * u * (3.0 - 2.0 * u)
-    return jnp.maximum(imp.w_t / weight, imp.f_transfer * s), 1.0 - imp.f_min / weight, 1.0 - s
+    floor = imp.w_t if floor is None else floor
+    return jnp.maximum(floor / weight, imp.f_transfer * s), 1.0 - imp.f_min / weight, 1.0 - s
+
+
+def double_support(imp: Impedance, gp, phase, t, last_ds, stop_front, fz_u, weight):
+    """Where both feet are held, and the bounds of the unconstrained foot's share there (``share_bounds``);
+    docs/controller.md section 11.
+
+    ``imp.hold_both`` >= 1.5 (the default): in every double support, i.e. the standing hold, the start and
+    stop transitions (both feet on the ground by the plan) and the walk's double supports, the last one's
+    included (once the landing foot carries f_confirm). 0.5-1.5: only in the walk's double supports before
+    the last; < 0.5: never (the pressing-force law of ``pressing_force`` everywhere).
+
+    The bounds: the walk's double support before the last hands the load over to the landing foot (u_ds its
+    elapsed fraction, floor w_t); the start transition hands it to the front foot (u_ds its elapsed
+    fraction), with the floor f_min there and in the standing hold before it, so that the standing robot's
+    centre of pressure may use both soles to their ends; the last double support and the stop before its
+    support switch keep the floor w_t (the landing foot confirmed) with no hand-over, the stop after the switch
+    the floor f_min (the rear foot may unload). phase: the gait's ``PhaseInfo``; t: () [s]; n_steps: () the
+    walk's steps; last_ds, stop_front: () bools (``walk_controller``); fz_u: () the unconstrained foot's
+    measured normal force [N]; weight: () [N]. Returns (both () bool, (lo, hi, back))."""
+    in_ds = phase.walking & (phase.support == 0)
+    walk_ds = in_ds & ~last_ds
+    starting = ~phase.walking & (t < gp.t_hold + gp.t_start)
+    confirmed = fz_u > imp.f_confirm
+    everywhere = imp.hold_both > 1.5
+    both = (imp.hold_both > 0.5) & ((walk_ds & confirmed) | (everywhere & ((last_ds & confirmed)
+                                                                           | ~phase.walking)))
+    u_walk = (phase.tau - gp.Ts) / jnp.maximum(gp.T - gp.Ts, 1e-6)
+    u_start = (t - gp.t_hold) / gp.t_start
+    u_ds = jnp.where(walk_ds, u_walk, jnp.where(starting, u_start, 0.0))
+    floor = jnp.where(starting | stop_front, imp.f_min, imp.w_t)
+    return both, share_bounds(imp, weight, u_ds, floor)
 
 
 def feasible_base_acceleration(imp: Impedance, rows, Lam, a0, h_c):
@@ -218,8 +253,8 @@ def pressing_force(imp: Impedance, weight, walking, in_ds, u_ds, x_c, x_u, p_ref
     * Walking, double support: w_t at touch-down, ramped (C1) to ``f_transfer`` of the weight by the end of
       double support over its last ``transfer_window`` fraction, so that the load is on the new support foot when the support switches (an instantaneous
       switch of the whole load throws the robot off the stiff ground).
-    * Standing, start and stop transitions (and the last step's double support, which leads into the stop):
-      max(w_min, lever share), the lever share putting the reference's point-mass ZMP p_ref between the feet.
+    * Standing, start and stop transitions (and the last step's double support, which leads into the stop),
+      where both feet are not held (imp.hold_both < 2, ``double_support``): max(w_min, lever share), the lever share putting the reference's point-mass ZMP p_ref between the feet.
       w_min defaults to w_t; the stop passes 0 once the front foot is constrained (the stop's reference ZMP
       comes within 3 cm of the front toe, and w_t on the rear foot would push the front foot's ZMP beyond it).
     walking, in_ds: () bools; u_ds: () fraction of the double support elapsed; x_c, x_u: () feet x [m];
@@ -424,14 +459,13 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     # on the ground, unloaded.
     stopping = state.t >= gp.t_hold + gp.t_start + params.walk_steps * gp.T
     stop_front = stopping & (support == scheduled_support(gp, state.t, params.walk_steps))
-    # Both feet held in the walk's double support (imp.hold_both), once the landing foot carries f_confirm;
-    # the share it may take rises to f_transfer by the switch (docs/controller.md section 11).
+    # Both feet held in double support (imp.hold_both; docs/controller.md section 11)
     weight = robot.total_mass * robot.gravity
     fz_u = jnp.where(right, wrench[0][1], wrench[1][1])
-    both = (params.imp.hold_both > 0.5) & ref.phase.walking & in_ds & ~last_ds & (fz_u > params.imp.f_confirm)
+    both, bounds = double_support(params.imp, gp, ref.phase, state.t, last_ds, stop_front, fz_u, weight)
     # the support decision and the phase's flags, computed once for the many values that depend on them
-    support, x_c, x_u, u_ds, both, last_ds, stop_front = alg.stage((support, x_c, x_u, u_ds, both, last_ds,
-                                                                    stop_front))
+    support, x_c, x_u, u_ds, both, bounds, last_ds, stop_front = alg.stage(
+        (support, x_c, x_u, u_ds, both, bounds, last_ds, stop_front))
     w_press = pressing_force(params.imp, robot.total_mass * robot.gravity, ref.phase.walking & ~last_ds,
                                         ref.phase.support == 0, u_ds, x_c, x_u, p_ref, ref.phase.tau,
                                         w_min=jnp.where(stop_front, 0.0, params.imp.w_t))
@@ -448,7 +482,7 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
                                               base_ref[0][0], base_ref[1][0], base_ref[2][0], lo, hi))
     tau, a0, sup = impedance_control(robot, params.imp, state.q, state.qd, support, wrench, base_ref,
                                      foot_ref, w_press, force_press=in_ds.astype(w_press.dtype), blk=blk,
-                                     feet=feet, both=both, bounds=share_bounds(params.imp, weight, u_ds),
+                                     feet=feet, both=both, bounds=bounds,
                                      x_accel=x_accel)
     return tau, support, WalkCommand(base_ref[0], a0, support, cs.u, cs.udd, cs.mode, d, ss.astype(a0.dtype),
                                      sup.h_free, sup.h_req, sup.h_u_req, jnp.asarray(sup.active, a0.dtype),

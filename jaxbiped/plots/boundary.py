@@ -71,10 +71,15 @@ def plot_boundary(recs, meta, out_dir):
     pad = 0.05 * max(hi - lo, 1e-6)
     ax.set_ylim(lo - pad, hi + pad)
     ax.set_xlabel(label(x))
+    values = sorted({r[x] for r in recs})
+    if len(values) <= 4:  # a few settings (e.g. the double-support law): ticks at them only
+        ax.set_xticks(values)
+        ax.set_xlim(values[0] - 0.25 * (values[-1] - values[0] or 1.0), values[-1] + 0.25 * (values[-1] - values[0] or 1.0))
     ax.set_ylabel(f"critical {label(meta['searched'])} (50 % success)")
     title = (f"critical push by bisection ({meta['members']} members per probe, tolerance {meta['tolerance']:g}; "
              f"band: 95 % interval)\n{meta['walks']} walks; a grid of the same resolution: "
-             f"{meta['grid_walks_same_resolution']}; shaded: double support; x: outside the range")
+             f"{meta['grid_walks_same_resolution']}{'; shaded: double support' if x == 'push.phase' else ''}; "
+             "x: outside the range")
     if force:
         _curves(top, groups, x, meta, legend=False)
         lip = meta["lip_bound_N"]
@@ -86,8 +91,14 @@ def plot_boundary(recs, meta, out_dir):
         if steps:
             text += (f";\nwith {meta['lip_swing_s']:g} s steps of {100 * meta['lip_reach_m']:g} cm reach: one step "
                      f"{steps['1']:.1f} N (dashed), as many as it takes {steps['inf']:.1f} N (dash-dot)")
+        stand = meta.get("lip_standing_N")  # the standing bound (absent in older boundary_meta.json)
+        if stand is not None:
+            top.axhline(stand, color="tab:gray", ls="-", lw=0.8)
+            top.axhline(meta["lip_standing_push_height_N"], color="tab:gray", ls=":", lw=0.8)
+            text += (f";\nstanding on both feet: {stand:.1f} N (grey), {meta['lip_standing_push_height_N']:.1f} N "
+                     "at the push's height (grey dotted)")
         top.text(0.01, 0.97, text, transform=top.transAxes, va="top", fontsize=7)
-        top.set_ylim(0.0, 1.45 * max([lip, hi] + list(steps.values())))
+        top.set_ylim(0.0, 1.45 * max([lip, hi, meta.get("lip_standing_N") or 0.0] + list(steps.values())))
         top.set_ylabel("full scale [N]", fontsize=8)
         top.set_title(title, fontsize=9)
         scale = meta["impulse_scale_Ns"] / meta["push_duration_s"]  # N per unit of J / (m w l)

@@ -31,7 +31,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jaxbiped import engine
+from jaxbiped import engine, pipeline
+from jaxbiped.physics import kinematics, wrench
 from jaxbiped.errors import SpecError
 from jaxbiped.study import stats
 from jaxbiped.study.runner import Evaluator, check
@@ -342,6 +343,30 @@ def lip_bound(params, duration, n_steps=0, swing_time=LIP_SWING_S, reach=LIP_REA
     return m * g / zc * (half + d_n / (c - 1.0)), m * w * half
 
 
+def lip_standing_bound(params, duration):
+    """The linear-inverted-pendulum bound [N] of a push of ``duration`` [s] from behind that the robot standing
+    in its initial pose (``pipeline.walk_initial_pose``: both feet flat, S apart) absorbs with both feet, its
+    centre of pressure held at the front toe (docs/metrics.md section 7): with the centre of mass at rest at
+    (x_c, z_c), the support's front end p_max (the front foot's reference point plus ``wrench.sole_extent``'s
+    toe) and w = sqrt(g / z_c),
+
+        F_max = m g (p_max - x_c) / z_F * e^{w T} / (e^{w T} - 1).
+
+    Returns (the bound for a push at the centre of mass's height, z_F = z_c; the bound for the push as
+    applied, at the height z_F of ``params.push.point`` on the base, whose moment about the centre of pressure
+    is z_F / z_c times larger)."""
+    r = params.robot
+    q0 = np.asarray(pipeline.walk_initial_pose(params))
+    x_c, z_c = (float(v) for v in np.asarray(kinematics.com(r, q0)))
+    g, m = float(r.gravity), float(r.total_mass)
+    feet = kinematics.feet(r, q0, np.zeros_like(q0))
+    p_max = float(np.max(np.asarray(feet.x)[:, 0])) + float(wrench.sole_extent(r)[1])
+    c = math.exp(math.sqrt(g / z_c) * duration)
+    at_com = m * g * (p_max - x_c) / z_c * c / (c - 1.0)
+    z_f = float(q0[1]) + float(np.asarray(params.push.point)[1])
+    return at_com, at_com * z_c / z_f
+
+
 def _records(spec, cols, res):
     """The boundary.json records: every axis value under its dotted name (from the point table ``cols``), then
     the result."""
@@ -391,6 +416,7 @@ def run_boundary(spec: Spec, out_dir, progress=True, n_devices=None):
     duration = float(base.push.duration)
     lip, imp = lip_bound(base, duration)
     lip_steps = {str(n): lip_bound(base, duration, n)[0] for n in (1, math.inf)}
+    standing, standing_push = lip_standing_bound(base, duration)
     n_grid_values = int(math.floor((b.hi - b.lo) / b.tolerance)) + 1
     meta = dict(name=spec.name, searched=b.path, range=[b.lo, b.hi], tolerance=b.tolerance,
                 points=spec.n_runs // spec.ensemble_n, members=spec.ensemble_n,
@@ -398,6 +424,7 @@ def run_boundary(spec: Spec, out_dir, progress=True, n_devices=None):
                 grid_walks_same_resolution=int(n_grid_values * spec.n_runs), wall_s=wall,
                 compile_s=ev.compile_s, push_duration_s=duration, lip_bound_N=lip, impulse_scale_Ns=imp,
                 lip_step_bounds_N=lip_steps, lip_swing_s=LIP_SWING_S, lip_reach_m=LIP_REACH_M,
+                lip_standing_N=standing, lip_standing_push_height_N=standing_push,
                 ts_ratio=float(base.gait.Ts) / float(base.gait.T), dtype=spec.dtype, jax_version=jax.__version__)
     (out / "boundary.json").write_text(json.dumps(recs, indent=1) + "\n")
     (out / "boundary_meta.json").write_text(json.dumps(meta, indent=1) + "\n")

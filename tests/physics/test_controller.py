@@ -1,4 +1,6 @@
 """The impedance controller realizes its commands exactly for the model (float64)."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +9,7 @@ import pytest
 from jaxbiped.physics import wrench, controller
 from jaxbiped.physics import dynamics
 from jaxbiped.physics import kinematics
+from jaxbiped import metrics, pipeline
 from jaxbiped import params as jparams
 import reference
 
@@ -165,3 +168,32 @@ def test_whole_body_zmp_sensitivity(support):
     lever = float(whole_body_lever(sup.dh_dz, Fz, My))
     assert abs(dzmp) > 1e-5 and np.sign(lever) == np.sign(dzmp)
     assert lever / Fz ** 2 == pytest.approx(dzmp, rel=1e-5)
+
+
+def test_standing_robot_holds_a_push_with_both_feet():
+    """Both feet held in the standing hold too (imp.hold_both = 2, docs/controller.md section 11): at rest the
+    feet share the weight by the lever rule about the centre of mass, and a 0.2 s push of 50 N from behind,
+    which the front foot's fixed pressing force of the walk-only law (hold_both = 1) cannot hold (the rear
+    foot's centre of pressure reaches its toe and the robot falls), is absorbed, the load moving onto the
+    front foot (the rear foot down to about f_min). The fall is ``metrics.fall_test`` on the recorded steps."""
+    p0 = pipeline.default_params()
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    p0 = dataclasses.replace(p0, gait=dataclasses.replace(p0.gait, t_hold=f32(3.0)),
+                             push=dataclasses.replace(p0.push, force=f32(50.0), start=f32(0.3), duration=f32(0.2)))
+    cfg = pipeline.Config(n_steps=1400, record_every=10)
+
+    def run(law):
+        p = dataclasses.replace(p0, imp=dataclasses.replace(p0.imp, hold_both=law))
+        rec = pipeline.rollout(cfg, p, pipeline.initial_state(cfg, p))[1]
+        return rec, jax.vmap(lambda o: metrics.fall_test(p, o)[0])(rec)
+
+    rec, fell = jax.jit(jax.vmap(run))(f32([2.0, 1.0]))
+    assert not np.any(fell[0]) and np.any(fell[1])
+    weight = float(p0.robot.total_mass * p0.robot.gravity)
+    x_com = float(kinematics.com(p0.robot, rec.q[0, 20])[0])
+    S = float(p0.gait.S)
+    np.testing.assert_allclose(rec.fz[0, 20], [weight * -x_com / S, weight * (x_com + S) / S], atol=0.03 * weight)
+    during = slice(35, 50)  # 0.35-0.5 s
+    assert np.all(rec.fz[0, during, 1] > 0.85 * weight) and np.all(rec.fz[0, during, 0] < 1.5 * float(p0.imp.f_min))
+    assert np.all(np.asarray(rec.cmd.both[0]) == 1.0)
+    assert abs(float(rec.qd[0, -1, 0])) < 0.05  # the base at rest again (the walk-only law fell at 0.85 s)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from jaxbiped import cli, pipeline
+from jaxbiped.physics import kinematics
 from jaxbiped.errors import SpecError
 from jaxbiped.study import boundary, runner, spec as specs
 
@@ -236,3 +237,20 @@ def test_lip_bounds_against_their_closed_forms():
     d1 = (one * zc / (m * g) - half) * (c - 1.0)  # d_1 back from the bound
     assert d1 / half == pytest.approx(1.0 + 1.5 * math.exp(-0.2 * w), rel=1e-12)
     assert round(d1 / half, 2) == 1.67 and round(one, 1) == 53.6 and round(inf, 1) == 63.4
+
+
+def test_standing_lip_bound_of_the_default_stance():
+    """The standing robot's bound (docs/metrics.md section 7): the default stance has its feet 0.1 m apart
+    (soles from -0.2 to +0.1 m), the centre of mass at rest at x = -0.083 m, 0.517 m high, so a 0.2 s push
+    at the centre of mass's height is absorbed up to m g (0.1 - x_c) / z_c e^{wT} / (e^{wT} - 1) = 83.8 N; a
+    push on the base origin, z_F = 0.6 m, has z_F / z_c times the moment: 72.2 N."""
+    p = pipeline.default_params()
+    q0 = np.asarray(pipeline.walk_initial_pose(p))
+    x_c, z_c = (float(v) for v in np.asarray(kinematics.com(p.robot, q0)))
+    assert x_c == pytest.approx(-0.083, abs=5e-4) and z_c == pytest.approx(0.517, abs=5e-4)
+    m, g = float(p.robot.total_mass), float(p.robot.gravity)
+    c = math.exp(0.2 * math.sqrt(g / z_c))
+    at_com, at_push = boundary.lip_standing_bound(p, 0.2)
+    assert at_com == pytest.approx(m * g * (0.1 - x_c) / z_c * c / (c - 1.0), rel=1e-6)
+    assert round(at_com, 1) == 83.8 and round(at_push, 1) == 72.2
+    assert at_push / at_com == pytest.approx(z_c / 0.6, rel=1e-9)

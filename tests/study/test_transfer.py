@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from jaxbiped import cli
+from jaxbiped.physics import kinematics
 from jaxbiped.study import transfer
 
 mujoco = pytest.importorskip("mujoco")
@@ -30,11 +31,15 @@ def walk():
 
 def test_contact_forces_are_read_in_the_package_convention(walk):
     p, w, cfg, out = walk
-    # standing at rest before the walk starts: the ground carries the weight, pushing up, on both feet
+    # standing at rest before the walk starts: the ground carries the weight, pushing up, on both feet, shared
+    # by the lever rule about the centre of mass (both feet held, docs/controller.md section 11): the front
+    # foot (right, at x = 0) carries (x_com + S) / S of it, the rear one (left, at -S) the rest
     k = int(0.7 / cfg.step.dt)
     weight = float(p.robot.total_mass * p.robot.gravity)
     assert out.fz[k].sum() == pytest.approx(weight, rel=0.02)
-    assert np.all(out.fz[k] > 0.2 * weight)
+    x_com, S = float(kinematics.com(p.robot, out.q[k])[0]), float(p.gait.S)
+    assert out.fz[k][1] == pytest.approx(weight * (x_com + S) / S, abs=0.03 * weight)
+    assert np.all(out.fz[k] > 0.1 * weight)
     # the foot wrenches are the readings of those forces (contact.readings): F_z per foot is fz
     np.testing.assert_allclose(out.wrench[:, :, 1], out.fz, atol=1e-9)
 
