@@ -30,6 +30,11 @@ import pytest
 # The CLI's compilation cache (jaxbiped.engine.compilation_cache_dir): CLI runs in tests (in process and as
 # subprocesses) use a shared cache in the temp directory, not the user's ~/.cache.
 os.environ.setdefault("JAXBIPED_CACHE_DIR", os.path.join(tempfile.gettempdir(), f"jaxbiped-test-xla-cache-{os.getuid()}"))
+# The package's programs are compiled with XLA's classic CPU fusion emitters in the suite: they compile the
+# step about a third faster (the suite took 15.5 min with the default, MLIR emitters, against ~10 min), and
+# what the tests check does not depend on them, except the bits of a lane at another batch size
+# (docs/performance.md section 7), which tests/study/test_lanes.py checks under the default emitters
+os.environ.setdefault("JAXBIPED_EMITTERS", "classic")
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")

@@ -31,6 +31,10 @@ THROUGHPUT_BLOCK = {"float32": 704, "float64": 384}
 ALIGN = 32
 
 UNBLOCKED = 1 << 62  # the block of a share run whole
+# The fewest rows of a block: XLA compiles a batch dimension of 1 or 2 into other arithmetic than a longer one
+# (measured: the same walk alone or in a batch of 2 differed from the walk in a batch of 3 or more at round-off
+# level, batches of 3, 8, 32, 1024 and 1027 agreed bit for bit), so a small batch is padded up to this
+MIN_ROWS = 8
 
 
 def pad_rows(tree, n):
@@ -45,7 +49,8 @@ def pad_rows(tree, n):
 
 def block_shape(n, block=BLOCK, align=ALIGN):
     """(number of blocks, rows per block) in which ``block_map`` runs a batch of n runs: the fewest blocks
-    of at most ``block`` rows, of equal size, rounded up to a multiple of ``align`` rows where that pads by
+    of at most ``block`` rows, of equal size and at least ``MIN_ROWS`` rows (a walk gives the same bits in
+    any block, docs/performance.md section 7), rounded up to a multiple of ``align`` rows where that pads by
     at most n / 8 and stays within ``block``; in blocks of a bounded size (the CPU devices' blocks, not a
     share run whole) a power of two of 256 rows or more is rounded up once more (to 288, 544, ...) where that
     pads by at most n / 8 too. Why: the step's ~250 arrays of one block then start a power of two of bytes
@@ -53,6 +58,7 @@ def block_shape(n, block=BLOCK, align=ALIGN):
     ran 2.08 M (float32, batch 4096, docs/performance.md section 8)."""
     nb = -(-n // block)
     bs = -(-n // nb)
+    bs = max(bs, MIN_ROWS) if block >= MIN_ROWS else bs
     aligned = -(-bs // align) * align
     if aligned <= block and 8 * (nb * aligned - n) <= n:
         bs = aligned

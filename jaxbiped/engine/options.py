@@ -1,18 +1,15 @@
 """XLA compile options of the package's jitted programs, and the float64 switch.
 
 Options are given per compilation (``jax.jit(compiler_options=...)``), never through the global XLA_FLAGS.
-Two choices of the CPU backend's code generation, by what a program's wall time is made of:
-
-* compile-bound programs (a study of seconds of simulation, e.g. the default map: its compile is most of its
-  wall time) use the classic fusion emitters (``XLA_OPTIONS``): the step compiles in ~12 s instead of ~18 s;
-* throughput-bound programs (the benchmark, a sweep of at least ``THROUGHPUT_LANE_STEPS`` lane-steps) use
-  XLA's default, MLIR fusion emitters (``THROUGHPUT_OPTIONS``), which vectorize the step's elementwise
-  kernels better: the step runs ~1.2x faster in float32, ~1.08x in float64 (docs/performance.md section 7).
-
-All accuracy tests pass either way; outcomes at the fall boundary can differ at round-off level, as between
-chunk sizes (docs/performance.md). The option is a CPU code-generation choice, ignored by other backends.
-``JAXBIPED_EMITTERS=classic`` or ``=mlir`` makes every program use one of them (``JAXBIPED_XLA_DEFAULTS=1``:
-mlir).
+Every program uses XLA's default code generation for the CPU, the MLIR fusion emitters (``THROUGHPUT_OPTIONS``):
+with them a lane's arithmetic does not depend on the batch it runs in, so a walk gives the same bits in any
+lane, at any chunk size and alone (in blocks of at least ``batching.MIN_ROWS`` rows; docs/performance.md
+section 7), and the step runs ~1.2x faster in float32 than with the classic emitters. The classic emitters
+(``XLA_OPTIONS``, ``JAXBIPED_EMITTERS=classic``) compile the step ~1/3 faster, but their result depends on
+the batch size at round-off level (measured: the same walk in a batch of 32 and of 1024 differed by 5e-7 m
+after 2.6 s), which a fall boundary turns into different margins and fall times. ``JAXBIPED_EMITTERS=mlir``
+(or ``JAXBIPED_XLA_DEFAULTS=1``) is the default; the option is a CPU code-generation choice, ignored by
+other backends.
 """
 from __future__ import annotations
 
@@ -24,7 +21,7 @@ from jaxbiped.errors import UsageError
 
 XLA_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 THROUGHPUT_OPTIONS = {"xla_cpu_use_fusion_emitters": True}
-THROUGHPUT_LANE_STEPS = 2e8  # ~90 s of simulation on 2 cores: where the faster step repays the longer compile
+THROUGHPUT_LANE_STEPS = 2e8  # ~90 s of simulation on 2 cores: from here on a sweep runs in throughput blocks
 
 # A program that runs once and briefly (the warm-start walk: one run) spends most of its time compiling. LLVM's
 # optimizations off halve that and make it run ~3x slower (docs/performance.md section 11); the arithmetic is
@@ -33,14 +30,14 @@ QUICK_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensiv
 
 
 def compiler_options(throughput=False):
-    """The XLA options of a program (a dict): ``XLA_OPTIONS`` for a compile-bound program,
-    ``THROUGHPUT_OPTIONS`` for a throughput-bound one, unless JAXBIPED_EMITTERS (classic, mlir) or
-    JAXBIPED_XLA_DEFAULTS=1 (mlir) chooses for every program. UsageError for another JAXBIPED_EMITTERS."""
+    """The XLA options of a program (a dict): ``THROUGHPUT_OPTIONS`` (XLA's default emitters) unless
+    JAXBIPED_EMITTERS=classic chooses ``XLA_OPTIONS`` for every program. throughput: whether the program is
+    throughput-bound (``throughput_bound``; it sets the program's blocks, ``batching.block_rows``, not its
+    emitters). UsageError for another JAXBIPED_EMITTERS."""
     forced = os.environ.get("JAXBIPED_EMITTERS") or ("mlir" if os.environ.get("JAXBIPED_XLA_DEFAULTS") else "")
     if forced not in ("", "classic", "mlir"):
         raise UsageError(f"JAXBIPED_EMITTERS must be classic or mlir, not {forced!r}")
-    mlir = forced == "mlir" or (throughput and forced != "classic")
-    return dict(THROUGHPUT_OPTIONS if mlir else XLA_OPTIONS)
+    return dict(XLA_OPTIONS if forced == "classic" else THROUGHPUT_OPTIONS)
 
 
 def throughput_bound(lane_steps):

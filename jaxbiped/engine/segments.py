@@ -15,6 +15,7 @@ import numpy as np
 from jaxbiped import pipeline
 from jaxbiped.engine.batching import block_rows, block_shape
 from jaxbiped.engine.devices import sharded
+from jaxbiped.engine.options import compiler_options
 
 # The compiled programs of ``segment`` and ``lanes`` by their key: ("segment", Config, observer, device count)
 # and ("lanes", Config, horizon, observer, device count, throughput, dtype name).
@@ -26,14 +27,21 @@ def _observer(observer):
     return observer if isinstance(observer, pipeline.Observer) else observer()
 
 
+def _emitters(throughput):
+    """The fusion emitters a program is compiled with ("mlir" or "classic", ``options.compiler_options``): part
+    of a program's cache key, so that a program compiled under JAXBIPED_EMITTERS=classic is not reused under
+    the default."""
+    return "mlir" if compiler_options(throughput)["xla_cpu_use_fusion_emitters"] else "classic"
+
+
 def segment(cfg, observer, n_dev=1):
     """(params, states) -> (states after ``cfg.n_steps`` steps, observer carry), batch-last, blocked and
     sharded like ``lanes``, each run frozen where the observer says it stopped (``pipeline.Observer.stop``):
     the walks of a study that runs in segments with new parameters between them (``study.mfpt``;
     compile-bound, ``options.compiler_options``). observer: a hashable factory of the runs'
     ``pipeline.Observer`` (``metrics.observer``, called when the program is traced) or the Observer itself.
-    Cached per (Config, observer, device count)."""
-    key = ("segment", cfg, observer, n_dev)
+    Cached per (Config, observer, device count, emitters)."""
+    key = ("segment", cfg, observer, n_dev, _emitters(False))
     if key not in PROGRAMS:
         PROGRAMS[key] = sharded(lambda p, s: pipeline.simulate(cfg, p, s, _observer(observer),
                                                                 batch_last=True)[:2], n_dev)
@@ -50,8 +58,8 @@ def lanes(cfg, horizon, observer, n_dev=1, throughput=False, dtype="float32"):
     end (``pipeline.simulate(hold=False)``: the pool discards it). The sweep's program (``LanePool`` calls it
     in segments), so a sweep of any size compiles once per static configuration. throughput: compiled for
     throughput (``options.compiler_options``), in blocks for the runs' ``dtype`` (``batching.block_rows``).
-    Cached per (Config, horizon, observer, device count, throughput, dtype)."""
-    key = ("lanes", cfg, int(horizon), observer, n_dev, bool(throughput), np.dtype(dtype).name)
+    Cached per (Config, horizon, observer, device count, throughput, dtype, emitters)."""
+    key = ("lanes", cfg, int(horizon), observer, n_dev, bool(throughput), np.dtype(dtype).name, _emitters(throughput))
     if key not in PROGRAMS:
         def fn(p, s, c, i):
             s, c, _ = pipeline.simulate(cfg, p, s, _observer(observer), batch_last=True, carry=c, start=i,

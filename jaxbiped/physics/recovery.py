@@ -1,7 +1,8 @@
 """The standard push-recovery baselines next to the paper's compensator (docs/compensator.md sections 9-10):
 divergent-component-of-motion (capture-point) feedback on the ZMP (Englsberger et al., IROS 2011), and the
 capture-point step adjustment (Pratt et al., 2006; Koolen et al., IJRR 2012) that moves the next footstep and
-regenerates the gait (docs/gait.md section 6).
+regenerates the gait (docs/gait.md section 6); and the timing law that chooses a step's touch-down time with
+its location (Khadiv et al., T-RO 2020; docs/compensator.md section 12), not yet used by the walk.
 
 Both read the base as a linear inverted pendulum at the gait's height: omega = sqrt(g / Hz), the DCM
 xi = x + xd / omega, and xi' = omega (xi - p) for the ZMP p. Everything is elementwise jnp code on per-run
@@ -74,3 +75,24 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
     e_xi = (x - x_ref) + (xd - xd_ref) / omega
     delta = jnp.where(open_, capture_offset(c, omega, e_xi, gp.Ts - phase.tau), delta)
     return Stride(shift, delta, prev, jnp.where(phase.walking, k, st.k))
+
+
+def touchdown_time(c: Compensator, omega, e_xi, t_left, t_min_left):
+    """The time to touch-down [s] of the timing law (docs/compensator.md section 12): the nominal t_left
+    while the landing foot can absorb the DCM error predicted at touch-down, e_xi exp(omega t_left), within
+    its reach (``c.step_fwd`` ahead for e_xi > 0, ``c.step_back`` behind); else the time at which the
+    predicted error equals the reach, ln(reach / |e_xi|) / omega, no earlier than t_min_left (the least swing
+    the leg tracks less the swing's elapsed time; the foot then lands at its reach and the rest of the error is
+    left to the next step). e_xi: () the DCM error against the reference [m] (``stride_update``); t_left,
+    t_min_left: () [s]."""
+    reach = jnp.maximum(jnp.where(e_xi >= 0.0, c.step_fwd, c.step_back), 1e-9)
+    t_fit = el.logarithm(reach / jnp.maximum(jnp.abs(e_xi), 1e-12)) / omega
+    return jnp.clip(t_fit, jnp.minimum(t_min_left, t_left), t_left)
+
+
+def step_plan(c: Compensator, omega, e_xi, t_left, t_min_left):
+    """(time to touch-down [s], landing offset [m]) of the timing law: ``touchdown_time``, and the capture
+    point's offset at that time (``capture_offset``: the DCM error predicted at touch-down, less the dead
+    zone, within the reach)."""
+    t_td = touchdown_time(c, omega, e_xi, t_left, t_min_left)
+    return t_td, capture_offset(c, omega, e_xi, t_td)

@@ -6,6 +6,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxbiped.params import Stride, default_compensator, default_gait, initial_stride
 from jaxbiped.physics.gait import PhaseInfo
@@ -213,3 +214,61 @@ def test_capture_step_gains_gradients_match_central_differences():
         g = float(jax.grad(base)(jnp.asarray(v)))
         assert abs(g) > 1e-3, (name, g)
         np.testing.assert_allclose(g, float(_central(base, jnp.asarray(v), 1e-6)), rtol=1e-6)
+
+
+def _lip_steps(c, e0, t_nom, t_min, n_max=12):
+    """A point-mass LIP at rest over its stance foot but for a DCM error e0 [m] (x = p, xd = omega e0, the
+    ZMP held on the stance foot), stepping by the timing law from the start of a swing: each step's touch-down
+    time and landing offset from ``recovery.step_plan``, the pendulum integrated between touch-downs (RK4),
+    the new stance foot where the law put it. Returns (touch-down times [s], landing offsets [m], the DCM
+    errors at each touch-down after the step [m])."""
+    plan = jax.jit(lambda e, tl, tm: recovery.step_plan(c, OMEGA, e, tl, tm))
+    p, y = 0.0, np.array([0.0, OMEGA * e0])  # (x, xd) relative to the first stance foot
+    times, offsets, errors = [], [], []
+    for _ in range(n_max):
+        e = y[0] - p + y[1] / OMEGA  # the DCM error (the nominal: at rest over the stance foot)
+        t_td, delta = (float(v) for v in plan(e, t_nom, t_min))
+        n = max(int(round(t_td / 1e-4)), 1)
+        y = _rk4(lambda z: np.array([z[1], OMEGA ** 2 * (z[0] - p)]), y, t_td / n, n)[-1]
+        p = p + delta
+        times.append(t_td)
+        offsets.append(delta)
+        errors.append(y[0] - p + y[1] / OMEGA)
+        if abs(errors[-1]) < 1e-9:
+            break
+    return np.array(times), np.array(offsets), np.array(errors)
+
+
+def test_timing_law_captures_a_lip_in_the_predicted_number_of_steps():
+    """The timing law (docs/compensator.md section 12) on a point-mass LIP: a DCM error the nominal swing's
+    step can absorb is absorbed at the nominal time; a larger one by stepping early, at ln(l / e) / omega,
+    the landing foot at its reach l; beyond what the shortest swing t_min reaches the law steps at t_min to
+    the reach each time, and it captures the error in the N steps of N-step capturability, the least N with
+    e0 <= l (b + ... + b^N), b = exp(-omega t_min) (docs/metrics.md section 7); beyond l b / (1 - b) no number
+    of steps captures it. Pushes from the front step backward with the backward reach."""
+    l, t_nom, t_min = 0.15, 0.8, 0.3
+    c = dataclasses.replace(default_compensator(), step_fwd=jnp.asarray(l), step_back=jnp.asarray(0.1),
+                            step_dead=jnp.asarray(0.0))
+    b = np.exp(-OMEGA * t_min)
+    # nominal timing: the step absorbs e0 exp(omega t_nom) <= l
+    e0 = 0.5 * l * np.exp(-OMEGA * t_nom)
+    times, offsets, errors = _lip_steps(c, e0, t_nom, t_min)
+    assert len(times) == 1 and times[0] == pytest.approx(t_nom, rel=1e-6)
+    assert offsets[0] == pytest.approx(e0 * np.exp(OMEGA * t_nom), rel=1e-5) and abs(errors[0]) < 1e-6
+    # early: t = ln(l / e0) / omega in (t_min, t_nom), the foot at its reach
+    e0 = 0.5 * (l * np.exp(-OMEGA * t_nom) + l * b)
+    times, offsets, errors = _lip_steps(c, e0, t_nom, t_min)
+    assert len(times) == 1 and times[0] == pytest.approx(np.log(l / e0) / OMEGA, rel=1e-5)
+    assert t_min < times[0] < t_nom and offsets[0] == pytest.approx(l, rel=1e-6) and abs(errors[0]) < 1e-6
+    # several steps at t_min: the predicted N
+    for e0 in (0.05, 0.06, 0.0625):
+        n_pred = next(n for n in range(1, 50) if e0 <= l * sum(b ** i for i in range(1, n + 1)))
+        times, offsets, errors = _lip_steps(c, e0, t_nom, t_min)
+        assert abs(errors[-1]) < 1e-6 and len(times) == n_pred, (e0, times, errors)
+        assert np.all(times[:-1] == pytest.approx(t_min)) and np.all(offsets[:-1] == pytest.approx(l))
+    # beyond the infinite-step bound the error grows at every step
+    times, offsets, errors = _lip_steps(c, 1.02 * l * b / (1 - b), t_nom, t_min, n_max=5)
+    assert len(times) == 5 and np.all(np.diff(errors) > 0)
+    # a push from the front: backward steps, at most step_back each
+    times, offsets, errors = _lip_steps(c, -0.03, t_nom, t_min)
+    assert np.all(offsets < 0) and np.all(offsets >= -0.1 - 1e-12) and abs(errors[-1]) < 1e-6

@@ -34,12 +34,13 @@ def test_block_shape_aligns_rows_where_cheap():
     assert engine.BLOCK == 384
     assert engine.block_shape(540) == (2, 288)  # the default map's chunk share per device
     assert engine.block_shape(2048) == (6, 352)  # the benchmark's batch 4096 on 2 devices
-    assert engine.block_shape(1) == (1, 1)  # padding 1 -> 32 would cost 31x: left as is
+    assert engine.block_shape(1) == (1, 8) and engine.block_shape(3) == (1, 8)  # MIN_ROWS: the same bits as a big batch
+    assert engine.block_shape(9) == (1, 9)  # padding 9 -> 32 would cost 3.6x: left as is
     assert engine.block_shape(100, 1 << 62) == (1, 100)  # 128 would pad by more than 1/8
     assert engine.block_shape(250, 1 << 62) == (1, 256)
     assert engine.block_shape(12, 5) == (3, 4)  # aligned rows would not fit a block of 5
     assert engine.padded_batch(1020, 2) == 1024 and engine.padded_batch(1020, 1) == 1024
-    assert engine.padded_batch(7, 2) == 8 and engine.padded_batch(3, 1) == 3
+    assert engine.padded_batch(7, 2) == 16 and engine.padded_batch(3, 1) == 8
 
 
 def test_block_map_pads_to_aligned_rows():
@@ -237,11 +238,11 @@ def test_replicated_runs_each_share_on_its_device_and_loads_from_the_cache(tmp_p
     np.testing.assert_array_equal(outs[0], outs[1])
 
 
-def test_compiler_options_follow_the_workload_unless_forced(monkeypatch):
+def test_compiler_options_are_xla_defaults_unless_forced_and_blocks_follow_the_workload(monkeypatch):
     monkeypatch.delenv("JAXBIPED_EMITTERS", raising=False)
     monkeypatch.delenv("JAXBIPED_XLA_DEFAULTS", raising=False)
-    assert engine.compiler_options() == {"xla_cpu_use_fusion_emitters": False}
-    assert engine.compiler_options(throughput=True) == {"xla_cpu_use_fusion_emitters": True}
+    # XLA's default (MLIR) emitters for every program: lanes give the same bits at any batch size
+    assert engine.compiler_options() == engine.compiler_options(throughput=True) == {"xla_cpu_use_fusion_emitters": True}
     # the default map (3240 walks of 3000 steps) is compile-bound; a study of 10^9 lane-steps is not
     assert not engine.throughput_bound(3240 * 3000) and engine.throughput_bound(10**9)
     # a throughput-bound program's blocks follow its dtype (CPU devices); a compile-bound one's do not

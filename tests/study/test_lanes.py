@@ -6,11 +6,19 @@ import dataclasses
 
 import jax
 import numpy as np
+import pytest
 
 from jaxbiped import engine, metrics
 from jaxbiped.engine import options, segments
 from jaxbiped.study import runner
 from jaxbiped.study import spec as specs
+
+
+@pytest.fixture(autouse=True)
+def default_emitters(monkeypatch):
+    """These tests check bits, so they run under the package's default (MLIR) emitters, which the rest of the
+    suite replaces by the faster-compiling classic ones (conftest.py)."""
+    monkeypatch.setenv("JAXBIPED_EMITTERS", "mlir")
 
 
 def _pool_run(ev, program, params, states, order, batch, piece, n_pieces, seg):
@@ -57,26 +65,25 @@ def test_a_walk_in_the_pool_is_bit_identical_to_the_walk_alone(lanes_spec):
     np.testing.assert_array_equal(one.astype(float), ref.astype(float))
 
 
-def test_a_throughput_bound_sweep_compiles_for_throughput_with_the_same_outcomes(lanes_spec, monkeypatch):
-    """A sweep of at least engine.THROUGHPUT_LANE_STEPS lane-steps compiles its program with
-    engine.THROUGHPUT_OPTIONS (the MLIR fusion emitters): another code generation of the same arithmetic, so
-    the same outcomes and margins to round-off."""
+def test_a_walk_gives_the_same_bits_at_any_chunk_size_and_workload(lanes_spec, monkeypatch):
+    """The same sweep in chunks of 12 (a pool of 12 lanes) and of 7 (a pool of 8: ``engine.MIN_ROWS``
+    rounding), compile-bound and throughput-bound (engine.THROUGHPUT_LANE_STEPS): every run's outcome, fall
+    time and margins bit for bit the same (XLA's default emitters, docs/performance.md section 7; the suite
+    compiles with the classic emitters, conftest.py)."""
     spec = specs.load_spec(lanes_spec)
     cols = specs.point_table(spec)
     all_p = runner.check(spec, cols)
     res = {}
-    for big in (False, True):
+    for big, chunk in ((False, 12), (True, 7)):
         monkeypatch.setattr(options, "THROUGHPUT_LANE_STEPS", 1 if big else 1e18)
+        spec.chunk_size = chunk
         ev = runner.Evaluator(spec, cols, all_p, progress=False)
         assert ev.throughput is big
-        assert ("lanes", ev.seg_cfg, ev.horizon, metrics.observer, ev.n_dev, big, "float32") in segments.PROGRAMS
+        assert ("lanes", ev.seg_cfg, ev.horizon, metrics.observer, ev.n_dev, big, "float32", "mlir") in segments.PROGRAMS
         got = {}
-        ev.run(cols, [slice(0, 12), slice(12, 24)], lambda k, m: got.update({k: m}))
-        res[big] = {m: np.concatenate([got[0][m], got[1][m]]) for m in runner.FIELDS}
+        chunks = [slice(k, min(k + chunk, spec.n_runs)) for k in range(0, spec.n_runs, chunk)]
+        ev.run(cols, chunks, lambda k, m: got.update({k: m}))
+        res[big] = {m: np.concatenate([got[k][m] for k in range(len(chunks))]) for m in runner.FIELDS}
     assert res[False]["fell"].any() and not res[False]["fell"].all()
-    np.testing.assert_array_equal(res[True]["fell"], res[False]["fell"])
-    # the walks that stand keep their margins to round-off; a falling walk's last instants are chaotic, so its
-    # fall time agrees to a few steps (its margin, taken in those instants, to a millimetre or so)
-    stood = ~res[False]["fell"]
-    np.testing.assert_allclose(res[True]["t_fall"][~stood], res[False]["t_fall"][~stood], atol=0.01)
-    np.testing.assert_allclose(res[True]["min_margin_m"][stood], res[False]["min_margin_m"][stood], atol=1e-4)
+    for m in runner.FIELDS:
+        np.testing.assert_array_equal(res[True][m], res[False][m], err_msg=m)

@@ -50,10 +50,10 @@ def _spec(tmp_path, chunk=4, name="tiny.toml"):
 
 
 def _tol(name):
-    """How closely two float64 runs of the same walk in differently compiled programs agree (chunk sizes,
-    shards, a warm-start prefix, batch-last against one run). The contact-feasible controller's arithmetic
-    rounds differently in a vectorized lane and in XLA's scalar remainder loop, and a discrete event near its
-    threshold (the support switch's contact confirmation, ``metrics.loaded``) can then come one step apart:
+    """How closely two float64 runs of the same walk in differently compiled programs agree (an unbatched
+    one-run program against a sweep's, shards compiled for another per-device batch, a warm-start prefix;
+    lanes of one program at any chunk size agree bit for bit, tests/study/test_lanes.py). Two programs round
+    differently, and a discrete event near its threshold (the support switch's contact confirmation, ``metrics.loaded``) can then come one step apart:
     lengths differ by up to 3e-5 m (measured: base rise 1.7e-5 m, ZMP 2.9e-5 m on an unpushed walk; with the
     cone switched off the lanes agree bit for bit), a fall time by a step, and the compensator's largest jump
     of its desired acceleration (m/s^2) on a falling run by 1e-3 relative (measured), and so does the peak
