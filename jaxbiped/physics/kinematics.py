@@ -230,6 +230,18 @@ def leg_ik(robot: Robot, p_hip_to_ankle, thigh_plus_base_pitch_zero, foot_angle)
     return jnp.stack([hip, knee, ankle])
 
 
+def step_reach(robot: Robot, hip_height, knee_min):
+    """How far [m] ahead of (or behind) the hip a flat foot's ankle can be, the hip at ``hip_height`` [m] above
+    the ground, with the knee bent by at least ``knee_min`` [rad] (its margin to full extension): the hip-ankle
+    distance is then at most r with r^2 = l_thigh^2 + l_shank^2 + 2 l_thigh l_shank cos(knee_min), so the
+    reach is sqrt(r^2 - h^2), h = hip_height + p_hip_z - ankle_height (0 where the leg cannot reach the ground
+    so bent). The bound of a recovery step's landing point (docs/compensator.md section 12)."""
+    l1, l2 = robot.l_thigh, robot.l_shank
+    r2 = l1 * l1 + l2 * l2 + 2.0 * l1 * l2 * jnp.cos(knee_min)
+    h = hip_height + robot.p_hip[1] - robot.ankle_height
+    return jnp.sqrt(jnp.maximum(r2 - h * h, 0.0))
+
+
 def standing_pose(robot: Robot, height=0.6, x=0.0, dx_feet=(0.0, 0.0)):
     """q (9,) of a symmetric standing pose with the hip at ``height`` [m] above flat ground and both ankles
     below the hip (offset horizontally by ``dx_feet`` [m], left and right), soles flat, base upright."""

@@ -161,3 +161,19 @@ def test_foot_velocities_are_the_derivative_of_the_foot_poses(robot, random_stat
     p_plus, p0, p_minus = pose(q + h * qd), pose(q), pose(q - h * qd)
     np.testing.assert_allclose(xd, (p_plus - p_minus) / (2 * h), rtol=0, atol=1e-8)
     np.testing.assert_allclose(jdqd, (p_plus - 2 * p0 + p_minus) / h**2, rtol=0, atol=2e-4)
+
+
+def test_step_reach_is_where_the_knee_reaches_its_margin(robot):
+    """kinematics.step_reach (docs/compensator.md section 12): an ankle that far ahead of the hip, at the
+    hip's height above the ground, bends the knee (kinematics.leg_ik) by exactly the margin; a millimetre
+    further needs a straighter knee; for the default robot (legs 0.3 + 0.3 m, hip 0.6 m up, ankle 0.06 m)
+    a margin of 0.3 rad leaves 0.246 m."""
+    for knee_min in (0.1, 0.3, 0.6):
+        d = float(kinematics.step_reach(robot, 0.6, knee_min))
+        h = 0.6 + float(robot.p_hip[1]) - float(robot.ankle_height)
+        for sign in (1.0, -1.0):
+            q = kinematics.leg_ik(robot, jnp.array([sign * d, -h]), 0.0, 0.0)
+            assert float(q[1]) == pytest.approx(knee_min, abs=1e-7)
+            assert float(kinematics.leg_ik(robot, jnp.array([sign * (d + 1e-3), -h]), 0.0, 0.0)[1]) < knee_min
+    assert float(kinematics.step_reach(robot, 0.6, 0.3)) == pytest.approx(0.246, abs=5e-4)
+    assert float(kinematics.step_reach(robot, 0.7, 0.3)) == 0.0  # the bent leg does not reach the ground

@@ -6,19 +6,11 @@ import dataclasses
 
 import jax
 import numpy as np
-import pytest
 
 from jaxbiped import engine, metrics
 from jaxbiped.engine import options, segments
 from jaxbiped.study import runner
 from jaxbiped.study import spec as specs
-
-
-@pytest.fixture(autouse=True)
-def default_emitters(monkeypatch):
-    """These tests check bits, so they run under the package's default (MLIR) emitters, which the rest of the
-    suite replaces by the faster-compiling classic ones (conftest.py)."""
-    monkeypatch.setenv("JAXBIPED_EMITTERS", "mlir")
 
 
 def _pool_run(ev, program, params, states, order, batch, piece, n_pieces, seg):
@@ -70,6 +62,7 @@ def test_a_walk_gives_the_same_bits_at_any_chunk_size_and_workload(lanes_spec, m
     rounding), compile-bound and throughput-bound (engine.THROUGHPUT_LANE_STEPS): every run's outcome, fall
     time and margins bit for bit the same (XLA's default emitters, docs/performance.md section 7; the suite
     compiles with the classic emitters, conftest.py)."""
+    monkeypatch.setenv("JAXBIPED_EMITTERS", "mlir")
     spec = specs.load_spec(lanes_spec)
     cols = specs.point_table(spec)
     all_p = runner.check(spec, cols)
