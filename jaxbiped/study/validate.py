@@ -55,6 +55,9 @@ def validate_values(values, where="params"):
             raise SpecError(f"{where}: comp.kind must be 0 (none), 1 (paper) or 2 (ref9), got {v!r}")
         if base == "comp.channel" and not np.all(np.isin(arr, (0.0, 1.0, 2.0))):
             raise SpecError(f"{where}: comp.channel must be 0 (base_z), 1 (base_x) or 2 (base_swing_z), got {v!r}")
+        if base == "imp.hold_both" and not np.all(np.isin(arr, (0.0, 1.0, 2.0))):
+            raise SpecError(f"{where}: imp.hold_both must be 0 (never), 1 (the walk's double supports) or 2 (every "
+                            f"double support), got {v!r}")
         if base in ("comp.dcm", "comp.footstep") and not np.all(np.isin(arr, (0.0, 1.0))):
             raise SpecError(f"{where}: {base} must be 0 (off) or 1 (on), got {v!r}")
         if base == "comp.sign_rule" and not np.all(np.isin(arr, (0.0, 1.0))):

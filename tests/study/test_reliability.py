@@ -64,6 +64,7 @@ SPEC_CASES = [
     ('"comp.order" = 4', "", None, "order"),  # unknown polynomial order
     ('"comp.kind" = "magic"', "", None, "magic"),  # unknown compensator kind
     ('"comp.trigger" = "sometimes"', "", None, "sometimes"),  # unknown trigger
+    ('"imp.hold_both" = 1.5', "", None, "imp.hold_both"),  # a double-support law that is none of 0, 1, 2
     ('"ground.k_n" = 1e12', "", None, "dt"),  # time step too large for the contact stiffness
     ('"push.start_ms" = 9000.0', "", None, "push.start"),  # push after the walk ends
     (None, None, '[defaults]\nwalk_steps = 1.5\n[[axis]]\nname = "push.force"\nvalues = [1.0]', "walk_steps"),
