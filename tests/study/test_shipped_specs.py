@@ -31,7 +31,8 @@ def test_uncertainty_twin_draws_the_same_pushes():
 
 
 KIND_OF = {"boundary.toml": "boundary", "strategies.toml": "boundary", "mfpt.toml": "mfpt", "tune.toml": "tune",
-           "tune_dcm.toml": "tune", "default.toml": "sweep", "strategies_map.toml": "sweep"}
+           "tune_dcm.toml": "tune", "default.toml": "sweep", "strategies_map.toml": "sweep",
+           "standing.toml": "boundary"}
 
 
 @pytest.mark.parametrize("name", sorted(KIND_OF))
