@@ -190,7 +190,7 @@ def share_bounds(imp: Impedance, weight, u_ds, floor=None):
     return jnp.maximum(floor / weight, imp.f_transfer * s), 1.0 - imp.f_min / weight, 1.0 - s
 
 
-def double_support(imp: Impedance, gp, phase, t, last_ds, stop_front, fz_u, weight):
+def double_support(imp: Impedance, gp, phase, t, in_ds, u_walk, last_ds, stop_front, fz_u, weight):
     """Where both feet are held, and the bounds of the unconstrained foot's share there (``share_bounds``);
     docs/controller.md section 11.
 
@@ -204,17 +204,16 @@ def double_support(imp: Impedance, gp, phase, t, last_ds, stop_front, fz_u, weig
     fraction), with the floor f_min there and in the standing hold before it, so that the standing robot's
     centre of pressure may use both soles to their ends; the last double support and the stop before its
     support switch keep the floor w_t (the landing foot confirmed) with no hand-over, the stop after the switch
-    the floor f_min (the rear foot may unload). phase: the gait's ``PhaseInfo``; t: () [s]; n_steps: () the
-    walk's steps; last_ds, stop_front: () bools (``walk_controller``); fz_u: () the unconstrained foot's
-    measured normal force [N]; weight: () [N]. Returns (both () bool, (lo, hi, back))."""
-    in_ds = phase.walking & (phase.support == 0)
+    the floor f_min (the rear foot may unload). phase: the gait's ``PhaseInfo``; t: () [s]; in_ds, last_ds,
+    stop_front: () bools, the walk's double support, its last one, the stop after its switch; u_walk: () the
+    elapsed fraction of the walk's double support (all from ``walk_controller``); fz_u: () the unconstrained
+    foot's measured normal force [N]; weight: () [N]. Returns (both () bool, (lo, hi, back))."""
     walk_ds = in_ds & ~last_ds
     starting = ~phase.walking & (t < gp.t_hold + gp.t_start)
     confirmed = fz_u > imp.f_confirm
     everywhere = imp.hold_both > 1.5
     both = (imp.hold_both > 0.5) & ((walk_ds & confirmed) | (everywhere & ((last_ds & confirmed)
                                                                            | ~phase.walking)))
-    u_walk = (phase.tau - gp.Ts) / jnp.maximum(gp.T - gp.Ts, 1e-6)
     u_start = (t - gp.t_hold) / gp.t_start
     u_ds = jnp.where(walk_ds, u_walk, jnp.where(starting, u_start, 0.0))
     floor = jnp.where(starting | stop_front, imp.f_min, imp.w_t)
@@ -462,13 +461,13 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     # Both feet held in double support (imp.hold_both; docs/controller.md section 11)
     weight = robot.total_mass * robot.gravity
     fz_u = jnp.where(right, wrench[0][1], wrench[1][1])
-    both, bounds = double_support(params.imp, gp, ref.phase, state.t, last_ds, stop_front, fz_u, weight)
+    both, bounds = double_support(params.imp, gp, ref.phase, state.t, in_ds, u_ds, last_ds, stop_front, fz_u,
+                                  weight)
     # the support decision and the phase's flags, computed once for the many values that depend on them
     support, x_c, x_u, u_ds, both, bounds, last_ds, stop_front = alg.stage(
         (support, x_c, x_u, u_ds, both, bounds, last_ds, stop_front))
-    w_press = pressing_force(params.imp, robot.total_mass * robot.gravity, ref.phase.walking & ~last_ds,
-                                        ref.phase.support == 0, u_ds, x_c, x_u, p_ref, ref.phase.tau,
-                                        w_min=jnp.where(stop_front, 0.0, params.imp.w_t))
+    w_press = pressing_force(params.imp, weight, ref.phase.walking & ~last_ds, ref.phase.support == 0, u_ds, x_c,
+                             x_u, p_ref, ref.phase.tau, w_min=jnp.where(stop_front, 0.0, params.imp.w_t))
     # The DCM baseline (comp.dcm): the base's horizontal acceleration from capture-point feedback on the ZMP,
     # clipped to the support: the support sole in single support, both soles otherwise.
     x_accel = None
