@@ -308,9 +308,7 @@ KINDS = {"none": 0.0, "paper": 1.0, "ref9": 2.0}
 TRIGGERS = {"zmp": 0.0, "height": 1.0, "either": 2.0, "brake": 3.0}
 ORDERS = {"cubic": 3.0, "quintic": 5.0}
 SIGN_RULES = {"point_mass": 0.0, "whole_body": 1.0}
-# What the compensator's acceleration moves (comp.channel; docs/compensator.md section 8): the base's height
-# (the paper's), the base's horizontal position (the paper's strategy 2 without regenerating the gait), or the
-# base's height with the swing foot's (strategy 3 complete).
+# What the compensator's acceleration moves (comp.channel; docs/compensator.md section 8)
 CHANNELS = {"base_z": 0.0, "base_x": 1.0, "base_swing_z": 2.0}
 # The named compensator variants (comp.variant) and their fields: jaxbiped.study.variants.
 
@@ -321,35 +319,28 @@ class Compensator:
 
     channel: () what the acceleration moves (``CHANNELS``): 0 the base's height (the paper's), 1 the base's
       horizontal position, 2 the base's height with the swing foot's (docs/compensator.md section 8);
-    kind: () 0 none, 1 the paper's f(d) with a polynomial return, 2 the earlier method of ref. [9]
-      (acts only once the ZMP leaves a boundary near the sole's ends, with the base acceleration that puts the
-      ZMP back on that boundary, docs/compensator.md section 6; its return uses the same polynomial machinery);
+    kind: () 0 none, 1 the paper's f(d) with a polynomial return, 2 ref. [9]'s method (the base acceleration
+      that puts the ZMP back on a boundary near the sole's ends, docs/compensator.md section 6);
     d0: () dead zone [m]; ds: () saturation distance [m]; amax: () saturation acceleration [m/s^2];
-    order: () 3 cubic or 5 quintic return (data: one batch can mix both);
-    t_return: () return time Tr [s];
-    trigger: () when the return starts: 0 the ZMP is back inside the dead zone (d0, or the boundary for ref [9]),
-      1 the height offset reaches h_max, 2 whichever comes first, 3 the ZMP trigger or the return path started
-      now would peak at h_max (braking-aware, docs/compensator.md section 5);
-    h_max: () height limit of the offset [m];
-    d_boundary: () ref. [9]'s boundary, distance from the sole centre [m];
-    a_cancel_max: () bound on ref. [9]'s cancelling acceleration [m/s^2] (it is singular when the base is
-      above the boundary point, docs/compensator.md section 6);
-    f_min: () vertical force on the support foot below which its ZMP is not trusted and nothing acts [N];
-    t_enable: () the compensator acts in single support only from this time after the step's start [s]: in
-      the first instants the load is still moving onto the new support foot, whose ZMP is at its heel by
-      design (the mass is behind it), which is not a disturbance.
-    dcm: () 1.0 (> 0.5): the base's horizontal acceleration follows DCM (capture-point) feedback on the ZMP
-      instead of Eq. (6)'s x row (docs/compensator.md section 9); k_dcm: () its gain k [1/s] (the DCM error
-      decays as exp(-k t)).
-    footstep: () 0 fixed footsteps; 1 the next footstep moves to the predicted capture point of the base
-      (``step``; with ``x_step`` the base's horizontal offset is part of its DCM error) (docs/compensator.md
-      section 10); step_back, step_fwd: () how far the footstep may move back and forward [m] (the leg's
-      reach); step_dead: () dead zone of the predicted footstep change [m]; t_lock: () the footstep is fixed
-      from this time before touch-down on [s]; t_shift: () how long the base's path takes to follow the moved
-      footstep, from the lock on [s] (docs/gait.md section 6).
-    sign_rule: () the sign of the base height channel's command (``SIGN_RULES``): 0 the point-mass
-      sensitivity of Eq. (12) (x0 SF - SM), 1 the controller's whole-body sensitivity of the support foot's ZMP
-      to the base's vertical acceleration, at the previous step (docs/compensator.md section 2).
+    order: () 3 cubic or 5 quintic return (data: one batch can mix both); t_return: () return time Tr [s];
+    trigger: () when the return starts: 0 the ZMP back inside the dead zone (or ref [9]'s boundary), 1 the offset
+      at h_max, 2 either, 3 the ZMP or a return started now peaking at h_max (docs/compensator.md section 5);
+    h_max: () height limit of the offset [m]; d_boundary: () ref. [9]'s boundary from the sole centre [m];
+    a_cancel_max: () bound on ref. [9]'s cancelling acceleration [m/s^2] (singular over the boundary point);
+    f_min: () the support foot's vertical force below which its ZMP is not trusted, nothing acts [N];
+    t_enable: () the compensator acts in single support only from this time after the step's start [s] (the
+      load is still moving onto the new support foot, whose ZMP is at its heel by design).
+    dcm: () 1: the base's horizontal acceleration from DCM feedback on the ZMP, not Eq. (6)'s x row
+      (docs/compensator.md section 9); k_dcm: () its gain [1/s] (the DCM error decays as exp(-k t)).
+    footstep: () 1: the next footstep moves to the base's predicted capture point (``step``,
+      docs/compensator.md section 10); step_back, step_fwd: () how far it may move back and forward [m];
+      step_dead: () dead zone of the footstep change [m]; t_lock: () the footstep is fixed this long before
+      touch-down [s]; t_shift: () how long the base's path takes to follow it (docs/gait.md section 6) [s].
+    sign_rule: () the base height command's sign (``SIGN_RULES``): 0 Eq. (12)'s point-mass sensitivity, 1 the
+      controller's whole-body sensitivity at the previous step (docs/compensator.md section 2).
+    timing: () 1: the step's touch-down time and landing point chosen together from the DCM (``step_timing``,
+      docs/compensator.md section 13); t_min: () its shortest swing [s]; knee_min: () the knee's margin to
+      full extension that bounds the reach [rad]; t_rate: () the clock rate's time constant [s].
     """
 
     kind: jax.Array
@@ -374,20 +365,23 @@ class Compensator:
     t_lock: jax.Array
     t_shift: jax.Array
     sign_rule: jax.Array
+    timing: jax.Array
+    t_min: jax.Array
+    knee_min: jax.Array
+    t_rate: jax.Array
 
 
 def default_compensator(kind="none") -> Compensator:
-    """The dead zone and saturation point of docs/compensator.md section 3 for a 20 cm sole (d0 = 4 cm,
-    ds = 9 cm); amax = 1 m/s^2, which gives the paper's ~1.5 cm rise (docs/design-notes.md section 3). Quintic
-    return over 0.4 s, triggered when the ZMP is back inside d0 or the offset reaches h_max = 1.5 cm, whichever
-    comes first (docs/compensator.md section 5). Ref. [9]'s boundary is 2 cm inside the toe (8 cm), its
-    acceleration bounded by 10 m/s^2."""
+    """d0 = 4 cm, ds = 9 cm for a 20 cm sole (docs/compensator.md section 3); amax = 1 m/s^2, the paper's ~1.5
+    cm rise (docs/design-notes.md section 3); a quintic return over 0.4 s at d0 or h_max = 1.5 cm (section 5);
+    ref. [9]'s boundary 8 cm, its acceleration within 10 m/s^2; the step timing's gains, section 13."""
     return Compensator(kind=as_float(KINDS[kind]), d0=as_float(0.04), ds=as_float(0.09), amax=as_float(1.0), order=as_float(5.0),
                        t_return=as_float(0.4), trigger=as_float(2.0), h_max=as_float(0.015), d_boundary=as_float(0.08),
                        a_cancel_max=as_float(10.0), f_min=as_float(20.0), t_enable=as_float(0.05),
                        channel=as_float(0.0), dcm=as_float(0.0), k_dcm=as_float(160.0), footstep=as_float(0.0),
                        step_back=as_float(0.05), step_fwd=as_float(0.15), step_dead=as_float(0.01),
-                       t_lock=as_float(0.08), t_shift=as_float(0.28), sign_rule=as_float(0.0))
+                       t_lock=as_float(0.08), t_shift=as_float(0.28), sign_rule=as_float(0.0),
+                       timing=as_float(0.0), t_min=as_float(0.3), knee_min=as_float(0.7), t_rate=as_float(0.02))
 
 
 @pytree_dataclass
@@ -397,12 +391,18 @@ class Stride:
     shift: how far the current support foot, and every later footstep and the base's path with them, lie ahead
     of the planned ones; delta: how far the current step's landing foot moves beyond that (0 while the
     footsteps are fixed); prev: the previous step's delta (where the swing foot lifted off, relative to its
-    plan); k: () the step index delta belongs to (-1 before the walk)."""
+    plan); k: () the step index delta belongs to (-1 before the walk); the step timing's clock (docs/compensator.md
+    section 13): clock, the gait's time less the real time [s]; rate, its rate (1 nominally) and rate_d, the
+    rate's [1/s]; t_lift: the real time at which the current step began [s]."""
 
     shift: jax.Array
     delta: jax.Array
     prev: jax.Array
     k: jax.Array
+    clock: jax.Array
+    rate: jax.Array
+    rate_d: jax.Array
+    t_lift: jax.Array
 
 
 @pytree_dataclass
@@ -426,7 +426,7 @@ class CompState:
 
 def initial_stride(dtype) -> Stride:
     z = jnp.zeros((), dtype)
-    return Stride(z, z, z, z - 1.0)
+    return Stride(z, z, z, z - 1.0, z, z + 1.0, z, z)  # before the walk, on the nominal timing
 
 
 def initial_comp_state(dtype) -> CompState:

@@ -146,9 +146,13 @@ def _control(cfg, p, s, legs, blk, feet, ground, trailing):
         m_leg = p.robot.m_seg[0] + p.robot.m_seg[1] + p.robot.m_seg[2]
         cs, d, ss = compensator.update(p.comp, s.comp, s.t, cfg.dt, s.support, ground, ref.phase, x0,
                                        p.robot.m_base, 0.5 * (s.q[0] + x_swing), m_leg, cfg.refinements)
-        if cfg.recovery:  # the capture-point step adjustment: where the landing foot goes (docs/gait.md section 6)
+        if cfg.recovery:  # the capture-point step and its timing: where and when the landing foot goes
+            # (docs/gait.md section 6, docs/compensator.md section 13)
+            reach = kinematics.step_reach(p.robot, p.gait.Hz, p.comp.knee_min)
+            half = 0.5 * p.robot.sole_length  # the feet's references are their soles' centres
+            polygon = (jnp.minimum(ref.left.x, ref.right.x) - half, jnp.maximum(ref.left.x, ref.right.x) + half)
             stride = stage(recovery.stride_update(p.comp, s.comp.stride, p.gait, ref.phase, s.q[0], s.qd[0],
-                                                  ref.base_x, ref.base_xd))
+                                                  ref.base_x, ref.base_xd, s.t, cfg.dt, reach, polygon))
             cs = dataclasses.replace(cs, stride=stride)
     with jax.named_scope("controller"):  # 3. the impedance controller's torques (Sec. 3)
         ctl = controller.control(cfg.controller, cfg.dt, p, s, feet, blk, ground.wrench, cs, ref, d, ss, trailing,

@@ -132,7 +132,7 @@ walk_steps = 6
 "push.duration" = 0.2
 [[axis]]
 name = "comp.variant"
-values = ["none", "quintic"]
+values = ["none", "step_timing"]
 [[axis]]
 name = "push.force"
 values = [20.0, 160.0, 300.0]

@@ -438,7 +438,8 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     p_ref = ref.base_x - ref.base_xdd * gp.Hz / gp.g  # point-mass ZMP of the base reference
     # Support switching at the schedule, confirmed by contact: the new support foot must carry f_confirm.
     mid_shift = cs.stride.shift + 0.5 * cs.stride.delta  # the last two footprints' midpoint, in the stop
-    sched = scheduled_support(gp, state.t, params.walk_steps, p_ref, mid_shift)
+    t_g = ref.phase.t_gait  # the gait's time (the step timing's clock, docs/compensator.md section 13)
+    sched = scheduled_support(gp, t_g, params.walk_steps, p_ref, mid_shift)
     fz_new = jnp.where(sched > 0.5, wrench[1][1], wrench[0][1])
     support = jnp.where(fz_new > params.imp.f_confirm, sched, state.support)
     base_ref, foot_ref = offset_references(params.comp.channel, ref, cs, state.support < 0.5)
@@ -456,12 +457,12 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     # base decelerating), and w_t = 30 N on the rear foot would put the front foot's ZMP ~2 cm beyond its toe
     # (measured: it tipped 0.17 rad). Standing at rest over the front foot the share is 0: the rear foot rests
     # on the ground, unloaded.
-    stopping = state.t >= gp.t_hold + gp.t_start + params.walk_steps * gp.T
-    stop_front = stopping & (support == scheduled_support(gp, state.t, params.walk_steps))
+    stopping = t_g >= gp.t_hold + gp.t_start + params.walk_steps * gp.T
+    stop_front = stopping & (support == scheduled_support(gp, t_g, params.walk_steps))
     # Both feet held in double support (imp.hold_both; docs/controller.md section 11)
     weight = robot.total_mass * robot.gravity
     fz_u = jnp.where(right, wrench[0][1], wrench[1][1])
-    both, bounds = double_support(params.imp, gp, ref.phase, state.t, in_ds, u_ds, last_ds, stop_front, fz_u,
+    both, bounds = double_support(params.imp, gp, ref.phase, t_g, in_ds, u_ds, last_ds, stop_front, fz_u,
                                   weight)
     # the support decision and the phase's flags, computed once for the many values that depend on them
     support, x_c, x_u, u_ds, both, bounds, last_ds, stop_front = alg.stage(

@@ -159,6 +159,27 @@ def stride_at(st: Stride, k):
             jnp.where(new, st.delta, st.prev))
 
 
+def warp(v, a, rate, rate_d):
+    """A velocity v and acceleration a along the gait's time, seen in real time when the gait's clock runs at
+    ``rate`` (d t_gait / dt) changing at ``rate_d`` [1/s]: (v rate, a rate^2 + v rate_d)."""
+    return v * rate, a * rate * rate + v * rate_d
+
+
+def moved_swing_foot(gp: GaitParams, tau, prev, delta, stride: Stride | None = None):
+    """The swing foot relative to the support foot (``swing_foot``'s six values) when it lifted off ``prev``
+    behind its plan and lands ``delta`` beyond it [m], blended over the single support by ``smoothstep5``
+    (docs/gait.md section 6), at the rate of the step timing's clock (``stride``; None: the nominal timing)."""
+    fx, fz, fxd, fzd, fxdd, fzdd = swing_foot(gp, tau)
+    sw, dsw, ddsw = smoothstep5(tau / gp.Ts)
+    fx = fx - prev * (1.0 - sw) + delta * sw
+    fxd = fxd + (prev + delta) * dsw / gp.Ts
+    fxdd = fxdd + (prev + delta) * ddsw / (gp.Ts * gp.Ts)
+    if stride is not None:
+        fxd, fxdd = warp(fxd, fxdd, stride.rate, stride.rate_d)
+        fzd, fzdd = warp(fzd, fzdd, stride.rate, stride.rate_d)
+    return fx, fz, fxd, fzd, fxdd, fzdd
+
+
 class FootRef(NamedTuple):
     """Sole-centre point of one foot, world frame (z = 0 on the ground) [m, m/s, m/s^2]."""
     x: jax.Array
@@ -175,6 +196,7 @@ class PhaseInfo(NamedTuple):
     tau: jax.Array         # time in step [s]; 0 before walking, T after (0 if n_steps = 0)
     gait_phase: jax.Array  # ((k + tau/T)/2) mod 1 in [0,1): 0 = step 0 (left swing) starts, 0.5 = right swing starts
     walking: jax.Array     # bool: t0 <= t < t0 + n_steps*T, t0 = t_hold + t_start
+    t_gait: jax.Array      # the gait's time [s]: t, plus the clock's advance of the step timing (``Stride.clock``)
 
 
 class WalkRef(NamedTuple):
@@ -230,8 +252,16 @@ def walk_reference(gp: GaitParams, t, n_steps, stride: Stride | None = None, t_l
     along the single support by ``smoothstep5``; the base's path moves by delta over t_shift from the lock
     (tau = Ts - t_lock) on, into the next step (t_shift <= t_lock + 2 T - Ts), and from then on it is the
     periodic orbit about the moved footsteps.
+
+    The step timing (docs/compensator.md section 13): the walk runs on the gait's time t + ``stride.clock``.
+    The swing foot moves at the clock's rate (``warp``), so it lands when the clock says; the base's reference
+    is the orbit's point at the gait's time with the orbit's own velocity and acceleration there (a faster
+    clock moves where the base should be, not how fast the pendulum swings). Both stay continuous in position
+    and velocity; at clock 0 and rate 1 the clock's terms are exact (t + 0, v 1, a 1 1 + v 0).
     """
     t = jnp.asarray(t, dtype=jnp.result_type(gp.T))  # the gait's dtype (a float64 t must not promote a float32 run)
+    if stride is not None:
+        t = t + stride.clock
     n = jnp.asarray(n_steps, dtype=t.dtype)
     t0 = gp.t_hold + gp.t_start
     t_end = t0 + n * gp.T
@@ -260,13 +290,7 @@ def walk_reference(gp: GaitParams, t, n_steps, stride: Stride | None = None, t_l
     vs = Xd + (de * dsb + pv * dsp) / t_b
     acc = Xdd + (de * ddsb + pv * ddsp) / (t_b * t_b)
     xs, vs, acc = stage((xs, vs, acc))  # the base's state in the step feeds the transitions' six coefficients
-    fx, fz, fxd, fzd, fxdd, fzdd = swing_foot(gp, tau)
-    # the swing foot: from where it lifted off (prev behind its plan) to delta beyond its plan, over the SS
-    sw, dsw, ddsw = smoothstep5(tau / gp.Ts)
-    fx = fx - pv * (1.0 - sw) + de * sw
-    fxd = fxd + (pv + de) * dsw / gp.Ts
-    fxdd = fxdd + (pv + de) * ddsw / (gp.Ts * gp.Ts)
-
+    fx, fz, fxd, fzd, fxdd, fzdd = moved_swing_foot(gp, tau, pv, de, stride)
     bx, bxd, bxdd = with_transitions(gp, t, t0, t_end, before, walking, xs, vs, acc)
 
     # Feet: support foot at kS on the ground; swing foot kS + relative motion; at rest outside the walk.
@@ -280,5 +304,5 @@ def walk_reference(gp: GaitParams, t, n_steps, stride: Stride | None = None, t_l
     ss = walking & (tau < gp.Ts)
     support = jnp.where(ss, jnp.where(left_swings, 1, 2), 0).astype(jnp.int32)
     gait_phase = jnp.mod(0.5 * (k + tau / gp.T), 1.0)
-    phase = PhaseInfo(support, k, tau, gait_phase, walking)
+    phase = PhaseInfo(support, k, tau, gait_phase, walking, t)
     return WalkRef(bx, bxd, bxdd, zero + gp.Hz, zero, zero, zero, zero, zero, left, right, phase)

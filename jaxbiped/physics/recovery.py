@@ -2,7 +2,7 @@
 divergent-component-of-motion (capture-point) feedback on the ZMP (Englsberger et al., IROS 2011), and the
 capture-point step adjustment (Pratt et al., 2006; Koolen et al., IJRR 2012) that moves the next footstep and
 regenerates the gait (docs/gait.md section 6); and the timing law that chooses a step's touch-down time with
-its location (Khadiv et al., T-RO 2020; docs/compensator.md section 12), not yet used by the walk.
+its location (Khadiv et al., T-RO 2020; docs/compensator.md sections 12-13), the variant ``step_timing``.
 
 Both read the base as a linear inverted pendulum at the gait's height: omega = sqrt(g / Hz), the DCM
 xi = x + xd / omega, and xi' = omega (xi - p) for the ZMP p. Everything is elementwise jnp code on per-run
@@ -47,52 +47,100 @@ def dcm_acceleration(c: Compensator, omega, x, xd, x_ref, xd_ref, xdd_ref, lo, h
     return xdd_ref + omega * omega * ((x - x_ref) - (p - p_ref))
 
 
-def capture_offset(c: Compensator, omega, e_xi, t_left):
+def capture_offset(c: Compensator, omega, e_xi, t_left, back=None, fwd=None):
     """How far [m] the landing foot moves beyond its plan: the DCM error e_xi [m] predicted at touch-down,
     t_left [s] ahead, with the ZMP on its reference (e = e_xi exp(omega t_left): the predicted DCM minus the
     nominal periodic DCM, so the new foot keeps the nominal offset to the DCM), less a dead zone
     ``c.step_dead`` [m] (sgn(e) max(|e| - step_dead, 0): the undisturbed walk's millimetre errors, amplified
-    up to exp(omega Ts) ~ 25 times, do not move its feet), clipped to [-c.step_back, c.step_fwd] (the leg's
-    reach)."""
+    up to exp(omega Ts) ~ 25 times, do not move its feet), clipped to [-back, fwd] (the leg's reach; default
+    ``c.step_back`` and ``c.step_fwd``)."""
+    back = c.step_back if back is None else back
+    fwd = c.step_fwd if fwd is None else fwd
     e = e_xi * el.exponential(omega * jnp.maximum(t_left, 0.0))
     e = jnp.sign(e) * jnp.maximum(jnp.abs(e) - c.step_dead, 0.0)
-    return jnp.clip(e, -c.step_back, c.step_fwd)
+    return jnp.clip(e, -back, fwd)
 
 
-def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_ref, xd_ref) -> Stride:
-    """One step of the footsteps' adjustment (docs/gait.md section 6). With ``c.footstep`` on, while the
-    current step is in single support after ``c.t_enable`` (the load has moved onto the support foot, as for
-    the compensator) and before the lock (tau <= Ts - c.t_lock), the landing foot's
-    adjustment delta follows the capture point (``capture_offset`` of the base's DCM error against the
-    reference x_ref, xd_ref [m, m/s]); after the lock it is held. At a new step the previous delta is folded
-    into shift (``gait.stride_at``). phase: the gait's ``PhaseInfo``; x, xd: () the base's x [m] and
-    xd [m/s]."""
-    k = phase.step_index
-    shift, delta, prev = stride_at(st, k)
-    omega = lip_omega(gp)
-    open_ = ((c.footstep > 0.5) & phase.walking & (phase.support > 0) & (phase.tau >= c.t_enable)
-             & (phase.tau <= gp.Ts - c.t_lock))
-    e_xi = (x - x_ref) + (xd - xd_ref) / omega
-    delta = jnp.where(open_, capture_offset(c, omega, e_xi, gp.Ts - phase.tau), delta)
-    return Stride(shift, delta, prev, jnp.where(phase.walking, k, st.k))
-
-
-def touchdown_time(c: Compensator, omega, e_xi, t_left, t_min_left):
+def touchdown_time(c: Compensator, omega, e_xi, t_left, t_min_left, back=None, fwd=None):
     """The time to touch-down [s] of the timing law (docs/compensator.md section 12): the nominal t_left
     while the landing foot can absorb the DCM error predicted at touch-down, e_xi exp(omega t_left), within
-    its reach (``c.step_fwd`` ahead for e_xi > 0, ``c.step_back`` behind); else the time at which the
-    predicted error equals the reach, ln(reach / |e_xi|) / omega, no earlier than t_min_left (the least swing
-    the leg tracks less the swing's elapsed time; the foot then lands at its reach and the rest of the error is
-    left to the next step). e_xi: () the DCM error against the reference [m] (``stride_update``); t_left,
-    t_min_left: () [s]."""
-    reach = jnp.maximum(jnp.where(e_xi >= 0.0, c.step_fwd, c.step_back), 1e-9)
+    its reach (``fwd`` ahead for e_xi > 0, ``back`` behind; default ``c.step_fwd`` and ``c.step_back``); else
+    the time at which the predicted error equals the reach, ln(reach / |e_xi|) / omega, no earlier than
+    t_min_left (the least swing the leg tracks less the swing's elapsed time; the foot then lands at its reach
+    and the rest of the error is left to the next step). e_xi: () the DCM error against the reference [m]
+    (``stride_update``); t_left, t_min_left: () [s]."""
+    back = c.step_back if back is None else back
+    fwd = c.step_fwd if fwd is None else fwd
+    reach = jnp.maximum(jnp.where(e_xi >= 0.0, fwd, back), 1e-9)
     t_fit = el.logarithm(reach / jnp.maximum(jnp.abs(e_xi), 1e-12)) / omega
     return jnp.clip(t_fit, jnp.minimum(t_min_left, t_left), t_left)
 
 
-def step_plan(c: Compensator, omega, e_xi, t_left, t_min_left):
+def step_plan(c: Compensator, omega, e_xi, t_left, t_min_left, back=None, fwd=None):
     """(time to touch-down [s], landing offset [m]) of the timing law: ``touchdown_time``, and the capture
     point's offset at that time (``capture_offset``: the DCM error predicted at touch-down, less the dead
-    zone, within the reach)."""
-    t_td = touchdown_time(c, omega, e_xi, t_left, t_min_left)
-    return t_td, capture_offset(c, omega, e_xi, t_td)
+    zone, within the reach [-back, fwd])."""
+    t_td = touchdown_time(c, omega, e_xi, t_left, t_min_left, back, fwd)
+    return t_td, capture_offset(c, omega, e_xi, t_td, back, fwd)
+
+
+def timed_reach(gp: GaitParams, x, x_land, reach):
+    """(back, fwd) [m]: how far behind and beyond its planned point x_land [m] the landing foot can go when
+    it may land up to ``reach`` [m] from the hip (``kinematics.step_reach``), the hip at the base's x [m] now
+    (it only moves on toward the landing foot until touch-down). Both >= 0."""
+    return jnp.maximum(x_land - (x - reach), 0.0), jnp.maximum(x + reach - x_land, 0.0)
+
+
+def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_ref, xd_ref, t=0.0, dt=0.0,
+                  reach=0.0, polygon=(-jnp.inf, jnp.inf)) -> Stride:
+    """One step of the footsteps' adjustment (docs/gait.md section 6) and of the step timing
+    (docs/compensator.md sections 12-13). phase: the gait's ``PhaseInfo``; x, xd: () the base's x [m] and
+    xd [m/s]; x_ref, xd_ref: its reference (the gait's ``WalkRef``, at the clock's rate); t, dt: () the
+    real time and step [s]; reach: () how far from the hip the landing foot can land [m]
+    (``kinematics.step_reach``); polygon: () (lo, hi) the standing support's extent [m] (both soles).
+
+    The DCM error is the base's against the orbit at the gait's time, e = (x - x_ref) + (xd - xd_ref / rate) /
+    omega. With ``c.footstep`` or ``c.timing`` on, while the current step is in single support after
+    ``c.t_enable`` (the load has moved onto the support foot, as for the compensator) and before the lock
+    (tau <= Ts - c.t_lock), the landing foot's adjustment delta follows the capture point; after the lock it
+    is held. At a new step the previous delta is folded into shift (``gait.stride_at``).
+    - ``c.footstep`` alone: ``capture_offset`` at the nominal touch-down, within [-c.step_back, c.step_fwd].
+    - ``c.timing``: ``step_plan`` chooses the time to touch-down T and the offset together, within the reach
+      from the hip (``timed_reach``) and no earlier than ``c.t_min`` after the step began; the gait's clock
+      rate follows (Ts - tau) / T (the swing's gait time left over the real time wanted, at least 1) with the
+      time constant ``c.t_rate``, is held after the lock and returns to 1 in double support. The clock
+      integrates rate - 1, so every later step inherits the advance. Before the walk (the standing hold and
+      the start transition), once the DCM x + xd / omega leaves the standing support ``polygon``, the feet
+      cannot hold the robot: the clock runs through what is left of the hold and the start at the rate
+      (left + t_start) / (t_min / 2), so that they end within about t_min / 2 and the rear foot's first step
+      becomes the recovery step, timed and placed by the law like any other."""
+    k = phase.step_index
+    shift, delta, prev = stride_at(st, k)
+    new_step = k > st.k + 0.5
+    t_lift = jnp.where(phase.walking & new_step, t, st.t_lift)
+    omega = lip_omega(gp)
+    timed = c.timing > 0.5
+    single = phase.walking & (phase.support > 0)
+    before_lock = phase.tau <= gp.Ts - c.t_lock
+    open_ = (((c.footstep > 0.5) | timed) & single & (phase.tau >= c.t_enable) & before_lock)
+    e_xi = (x - x_ref) + (xd - xd_ref / st.rate) / omega
+    t_left = gp.Ts - phase.tau  # the swing's gait time left (real time at the nominal rate)
+    x_land = (k + 1.0) * gp.S + shift  # the landing foot's planned point
+    back, fwd = timed_reach(gp, x, x_land, reach)
+    t_td, off_timed = step_plan(c, omega, e_xi, t_left, c.t_min - (t - t_lift), back, fwd)
+    off = jnp.where(timed, off_timed, capture_offset(c, omega, e_xi, t_left))
+    delta = jnp.where(open_, off, delta)
+    # the clock's rate: the law's while open, held from the lock to touch-down, 1 otherwise
+    r_law = jnp.clip(t_left / jnp.maximum(t_td, 1e-3), 1.0, 10.0)
+    # standing: the DCM outside the feet starts the walk now (the rest of the hold and the start at once)
+    t0 = gp.t_hold + gp.t_start
+    xi = x + xd / omega
+    standing = timed & (phase.t_gait < t0) & ((xi > polygon[1]) | (xi < polygon[0]))
+    r_start = jnp.clip((t0 - phase.t_gait + gp.t_start) / (0.5 * c.t_min), 1.0, 100.0)
+    target = jnp.where(timed & open_, r_law, jnp.where(timed & single & ~before_lock, st.rate,
+                                                        jnp.where(standing, r_start, 1.0)))
+    rate_d = (target - st.rate) / c.t_rate
+    rate = st.rate + dt * rate_d
+    rate = jnp.where(jnp.abs(rate - target) < 1e-5, target, rate)  # the tail of the approach ends on the target
+    clock = st.clock + dt * (rate - 1.0)
+    return Stride(shift, delta, prev, jnp.where(phase.walking, k, st.k), clock, rate, rate_d, t_lift)

@@ -48,7 +48,7 @@ def config(spec: Spec, params=None) -> pipeline.Config:
 
 def step_options(params) -> dict:
     """The static code options of the step (``StepConfig``) that the runs of the batched ``params`` need:
-    the baselines' code (``recovery``) only if a run uses comp.dcm or comp.footstep, the compensator's
+    the baselines' code (``recovery``) only if a run uses comp.dcm, comp.footstep or comp.timing, the compensator's
     refinements (``refinements``) only if a run uses comp.trigger 3 or comp.sign_rule 1, the ground's shape
     (``terrain``) only if a run's ground has one (static where it must be: a sweep of none and quintic on
     flat ground does not pay for them). params None: everything on."""
@@ -58,8 +58,10 @@ def step_options(params) -> dict:
 
 
 def uses_recovery(params) -> bool:
-    """Whether any run of the batched ``params`` uses a push-recovery baseline (comp.dcm or comp.footstep)."""
-    return bool(np.any(np.asarray(params.comp.dcm) > 0.5) or np.any(np.asarray(params.comp.footstep) > 0.5))
+    """Whether any run of the batched ``params`` uses a push-recovery baseline (comp.dcm, comp.footstep or
+    comp.timing)."""
+    c = params.comp
+    return bool(any(np.any(np.asarray(v) > 0.5) for v in (c.dcm, c.footstep, c.timing)))
 
 
 def uses_terrain(params) -> bool:

@@ -31,9 +31,10 @@ _POSITIVE = ("robot.m_base", "robot.I_base", "robot.m_seg", "robot.I_seg", "robo
              "robot.ankle_height", "robot.sole_length", "robot.gravity", "robot.torque_limit", "ground.k_n",
              "ground.k_t", "ground.p", "gait.S", "gait.T", "gait.Ts", "gait.Hz", "gait.M", "gait.g",
              "push.duration", "push.ramp", "comp.ds", "comp.t_return", "comp.h_max", "comp.d_boundary",
-             "comp.a_cancel_max", "imp.M0", "imp.Mu")
+             "comp.a_cancel_max", "comp.t_min", "comp.t_rate", "imp.M0", "imp.Mu")
 _NONNEG = ("ground.c_n", "ground.c_t", "ground.mu", "push.force", "comp.d0", "comp.amax", "comp.f_min",
-           "comp.t_enable", "comp.k_dcm", "comp.step_back", "comp.step_fwd", "comp.step_dead", "comp.t_lock", "comp.t_shift", "gait.m", "gait.hf", "imp.B0", "imp.K0", "imp.Bu", "imp.Ku", "walk_steps",
+           "comp.t_enable", "comp.k_dcm", "comp.step_back", "comp.step_fwd", "comp.step_dead", "comp.t_lock", "comp.t_shift",
+           "comp.knee_min", "gait.m", "gait.hf", "imp.B0", "imp.K0", "imp.Bu", "imp.Ku", "walk_steps",
            "robot.joint_damping")
 
 
@@ -58,7 +59,7 @@ def validate_values(values, where="params"):
         if base == "imp.hold_both" and not np.all(np.isin(arr, (0.0, 1.0, 2.0))):
             raise SpecError(f"{where}: imp.hold_both must be 0 (never), 1 (the walk's double supports) or 2 (every "
                             f"double support), got {v!r}")
-        if base in ("comp.dcm", "comp.footstep") and not np.all(np.isin(arr, (0.0, 1.0))):
+        if base in ("comp.dcm", "comp.footstep", "comp.timing") and not np.all(np.isin(arr, (0.0, 1.0))):
             raise SpecError(f"{where}: {base} must be 0 (off) or 1 (on), got {v!r}")
         if base == "comp.sign_rule" and not np.all(np.isin(arr, (0.0, 1.0))):
             raise SpecError(f"{where}: comp.sign_rule must be 0 (point_mass) or 1 (whole_body), got {v!r}")

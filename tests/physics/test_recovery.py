@@ -100,6 +100,12 @@ def test_capture_step_brings_the_pendulum_to_rest_over_the_new_foot():
 _wr = jax.jit(jax.vmap(gait.walk_reference, in_axes=(None, 0, None, 0, None, None)))
 
 
+def _stride(shift, delta, prev, k):
+    """A footstep adjustment on the nominal timing (clock 0, rate 1)."""
+    z = jnp.zeros_like(jnp.asarray(shift) + jnp.asarray(k))
+    return Stride(shift + z, delta + z, prev + z, k + z, z, z + 1.0, z, z)
+
+
 def _refs(t, stride, t_lock, t_shift):
     """References at times t (n,) with per-sample strides (each leaf (n,))."""
     return jax.tree_util.tree_map(np.asarray, _wr(GP, jnp.asarray(t), 6.0, stride, t_lock, t_shift))
@@ -117,8 +123,8 @@ def test_regenerated_gait_is_continuous_at_the_switch_and_periodic_after_it():
     # the stride as the loop holds it: delta of step k (folded by stride_at in step k + 1), then from step
     # k + 2 on the folded state of step k + 1
     late = t >= t0 + (k + 2) * T
-    st = Stride(*(jnp.asarray(np.where(late, a, b)) for a, b in ((delta, 0.0), (0.0, delta), (0.0, 0.0),
-                                                                   (k + 1.0, float(k)))))
+    st = _stride(*(jnp.asarray(np.where(late, a, b)) for a, b in ((delta, 0.0), (0.0, delta), (0.0, 0.0),
+                                                                    (k + 1.0, float(k)))))
     plan_st = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, t.shape), initial_stride(jnp.float64))
     new, plan = _refs(t, st, t_lock, t_shift), _refs(t, plan_st, t_lock, t_shift)
     # fold the stride the way the loop does at the step change (stride_at): the same references
@@ -161,8 +167,9 @@ def test_regenerated_gait_is_continuous_at_the_switch_and_periodic_after_it():
 def test_stride_update_follows_the_capture_point_until_the_lock_and_folds_at_the_next_step():
     c = dataclasses.replace(default_compensator(), footstep=jnp.asarray(1.0))
     upd = jax.jit(lambda st, tau, k, e: recovery.stride_update(
-        c, st, GP, PhaseInfo(jnp.asarray(1), k, tau, jnp.asarray(0.0), jnp.asarray(True)), e, 0.0, 0.0, 0.0))
-    st = Stride(*(jnp.asarray(v) for v in (0.0, 0.0, 0.0, 2.0)))
+        c, st, GP, PhaseInfo(jnp.asarray(1), k, tau, jnp.asarray(0.0), jnp.asarray(True), jnp.asarray(5.0)), e, 0.0,
+        0.0, 0.0))
+    st = _stride(*(jnp.asarray(v) for v in (0.0, 0.0, 0.0, 2.0)))
     e = 0.01
     s1 = upd(st, 0.3, 2.0, e)
     np.testing.assert_allclose(float(s1.delta), float(recovery.capture_offset(c, OMEGA, e, float(GP.Ts) - 0.3)))
@@ -171,7 +178,7 @@ def test_stride_update_follows_the_capture_point_until_the_lock_and_folds_at_the
     s3 = upd(s2, 0.01, 3.0, 5 * e)  # the next step, before t_enable: folded, nothing new
     assert (float(s3.shift), float(s3.delta), float(s3.prev), float(s3.k)) == (float(s1.delta), 0.0,
                                                                               float(s1.delta), 3.0)
-    off = recovery.stride_update(default_compensator(), st, GP, PhaseInfo(jnp.asarray(1), 2.0, 0.3, 0.0, True),
+    off = recovery.stride_update(default_compensator(), st, GP, PhaseInfo(jnp.asarray(1), 2.0, 0.3, 0.0, True, 5.0),
                                  e, 0.0, 0.0, 0.0)
     assert float(off.delta) == 0.0  # footstep off: the plan's footsteps
 
@@ -203,7 +210,7 @@ def test_capture_step_gains_gradients_match_central_differences():
         np.testing.assert_allclose(g, float(_central(f, v, 1e-6)), atol=1e-8)
     # the base path while it follows the moved footstep (step 2's lock at t0 + 2T + Ts - t_lock)
     t0, Ts, T = float(GP.t_hold + GP.t_start), float(GP.Ts), float(GP.T)
-    st = Stride(*(jnp.asarray(v) for v in (0.0, 0.07, 0.0, 2.0)))
+    st = _stride(*(jnp.asarray(v) for v in (0.0, 0.07, 0.0, 2.0)))
     t = jnp.asarray(t0 + 2 * T + Ts - 0.08 + 0.1)  # 0.1 s into the move
     for name, v in (("t_shift", 0.28), ("t_lock", 0.08)):
         def base(x):

@@ -10,7 +10,7 @@ from jaxbiped.physics import gait
 from jaxbiped.study import paths
 from jaxbiped.study.variants import VARIANTS, with_variant
 
-NAMES = ("none", "quintic", "z_swing", "x_base", "x_step", "dcm", "step", "dcm_step")
+NAMES = ("none", "quintic", "z_swing", "x_base", "x_step", "dcm", "step", "dcm_step", "step_timing")
 
 
 def test_variants_in_one_batch_equal_separate_runs_and_offset_their_channel():

@@ -83,13 +83,13 @@ def test_transfer_errors_are_one_line(tmp_path, capsys, monkeypatch):
 
 
 def test_any_variant_walks_on_both_engines_in_grid_mode(tmp_path, capsys):
-    """``--variants`` runs the named variants' walks of the push grid on both engines (here the capture step on
+    """``--variants`` runs the named variants' walks of the push grid on both engines (here the step timing on
     a short horizon, its push not yet started): one record per walk and engine, named by the variant."""
-    rc = cli.main(["transfer", "--out", str(tmp_path), "--forces", "30", "--phases", "0", "--variants", "step",
+    rc = cli.main(["transfer", "--out", str(tmp_path), "--forces", "30", "--phases", "0", "--variants", "step_timing",
                    "--t-end", "0.3", "--quiet"])
     assert rc == 0, capsys.readouterr().err
     doc = json.loads((tmp_path / "transfer.json").read_text())
-    assert doc["meta"]["variants"] == ["step"] and doc["meta"]["mode"] == "grid"
+    assert doc["meta"]["variants"] == ["step_timing"] and doc["meta"]["mode"] == "grid"
     recs = {(r["engine"], r["case"]) for r in doc["records"]}
-    assert recs == {("jaxbiped", "step_F30_ph0"), ("mujoco", "step_F30_ph0")}
+    assert recs == {("jaxbiped", "step_timing_F30_ph0"), ("mujoco", "step_timing_F30_ph0")}
     assert not any(r["fell"] for r in doc["records"])  # standing still for 0.3 s on either engine

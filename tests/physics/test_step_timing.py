@@ -1,0 +1,135 @@
+"""The step timing in the walk (docs/compensator.md section 12): the gait's clock and its references,
+continuous across a timing change, and the law's gains differentiable. float64 (conftest). The law against
+the pendulum's closed form is tests/physics/test_recovery.py; the variant in a mixed batch,
+tests/study/test_strategies.py."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxbiped import pipeline
+from jaxbiped.params import Stride, default_compensator, default_gait, initial_stride
+from jaxbiped.physics import gait, kinematics, recovery
+from jaxbiped.physics.gait import PhaseInfo
+
+GP = default_gait()
+T0, TS, T = float(GP.t_hold + GP.t_start), float(GP.Ts), float(GP.T)
+
+_wr = jax.jit(jax.vmap(gait.walk_reference, in_axes=(None, 0, None, 0, None, None)))
+
+
+def _clock(t, t_a, r_peak, t_up, t_hold):
+    """A clock whose rate rises from 1 to r_peak over t_up from t_a (smoothstep5), stays there t_hold and
+    falls back over t_up: (clock, rate, rate_d) at the times t (n,), the clock integrated by the trapezoid
+    rule."""
+    def ramp(u):
+        s, ds, _ = (np.asarray(v) for v in gait.smoothstep5(jnp.asarray(u)))
+        return s, ds
+
+    s1, d1 = ramp((t - t_a) / t_up)
+    s2, d2 = ramp((t - t_a - t_up - t_hold) / t_up)
+    rate = 1.0 + (r_peak - 1.0) * (s1 - s2)
+    rate_d = (r_peak - 1.0) * (d1 - d2) / t_up
+    clock = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1] - 2.0) * np.diff(t))])
+    return clock, rate, rate_d
+
+
+def test_the_references_stay_continuous_when_the_clock_speeds_up():
+    """Step 2's swing with the clock's rate raised to 2.5 from 0.1 s into it: the swing foot lands when the
+    gait's clock reaches the end of its single support, earlier in real time by the clock's advance; its
+    velocity is the rate of its position and its acceleration the rate of its velocity (the warp is
+    consistent); the base's reference is continuous in position and velocity; at clock 0 and rate 1 the
+    references are the nominal walk's."""
+    h = 1e-5
+    k = 2
+    t = np.arange(T0 + k * T, T0 + (k + 1) * T + 0.3, h)
+    clock, rate, rate_d = _clock(t, T0 + k * T + 0.1, 2.5, 0.04, 0.15)
+    n = len(t)
+    z = np.zeros(n)
+    st = Stride(*(jnp.asarray(v) for v in (z, z, z, z - 1.0, clock, rate, rate_d, z)))
+    ref = jax.tree_util.tree_map(np.asarray, _wr(GP, jnp.asarray(t), 6.0, st, 0.08, 0.28))
+    # touch-down: the single support ends when the gait's time reaches it
+    ss = ref.phase.support > 0
+    i_td = np.argmax(~ss & (t > T0 + k * T + 0.1))
+    t_td = T0 + k * T + TS - clock[i_td]
+    assert abs(t[i_td] - t_td) < 2 * h
+    assert clock[i_td] > 0.2  # 0.2 s early
+    swing = ref.left if k % 2 == 0 else ref.right
+    for x, xd, xdd in ((swing.x, swing.xd, swing.xdd), (swing.z, swing.zd, swing.zdd)):
+        np.testing.assert_allclose(np.diff(x) / h, 0.5 * (xd[1:] + xd[:-1]), atol=5e-5)
+        smooth = np.abs(np.arange(n - 1) - i_td) > 2  # (the acceleration jumps at touch-down, as in the plan)
+        np.testing.assert_allclose((np.diff(xd) / h)[smooth], (0.5 * (xdd[1:] + xdd[:-1]))[smooth], atol=5e-2)
+    np.testing.assert_allclose(swing.x[i_td:i_td + 1000], swing.x[i_td], atol=1e-9)  # landed, at rest
+    np.testing.assert_allclose(swing.z[i_td:i_td + 1000], 0.0, atol=1e-9)
+    # the base: continuous in position and velocity (its acceleration jumps with the GCIPM's forcing)
+    assert np.max(np.abs(np.diff(ref.base_x))) < 2.5 * h  # |speed| < 2.5 m/s
+    assert np.max(np.abs(np.diff(ref.base_xd))) < 2e-3
+    # the nominal timing is the plan to the bit
+    plan = jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(
+        lambda tt: gait.walk_reference(GP, tt, 6.0, None)))(jnp.asarray(t[::50])))
+    nominal = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, t[::50].shape), initial_stride(jnp.float64))
+    same = jax.tree_util.tree_map(np.asarray, _wr(GP, jnp.asarray(t[::50]), 6.0, nominal, 0.08, 0.28))
+    for a, b in zip(jax.tree_util.tree_leaves(plan), jax.tree_util.tree_leaves(same)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13)  # (two programs: XLA may round apart)
+
+
+def _update(c, e_xi, elapsed, x_rel, tau=0.2, k=2.0):
+    """One ``stride_update`` of the timing law in step k's single support at tau, the step begun ``elapsed``
+    ago, the base's DCM error e_xi [m], the hip x_rel behind the landing point's plan [m]."""
+    st = dataclasses.replace(initial_stride(jnp.float64), k=jnp.asarray(k), t_lift=jnp.asarray(10.0 - elapsed))
+    x_land = (k + 1.0) * float(GP.S)
+    x = x_land - x_rel
+    phase = PhaseInfo(jnp.asarray(1), jnp.asarray(k), jnp.asarray(tau), jnp.asarray(0.0), jnp.asarray(True),
+                      jnp.asarray(T0 + k * T + tau))
+    reach = kinematics.step_reach(pipeline.default_params().robot, GP.Hz, c.knee_min)
+    omega = recovery.lip_omega(GP)
+    # the reference's DCM e_xi behind the base's: x_ref = x - e_xi at the base's speed
+    return recovery.stride_update(c, st, GP, phase, x, 0.0, x - e_xi * 1.0, 0.0, jnp.asarray(10.0), 1e-3, reach)
+
+
+def test_timing_gains_gradients_match_central_differences():
+    """Reverse-mode gradients of the landing offset and the clock's rate after one update, in t_min, knee_min
+    and t_rate, against central differences, where each acts: t_min when the shortest swing binds (a large
+    DCM error), knee_min through the reach (the landing foot at its reach), t_rate through the rate's
+    approach; and the rate does not depend on t_min where the reach, not the swing, binds."""
+    c0 = dataclasses.replace(default_compensator(), footstep=jnp.asarray(1.0), timing=jnp.asarray(1.0))
+
+    def f(name, e_xi, elapsed, x_rel):
+        def g(v):
+            s = _update(dataclasses.replace(c0, **{name: v}), e_xi, elapsed, x_rel)
+            return jnp.stack([s.delta, s.rate])
+        return g
+
+    cases = (("t_min", 0.05, 0.1, 0.06, True), ("knee_min", 0.05, 0.1, 0.06, True),
+             ("t_rate", 0.05, 0.1, 0.06, True), ("knee_min", 0.02, 0.25, 0.05, True),
+             ("t_min", 0.02, 0.25, 0.05, False))
+    for name, e_xi, elapsed, x_rel, acts in cases:
+        g = f(name, e_xi, elapsed, x_rel)
+        v = getattr(c0, name)
+        jac = np.asarray(jax.jacrev(g)(v))
+        fd = (np.asarray(g(v + 1e-6)) - np.asarray(g(v - 1e-6))) / 2e-6
+        np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-7, err_msg=name)
+        assert (np.max(np.abs(jac)) > 1e-3) == acts, (name, e_xi, jac)
+    # where the shortest swing binds, the rate's target is what lands the foot t_min after the step began:
+    # the swing's gait time left over the real time left
+    s = _update(c0, 0.05, 0.1, 0.06)
+    target = 1.0 + float(s.rate_d) * float(c0.t_rate)
+    assert abs(target - (TS - 0.2) / (float(c0.t_min) - 0.1)) < 1e-9, target
+
+
+def test_a_push_from_the_front_steps_back_and_a_standing_robot_starts_its_step():
+    """The law's directions: a DCM error behind the reference moves the landing foot back (within the reach
+    behind the hip); before the walk, a DCM outside the standing feet runs the clock through the hold (so
+    that the rear foot's first step is the recovery step), and inside them leaves it at rate 1."""
+    c0 = dataclasses.replace(default_compensator(), footstep=jnp.asarray(1.0), timing=jnp.asarray(1.0))
+    s = _update(c0, -0.03, 0.1, 0.05)
+    assert float(s.delta) < -0.05 and float(s.rate_d) > 0.0
+    st = initial_stride(jnp.float64)
+    pre = PhaseInfo(jnp.asarray(0), jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(False),
+                    jnp.asarray(0.9))
+    reach = kinematics.step_reach(pipeline.default_params().robot, GP.Hz, c0.knee_min)
+    polygon = (-0.2, 0.1)
+    for xd, moves in ((0.2, False), (1.0, True)):
+        s = recovery.stride_update(c0, st, GP, pre, -0.08, xd, -0.08, 0.0, jnp.asarray(0.9), 1e-3, reach, polygon)
+        assert (float(s.rate) > 1.0) == moves, xd
