@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from jaxbiped.params import Compensator, GaitParams, Stride
 from jaxbiped.physics import elementary as el
-from jaxbiped.physics.gait import gcipm_constants, stride_at
+from jaxbiped.physics.gait import base_in_step, gcipm_constants, periodic_state, stride_at
 
 
 def lip_omega(gp: GaitParams):
@@ -66,7 +66,7 @@ def touchdown_time(c: Compensator, omega, e_xi, t_left, t_min_left, back=None, f
     while the landing foot can absorb the DCM error predicted at touch-down, e_xi exp(omega t_left), within
     its reach (``fwd`` ahead for e_xi > 0, ``back`` behind; default ``c.step_fwd`` and ``c.step_back``); else
     the time at which the predicted error equals the reach, ln(reach / |e_xi|) / omega, no earlier than
-    t_min_left (the least swing the leg tracks less the swing's elapsed time; the foot then lands at its reach
+    t_min_left (the least time the rest of the swing can take, ``stride_update``; the foot then lands at its reach
     and the rest of the error is left to the next step). e_xi: () the DCM error against the reference [m]
     (``stride_update``); t_left, t_min_left: () [s]."""
     back = c.step_back if back is None else back
@@ -84,19 +84,26 @@ def step_plan(c: Compensator, omega, e_xi, t_left, t_min_left, back=None, fwd=No
     return t_td, capture_offset(c, omega, e_xi, t_td, back, fwd)
 
 
-def timed_reach(gp: GaitParams, x, x_land, reach):
+def hip_at_touchdown(gp: GaitParams, x_support, x, x_ref):
+    """The base's x [m] predicted at the nominal touch-down: the orbit's, X(Ts) ahead of the support foot at
+    x_support [m] (``gait.base_in_step``), plus the base's present error against its reference x - x_ref [m]
+    (a pushed base ahead of its path stays ahead)."""
+    X0, V0 = periodic_state(gp)
+    return x_support + base_in_step(gp, gp.Ts, X0, V0)[0] + (x - x_ref)
+
+
+def timed_reach(x_hip, x_land, reach):
     """(back, fwd) [m]: how far behind and beyond its planned point x_land [m] the landing foot can go when
-    it may land up to ``reach`` [m] from the hip (``kinematics.step_reach``), the hip at the base's x [m] now
-    (it only moves on toward the landing foot until touch-down). Both >= 0."""
-    return jnp.maximum(x_land - (x - reach), 0.0), jnp.maximum(x + reach - x_land, 0.0)
+    it may land up to ``reach`` [m] from the hip at x_hip [m] (``kinematics.step_reach``). Both >= 0."""
+    return jnp.maximum(x_land - (x_hip - reach), 0.0), jnp.maximum(x_hip + reach - x_land, 0.0)
 
 
-def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_ref, xd_ref, t=0.0, dt=0.0,
-                  reach=0.0, polygon=(-jnp.inf, jnp.inf)) -> Stride:
+def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_ref, xd_ref, dt=0.0, reach=0.0,
+                  polygon=(-jnp.inf, jnp.inf)) -> Stride:
     """One step of the footsteps' adjustment (docs/gait.md section 6) and of the step timing
     (docs/compensator.md sections 12-13). phase: the gait's ``PhaseInfo``; x, xd: () the base's x [m] and
-    xd [m/s]; x_ref, xd_ref: its reference (the gait's ``WalkRef``, at the clock's rate); t, dt: () the
-    real time and step [s]; reach: () how far from the hip the landing foot can land [m]
+    xd [m/s]; x_ref, xd_ref: its reference (the gait's ``WalkRef``, at the clock's rate); dt: () the time
+    step [s]; reach: () how far from the hip the landing foot can land [m]
     (``kinematics.step_reach``); polygon: () (lo, hi) the standing support's extent [m] (both soles).
 
     The DCM error is the base's against the orbit at the gait's time, e = (x - x_ref) + (xd - xd_ref / rate) /
@@ -106,9 +113,9 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
     is held. At a new step the previous delta is folded into shift (``gait.stride_at``).
     - ``c.footstep`` alone: ``capture_offset`` at the nominal touch-down, within [-c.step_back, c.step_fwd].
     - ``c.timing``: ``step_plan`` chooses the time to touch-down T and the offset together, within the reach
-      from the hip (``timed_reach``) and no earlier than ``c.t_min`` after the step began; the gait's clock
-      rate follows (Ts - tau) / T (the swing's gait time left over the real time wanted, at least 1) with the
-      time constant ``c.t_rate``, is held after the lock and returns to 1 in double support. The clock
+      from the hip predicted at touch-down (``timed_reach``, ``hip_at_touchdown``), the rest of the swing no faster than a whole swing of ``c.t_min``
+      would run it (T >= (Ts - tau) t_min / Ts); the gait's clock rate follows (Ts - tau) / T (the swing's
+      gait time left over the real time wanted, within [1, Ts / t_min]) with the time constant ``c.t_rate``, is held after the lock and returns to 1 in double support. The clock
       integrates rate - 1, so every later step inherits the advance. Before the walk (the standing hold and
       the start transition), once the DCM x + xd / omega leaves the standing support ``polygon``, the feet
       cannot hold the robot: the clock runs through what is left of the hold and the start at the rate
@@ -116,8 +123,6 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
       becomes the recovery step, timed and placed by the law like any other."""
     k = phase.step_index
     shift, delta, prev = stride_at(st, k)
-    new_step = k > st.k + 0.5
-    t_lift = jnp.where(phase.walking & new_step, t, st.t_lift)
     omega = lip_omega(gp)
     timed = c.timing > 0.5
     single = phase.walking & (phase.support > 0)
@@ -125,13 +130,13 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
     open_ = (((c.footstep > 0.5) | timed) & single & (phase.tau >= c.t_enable) & before_lock)
     e_xi = (x - x_ref) + (xd - xd_ref / st.rate) / omega
     t_left = gp.Ts - phase.tau  # the swing's gait time left (real time at the nominal rate)
-    x_land = (k + 1.0) * gp.S + shift  # the landing foot's planned point
-    back, fwd = timed_reach(gp, x, x_land, reach)
-    t_td, off_timed = step_plan(c, omega, e_xi, t_left, c.t_min - (t - t_lift), back, fwd)
+    x_support = k * gp.S + shift
+    back, fwd = timed_reach(hip_at_touchdown(gp, x_support, x, x_ref), x_support + gp.S, reach)
+    t_td, off_timed = step_plan(c, omega, e_xi, t_left, t_left * c.t_min / gp.Ts, back, fwd)
     off = jnp.where(timed, off_timed, capture_offset(c, omega, e_xi, t_left))
     delta = jnp.where(open_, off, delta)
     # the clock's rate: the law's while open, held from the lock to touch-down, 1 otherwise
-    r_law = jnp.clip(t_left / jnp.maximum(t_td, 1e-3), 1.0, 10.0)
+    r_law = jnp.clip(t_left / jnp.maximum(t_td, 1e-3), 1.0, gp.Ts / c.t_min)
     # standing: the DCM outside the feet starts the walk now (the rest of the hold and the start at once)
     t0 = gp.t_hold + gp.t_start
     xi = x + xd / omega
@@ -143,4 +148,4 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
     rate = st.rate + dt * rate_d
     rate = jnp.where(jnp.abs(rate - target) < 1e-5, target, rate)  # the tail of the approach ends on the target
     clock = st.clock + dt * (rate - 1.0)
-    return Stride(shift, delta, prev, jnp.where(phase.walking, k, st.k), clock, rate, rate_d, t_lift)
+    return Stride(shift, delta, prev, jnp.where(phase.walking, k, st.k), clock, rate, rate_d)

@@ -317,17 +317,17 @@ class Journal:
         self.dirty = False
 
 
-# The step of the N-step bounds drawn beside the critical push (``lip_bound``): the capture step's reach
-# (comp.step_fwd's default) and a swing of 0.3 s (the N-step table of docs/metrics.md section 7; the swing
-# time the legs can track within their torque limits is still to be measured)
+# The reach of the N-step bounds drawn beside the critical push (``lip_bound``): the capture step's
+# (comp.step_fwd's default); their swing is the step timing's shortest, comp.t_min (docs/compensator.md
+# section 12, measured on this robot within its torque limits)
 LIP_REACH_M = 0.15
-LIP_SWING_S = 0.3
 
 
-def lip_bound(params, duration, n_steps=0, swing_time=LIP_SWING_S, reach=LIP_REACH_M):
+def lip_bound(params, duration, n_steps=0, swing_time=None, reach=LIP_REACH_M):
     """The linear-inverted-pendulum estimate of the largest push [N] of ``duration`` [s] that the robot absorbs
     from standing with the divergent component of motion over the sole centre, holding its ZMP at the toe and
-    then taking ``n_steps`` steps (0: the ankle alone; ``math.inf``: as many as it takes) of ``swing_time`` [s],
+    then taking ``n_steps`` steps (0: the ankle alone; ``math.inf``: as many as it takes) of ``swing_time`` [s]
+    (default ``params.comp.t_min``),
     each landing up to ``reach`` [m] ahead of the last (docs/metrics.md section 7):
     F_max = m w^2 (l + d_N / (e^{w T} - 1)), d_N = l + reach sum_{i=1..N} e^{-i w swing_time} (N-step
     capturability), w = sqrt(g / z_c), with m the total mass, z_c the gait's CoM height, l the half sole length
@@ -337,7 +337,7 @@ def lip_bound(params, duration, n_steps=0, swing_time=LIP_SWING_S, reach=LIP_REA
     m, zc, half = float(r.total_mass), float(params.gait.Hz), 0.5 * float(r.sole_length)
     w = math.sqrt(g / zc)
     c = math.exp(w * duration)
-    b = math.exp(-w * swing_time)
+    b = math.exp(-w * (float(params.comp.t_min) if swing_time is None else swing_time))
     steps = b / (1.0 - b) if math.isinf(n_steps) else sum(b ** i for i in range(1, int(n_steps) + 1))
     d_n = half + reach * steps
     return m * g / zc * (half + d_n / (c - 1.0)), m * w * half
@@ -423,7 +423,7 @@ def run_boundary(spec: Spec, out_dir, progress=True, n_devices=None):
                 iterations=max(len(p) for p in res["probes"]), walks=int(res["n_runs"].sum()),
                 grid_walks_same_resolution=int(n_grid_values * spec.n_runs), wall_s=wall,
                 compile_s=ev.compile_s, push_duration_s=duration, lip_bound_N=lip, impulse_scale_Ns=imp,
-                lip_step_bounds_N=lip_steps, lip_swing_s=LIP_SWING_S, lip_reach_m=LIP_REACH_M,
+                lip_step_bounds_N=lip_steps, lip_swing_s=float(base.comp.t_min), lip_reach_m=LIP_REACH_M,
                 lip_standing_N=standing, lip_standing_push_height_N=standing_push,
                 ts_ratio=float(base.gait.Ts) / float(base.gait.T), dtype=spec.dtype, jax_version=jax.__version__)
     (out / "boundary.json").write_text(json.dumps(recs, indent=1) + "\n")

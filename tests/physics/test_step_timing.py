@@ -47,7 +47,7 @@ def test_the_references_stay_continuous_when_the_clock_speeds_up():
     clock, rate, rate_d = _clock(t, T0 + k * T + 0.1, 2.5, 0.04, 0.15)
     n = len(t)
     z = np.zeros(n)
-    st = Stride(*(jnp.asarray(v) for v in (z, z, z, z - 1.0, clock, rate, rate_d, z)))
+    st = Stride(*(jnp.asarray(v) for v in (z, z, z, z - 1.0, clock, rate, rate_d)))
     ref = jax.tree_util.tree_map(np.asarray, _wr(GP, jnp.asarray(t), 6.0, st, 0.08, 0.28))
     # touch-down: the single support ends when the gait's time reaches it
     ss = ref.phase.support > 0
@@ -74,18 +74,15 @@ def test_the_references_stay_continuous_when_the_clock_speeds_up():
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-13)  # (two programs: XLA may round apart)
 
 
-def _update(c, e_xi, elapsed, x_rel, tau=0.2, k=2.0):
-    """One ``stride_update`` of the timing law in step k's single support at tau, the step begun ``elapsed``
-    ago, the base's DCM error e_xi [m], the hip x_rel behind the landing point's plan [m]."""
-    st = dataclasses.replace(initial_stride(jnp.float64), k=jnp.asarray(k), t_lift=jnp.asarray(10.0 - elapsed))
-    x_land = (k + 1.0) * float(GP.S)
-    x = x_land - x_rel
+def _update(c, e_xi, tau=0.2, k=2.0):
+    """One ``stride_update`` of the timing law in step k's single support at tau, the base's DCM error e_xi [m]
+    (the base e_xi ahead of its reference, both at rest)."""
+    st = dataclasses.replace(initial_stride(jnp.float64), k=jnp.asarray(k))
+    x = k * float(GP.S)
     phase = PhaseInfo(jnp.asarray(1), jnp.asarray(k), jnp.asarray(tau), jnp.asarray(0.0), jnp.asarray(True),
                       jnp.asarray(T0 + k * T + tau))
     reach = kinematics.step_reach(pipeline.default_params().robot, GP.Hz, c.knee_min)
-    omega = recovery.lip_omega(GP)
-    # the reference's DCM e_xi behind the base's: x_ref = x - e_xi at the base's speed
-    return recovery.stride_update(c, st, GP, phase, x, 0.0, x - e_xi * 1.0, 0.0, jnp.asarray(10.0), 1e-3, reach)
+    return recovery.stride_update(c, st, GP, phase, x, 0.0, x - e_xi, 0.0, 1e-3, reach)
 
 
 def test_timing_gains_gradients_match_central_differences():
@@ -95,27 +92,28 @@ def test_timing_gains_gradients_match_central_differences():
     approach; and the rate does not depend on t_min where the reach, not the swing, binds."""
     c0 = dataclasses.replace(default_compensator(), footstep=jnp.asarray(1.0), timing=jnp.asarray(1.0))
 
-    def f(name, e_xi, elapsed, x_rel):
+    def f(name, e_xi):
         def g(v):
-            s = _update(dataclasses.replace(c0, **{name: v}), e_xi, elapsed, x_rel)
+            s = _update(dataclasses.replace(c0, **{name: v}), e_xi)
             return jnp.stack([s.delta, s.rate])
         return g
 
-    cases = (("t_min", 0.05, 0.1, 0.06, True), ("knee_min", 0.05, 0.1, 0.06, True),
-             ("t_rate", 0.05, 0.1, 0.06, True), ("knee_min", 0.02, 0.25, 0.05, True),
-             ("t_min", 0.02, 0.25, 0.05, False))
-    for name, e_xi, elapsed, x_rel, acts in cases:
-        g = f(name, e_xi, elapsed, x_rel)
+    # (gain, DCM error [m], it acts). The reach R = 0.155 m from the hip, which lands X(Ts) + e_xi ahead of the
+    # support foot: fwd = X(Ts) - S + R + e_xi = 0.066 m + e_xi. The swing's shortest rest: 0.6 t_min / Ts.
+    cases = (("t_min", 0.1, True), ("knee_min", 0.1, True), ("t_rate", 0.1, True), ("knee_min", 0.03, True),
+             ("t_min", 0.03, False))
+    for name, e_xi, acts in cases:
+        g = f(name, e_xi)
         v = getattr(c0, name)
         jac = np.asarray(jax.jacrev(g)(v))
         fd = (np.asarray(g(v + 1e-6)) - np.asarray(g(v - 1e-6))) / 2e-6
         np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-7, err_msg=name)
         assert (np.max(np.abs(jac)) > 1e-3) == acts, (name, e_xi, jac)
-    # where the shortest swing binds, the rate's target is what lands the foot t_min after the step began:
-    # the swing's gait time left over the real time left
-    s = _update(c0, 0.05, 0.1, 0.06)
+    # where the shortest swing binds, the rate's target runs the rest of the swing as a whole swing of t_min
+    # would run it: Ts / t_min
+    s = _update(c0, 0.1)
     target = 1.0 + float(s.rate_d) * float(c0.t_rate)
-    assert abs(target - (TS - 0.2) / (float(c0.t_min) - 0.1)) < 1e-9, target
+    assert abs(target - TS / float(c0.t_min)) < 1e-9, target
 
 
 def test_a_push_from_the_front_steps_back_and_a_standing_robot_starts_its_step():
@@ -123,7 +121,7 @@ def test_a_push_from_the_front_steps_back_and_a_standing_robot_starts_its_step()
     behind the hip); before the walk, a DCM outside the standing feet runs the clock through the hold (so
     that the rear foot's first step is the recovery step), and inside them leaves it at rate 1."""
     c0 = dataclasses.replace(default_compensator(), footstep=jnp.asarray(1.0), timing=jnp.asarray(1.0))
-    s = _update(c0, -0.03, 0.1, 0.05)
+    s = _update(c0, -0.03)
     assert float(s.delta) < -0.05 and float(s.rate_d) > 0.0
     st = initial_stride(jnp.float64)
     pre = PhaseInfo(jnp.asarray(0), jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(False),
@@ -131,5 +129,5 @@ def test_a_push_from_the_front_steps_back_and_a_standing_robot_starts_its_step()
     reach = kinematics.step_reach(pipeline.default_params().robot, GP.Hz, c0.knee_min)
     polygon = (-0.2, 0.1)
     for xd, moves in ((0.2, False), (1.0, True)):
-        s = recovery.stride_update(c0, st, GP, pre, -0.08, xd, -0.08, 0.0, jnp.asarray(0.9), 1e-3, reach, polygon)
+        s = recovery.stride_update(c0, st, GP, pre, -0.08, xd, -0.08, 0.0, 1e-3, reach, polygon)
         assert (float(s.rate) > 1.0) == moves, xd
