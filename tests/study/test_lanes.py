@@ -6,6 +6,7 @@ import dataclasses
 
 import jax
 import numpy as np
+import pytest
 
 from jaxbiped import engine, metrics
 from jaxbiped.engine import options, segments
@@ -57,12 +58,15 @@ def test_a_walk_in_the_pool_is_bit_identical_to_the_walk_alone(lanes_spec):
     np.testing.assert_array_equal(one.astype(float), ref.astype(float))
 
 
-def test_a_walk_gives_the_same_bits_at_any_chunk_size_and_workload(lanes_spec, monkeypatch):
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_a_walk_gives_the_same_bits_at_any_chunk_size_and_workload(lanes_spec, monkeypatch, dtype):
     """The same sweep in chunks of 12 (a pool of 12 lanes) and of 7 (a pool of 8: ``engine.MIN_ROWS``
     rounding), compile-bound and throughput-bound (engine.THROUGHPUT_LANE_STEPS): every run's outcome, fall
-    time and margins bit for bit the same (XLA's default emitters, docs/performance.md section 7; the suite
-    compiles with the classic emitters, conftest.py)."""
+    time and margins bit for bit the same, in float32 and float64, with the step timing's walks among them
+    (XLA's default emitters, docs/performance.md section 7; the suite compiles with the classic emitters,
+    conftest.py)."""
     monkeypatch.setenv("JAXBIPED_EMITTERS", "mlir")
+    lanes_spec.write_text(lanes_spec.read_text().replace('dtype = "float32"', f'dtype = "{dtype}"'))
     spec = specs.load_spec(lanes_spec)
     cols = specs.point_table(spec)
     all_p = runner.check(spec, cols)
@@ -72,7 +76,7 @@ def test_a_walk_gives_the_same_bits_at_any_chunk_size_and_workload(lanes_spec, m
         spec.chunk_size = chunk
         ev = runner.Evaluator(spec, cols, all_p, progress=False)
         assert ev.throughput is big
-        assert ("lanes", ev.seg_cfg, ev.horizon, metrics.observer, ev.n_dev, big, "float32", "mlir") in segments.PROGRAMS
+        assert ("lanes", ev.seg_cfg, ev.horizon, metrics.observer, ev.n_dev, big, dtype, "mlir") in segments.PROGRAMS
         got = {}
         chunks = [slice(k, min(k + chunk, spec.n_runs)) for k in range(0, spec.n_runs, chunk)]
         ev.run(cols, chunks, lambda k, m: got.update({k: m}))
