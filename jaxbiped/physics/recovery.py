@@ -113,9 +113,12 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
     is held. At a new step the previous delta is folded into shift (``gait.stride_at``).
     - ``c.footstep`` alone: ``capture_offset`` at the nominal touch-down, within [-c.step_back, c.step_fwd].
     - ``c.timing``: ``step_plan`` chooses the time to touch-down T and the offset together, within the reach
-      from the hip predicted at touch-down (``timed_reach``, ``hip_at_touchdown``), the rest of the swing no faster than a whole swing of ``c.t_min``
-      would run it (T >= (Ts - tau) t_min / Ts); the gait's clock rate follows (Ts - tau) / T (the swing's
-      gait time left over the real time wanted, within [1, Ts / t_min]) with the time constant ``c.t_rate``, is held after the lock and returns to 1 in double support. The clock
+      from the hip predicted at touch-down (``timed_reach``, ``hip_at_touchdown``), the rest of the swing no
+      faster than a whole swing of ``c.t_min`` would run it (T >= (Ts - tau) t_min / Ts). The gait's clock
+      rate follows (Ts - tau) / T (the swing's gait time left over the real time wanted, within
+      [1, Ts / t_min]) with the time constant ``c.t_rate`` and is held after the lock. In double support it
+      ends the double support before the hip outruns the rear (support) foot's reach: (T - tau) / t_ds, with
+      t_ds = (x_support + reach - x) / xd, within [1, Ts / t_min] (1 on the nominal walk). The clock
       integrates rate - 1, so every later step inherits the advance. Before the walk (the standing hold and
       the start transition), once the DCM x + xd / omega leaves the standing support ``polygon``, the feet
       cannot hold the robot: the clock runs through what is left of the hold and the start at the rate
@@ -142,8 +145,13 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
     xi = x + xd / omega
     standing = timed & (phase.t_gait < t0) & ((xi > polygon[1]) | (xi < polygon[0]))
     r_start = jnp.clip((t0 - phase.t_gait + gp.t_start) / (0.5 * c.t_min), 1.0, 100.0)
+    # double support: ended before the hip outruns the rear (support) foot's reach
+    in_ds = phase.walking & (phase.support == 0)
+    t_ds = (x_support + reach - x) / jnp.maximum(xd, 1e-3)
+    r_ds = jnp.clip((gp.T - phase.tau) / jnp.maximum(t_ds, 1e-3), 1.0, gp.Ts / c.t_min)
     target = jnp.where(timed & open_, r_law, jnp.where(timed & single & ~before_lock, st.rate,
-                                                        jnp.where(standing, r_start, 1.0)))
+                                                        jnp.where(standing, r_start,
+                                                                  jnp.where(timed & in_ds, r_ds, 1.0))))
     rate_d = (target - st.rate) / c.t_rate
     rate = st.rate + dt * rate_d
     rate = jnp.where(jnp.abs(rate - target) < 1e-5, target, rate)  # the tail of the approach ends on the target

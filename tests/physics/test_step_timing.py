@@ -119,7 +119,8 @@ def test_timing_gains_gradients_match_central_differences():
 def test_a_push_from_the_front_steps_back_and_a_standing_robot_starts_its_step():
     """The law's directions: a DCM error behind the reference moves the landing foot back (within the reach
     behind the hip); before the walk, a DCM outside the standing feet runs the clock through the hold (so
-    that the rear foot's first step is the recovery step), and inside them leaves it at rate 1."""
+    that the rear foot's first step is the recovery step), and inside them leaves it at rate 1; in double
+    support the clock runs faster only when the base would outrun the rear foot's reach."""
     c0 = dataclasses.replace(default_compensator(), footstep=jnp.asarray(1.0), timing=jnp.asarray(1.0))
     s = _update(c0, -0.03)
     assert float(s.delta) < -0.05 and float(s.rate_d) > 0.0
@@ -131,3 +132,13 @@ def test_a_push_from_the_front_steps_back_and_a_standing_robot_starts_its_step()
     for xd, moves in ((0.2, False), (1.0, True)):
         s = recovery.stride_update(c0, st, GP, pre, -0.08, xd, -0.08, 0.0, 1e-3, reach, polygon)
         assert (float(s.rate) > 1.0) == moves, xd
+    # double support: the nominal walk keeps its timing; a base about to outrun the rear foot's reach ends it
+    # sooner, at the rate that leaves the double support's rest to the time it has
+    k = 2.0
+    ds = PhaseInfo(jnp.asarray(0), jnp.asarray(k), jnp.asarray(TS + 0.05), jnp.asarray(0.0), jnp.asarray(True),
+                   jnp.asarray(T0 + k * T + TS + 0.05))
+    st = dataclasses.replace(initial_stride(jnp.float64), k=jnp.asarray(k))
+    x_support = k * float(GP.S)
+    for x, xd, target in ((x_support + 0.03, 0.15, 1.0), (x_support + float(reach) - 0.05, 1.0, 0.15 / 0.05)):
+        s = recovery.stride_update(c0, st, GP, ds, x, xd, x, xd, 1e-3, reach)
+        np.testing.assert_allclose(1.0 + float(s.rate_d) * float(c0.t_rate), target, rtol=1e-9)
