@@ -17,6 +17,8 @@ def add(sub):
     s.add_argument("--out", default="out/simulate", help="output folder (default: out/simulate)")
     s.add_argument("--params", default=None, help="parameter file (TOML [params] of dotted paths, e.g. from "
                                                   "`jaxbiped tune`; set \"comp.kind\" = 1 to switch the compensator on)")
+    s.add_argument("--variant", default=None, help="compensator variant, e.g. quintic, step or step_timing (default: "
+                                                   "as the parameters say, none)")
     s.add_argument("--steps", type=positive("--steps"), default=4, help="walking steps (default 4)")
     s.add_argument("--push-force", type=finite("--push-force"), default=0.0, help="push from behind [N] (default 0)")
     s.add_argument("--push-start", type=finite("--push-start"), default=1.8, help="push start [s]")
@@ -33,7 +35,7 @@ def run(args):
     process.x64("float64" if args.float64 else "float32")
     res = single.run_single(walk_steps=int(args.steps), push_force=args.push_force, push_start=args.push_start,
                             push_duration=args.push_duration, float64=args.float64,
-                            overrides=inputs.params_file(args.params))
+                            overrides=inputs.params_file(args.params), variant=args.variant)
     files = plots.plot_single(res, out)
     if args.gif:
         files.append(plots.write_gif(res, out / "walk.gif"))

@@ -11,7 +11,9 @@ import numpy as np
 
 from jaxbiped import engine, metrics, pipeline
 from jaxbiped.physics import kinematics
+from jaxbiped.errors import SpecError
 from jaxbiped.study import paths, validate
+from jaxbiped.study.variants import VARIANTS, with_variant
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -27,13 +29,14 @@ def _run(cfg, params):
 
 
 def run_single(duration=None, push_force=15.0, push_start=1.8, push_duration=0.2, float64=False, dt=1e-3,
-               record_every=5, walk_steps=4, t_stand=1.0, overrides=None):
+               record_every=5, walk_steps=4, t_stand=1.0, overrides=None, variant=None):
     """Walk ``walk_steps`` steps of the GCIPM gait under the paper's impedance controller and take a push from
     behind at the base centre. By default the run goes on through the stop transition and ``t_stand`` [s] of
     standing still (``duration`` [s] overrides). Returns a dict of numpy arrays (time series; ``stick`` holds
     the stick figure's points, see ``stick_points``, and ``push_point`` the push's application point in W) and
     a ``summary`` dict of scalars. overrides: {dotted path: value} applied first (a parameter file, e.g. tuned
-    compensator gains with ``"comp.kind" = 1``); the push arguments and walk_steps are set after them.
+    compensator gains with ``"comp.kind" = 1``); the push arguments, walk_steps and the compensator variant
+    ``variant`` (a name of ``study.variants.VARIANTS``, or None: as the parameters say) are set after them.
     Raises ``SpecError`` for inconsistent parameters (before compiling). float64 needs jax_enable_x64
     (``engine.require_x64``). The summary's fell, diverged and t_fall are ``jaxbiped.metrics``' (the same
     definition as a sweep's); the run is frozen at its fall or divergence (as in a sweep), and the summary's
@@ -41,6 +44,10 @@ def run_single(duration=None, push_force=15.0, push_start=1.8, push_duration=0.2
     engine.require_x64("float64" if float64 else "float32")
     dtype = jnp.float64 if float64 else jnp.float32
     params = paths.apply_overrides(pipeline.default_params(), overrides or {})
+    if variant is not None:
+        if variant not in VARIANTS:
+            raise SpecError(f"unknown compensator variant {variant!r} (variants: {', '.join(VARIANTS)})")
+        params = dataclasses.replace(params, comp=with_variant(params.comp, variant))
     params = dataclasses.replace(params, walk_steps=jnp.asarray(float(walk_steps)), push=dataclasses.replace(
         params.push, force=jnp.asarray(push_force), start=jnp.asarray(push_start),
         duration=jnp.asarray(push_duration)))

@@ -144,6 +144,7 @@ def test_bad_paths_and_files(tmp_path, capsys):
         (["simulate", "--steps", "0"], "--steps"),
         (["simulate", "--push-force", "nan"], "--push-force"),
         (["simulate", "--push-duration", "-1"], "--push-duration"),
+        (["simulate", "--variant", "leap", "--out", str(tmp_path / "sim0")], "unknown compensator variant"),
         (["sweep", str(good), "--out", str(tmp_path / "c.zarr"), "--coordinator", "127.0.0.1:1"], "--num-processes"),
     ]
     pf = tmp_path / "p.toml"
