@@ -322,14 +322,13 @@ class Compensator:
     kind: () 0 none, 1 the paper's f(d) with a polynomial return, 2 ref. [9]'s method (the base acceleration
       that puts the ZMP back on a boundary near the sole's ends, docs/compensator.md section 6);
     d0: () dead zone [m]; ds: () saturation distance [m]; amax: () saturation acceleration [m/s^2];
-    order: () 3 cubic or 5 quintic return (data: one batch can mix both); t_return: () return time Tr [s];
+    order: () 3 cubic or 5 quintic return (one batch can mix both); t_return: () return time Tr [s];
     trigger: () when the return starts: 0 the ZMP back inside the dead zone (or ref [9]'s boundary), 1 the offset
       at h_max, 2 either, 3 the ZMP or a return started now peaking at h_max (docs/compensator.md section 5);
     h_max: () height limit of the offset [m]; d_boundary: () ref. [9]'s boundary from the sole centre [m];
     a_cancel_max: () bound on ref. [9]'s cancelling acceleration [m/s^2] (singular over the boundary point);
     f_min: () the support foot's vertical force below which its ZMP is not trusted, nothing acts [N];
-    t_enable: () the compensator acts in single support only from this time after the step's start [s] (the
-      load is still moving onto the new support foot, whose ZMP is at its heel by design).
+    t_enable: () the compensator acts in single support from this time after the step's start on [s].
     dcm: () 1: the base's horizontal acceleration from DCM feedback on the ZMP, not Eq. (6)'s x row
       (docs/compensator.md section 9); k_dcm: () its gain [1/s] (the DCM error decays as exp(-k t)).
     footstep: () 1: the next footstep moves to the base's predicted capture point (``step``,
@@ -340,7 +339,8 @@ class Compensator:
       controller's whole-body sensitivity at the previous step (docs/compensator.md section 2).
     timing: () 1: the step's touch-down time and landing point chosen together from the DCM (``step_timing``,
       docs/compensator.md section 13); t_min: () its shortest swing [s]; knee_min: () the knee's margin to
-      full extension that bounds the reach [rad]; t_rate: () the clock rate's time constant [s].
+      full extension that bounds the reach [rad]; t_rate: () the clock rate's time constant [s]; rate_lock: ()
+      the clock's largest rate from the lock to touch-down.
     """
 
     kind: jax.Array
@@ -369,6 +369,7 @@ class Compensator:
     t_min: jax.Array
     knee_min: jax.Array
     t_rate: jax.Array
+    rate_lock: jax.Array
 
 
 def default_compensator(kind="none") -> Compensator:
@@ -381,7 +382,8 @@ def default_compensator(kind="none") -> Compensator:
                        channel=as_float(0.0), dcm=as_float(0.0), k_dcm=as_float(160.0), footstep=as_float(0.0),
                        step_back=as_float(0.05), step_fwd=as_float(0.15), step_dead=as_float(0.01),
                        t_lock=as_float(0.08), t_shift=as_float(0.28), sign_rule=as_float(0.0),
-                       timing=as_float(0.0), t_min=as_float(0.2), knee_min=as_float(0.7), t_rate=as_float(0.02))
+                       timing=as_float(0.0), t_min=as_float(0.2), knee_min=as_float(0.7), t_rate=as_float(0.02),
+                       rate_lock=as_float(2.0))
 
 
 @pytree_dataclass

@@ -116,7 +116,8 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
       from the hip predicted at touch-down (``timed_reach``, ``hip_at_touchdown``), the rest of the swing no
       faster than a whole swing of ``c.t_min`` would run it (T >= (Ts - tau) t_min / Ts). The gait's clock
       rate follows (Ts - tau) / T (the swing's gait time left over the real time wanted, within
-      [1, Ts / t_min]) with the time constant ``c.t_rate`` and is held after the lock. In double support it
+      [1, Ts / t_min]) with the time constant ``c.t_rate``; after the lock it is held, at most ``c.rate_lock``
+      (the base's move onto the moved footstep starts at the lock and runs on the gait's time). In double support it
       ends the double support before the hip outruns the rear (support) foot's reach: (T - tau) / t_ds, with
       t_ds = (x_support + reach - x) / xd, within [1, Ts / t_min] (1 on the nominal walk). The clock
       integrates rate - 1, so every later step inherits the advance. Before the walk (the standing hold and
@@ -149,7 +150,8 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
     in_ds = phase.walking & (phase.support == 0)
     t_ds = (x_support + reach - x) / jnp.maximum(xd, 1e-3)
     r_ds = jnp.clip((gp.T - phase.tau) / jnp.maximum(t_ds, 1e-3), 1.0, gp.Ts / c.t_min)
-    target = jnp.where(timed & open_, r_law, jnp.where(timed & single & ~before_lock, st.rate,
+    target = jnp.where(timed & open_, r_law, jnp.where(timed & single & ~before_lock,
+                                                        jnp.minimum(st.rate, c.rate_lock),
                                                         jnp.where(standing, r_start,
                                                                   jnp.where(timed & in_ds, r_ds, 1.0))))
     rate_d = (target - st.rate) / c.t_rate

@@ -31,7 +31,7 @@ _POSITIVE = ("robot.m_base", "robot.I_base", "robot.m_seg", "robot.I_seg", "robo
              "robot.ankle_height", "robot.sole_length", "robot.gravity", "robot.torque_limit", "ground.k_n",
              "ground.k_t", "ground.p", "gait.S", "gait.T", "gait.Ts", "gait.Hz", "gait.M", "gait.g",
              "push.duration", "push.ramp", "comp.ds", "comp.t_return", "comp.h_max", "comp.d_boundary",
-             "comp.a_cancel_max", "comp.t_min", "comp.t_rate", "imp.M0", "imp.Mu")
+             "comp.a_cancel_max", "comp.t_min", "comp.t_rate", "comp.rate_lock", "imp.M0", "imp.Mu")
 _NONNEG = ("ground.c_n", "ground.c_t", "ground.mu", "push.force", "comp.d0", "comp.amax", "comp.f_min",
            "comp.t_enable", "comp.k_dcm", "comp.step_back", "comp.step_fwd", "comp.step_dead", "comp.t_lock", "comp.t_shift",
            "comp.knee_min", "gait.m", "gait.hf", "imp.B0", "imp.K0", "imp.Bu", "imp.Ku", "walk_steps",
