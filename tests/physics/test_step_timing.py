@@ -100,7 +100,7 @@ def test_timing_gains_gradients_match_central_differences():
 
     # (gain, DCM error [m], it acts). The reach R = 0.155 m from the hip, which lands X(Ts) + e_xi ahead of the
     # support foot: fwd = X(Ts) - S + R + e_xi = 0.066 m + e_xi. The swing's shortest rest: 0.6 t_min / Ts.
-    cases = (("t_min", 0.1, True), ("knee_min", 0.1, True), ("t_rate", 0.1, True), ("knee_min", 0.03, True),
+    cases = (("t_min", 0.15, True), ("knee_min", 0.15, True), ("t_rate", 0.15, True), ("knee_min", 0.03, True),
              ("t_min", 0.03, False))
     for name, e_xi, acts in cases:
         g = f(name, e_xi)
@@ -111,7 +111,7 @@ def test_timing_gains_gradients_match_central_differences():
         assert (np.max(np.abs(jac)) > 1e-3) == acts, (name, e_xi, jac)
     # where the shortest swing binds, the rate's target runs the rest of the swing as a whole swing of t_min
     # would run it: Ts / t_min
-    s = _update(c0, 0.1)
+    s = _update(c0, 0.15)
     target = 1.0 + float(s.rate_d) * float(c0.t_rate)
     assert abs(target - TS / float(c0.t_min)) < 1e-9, target
 
