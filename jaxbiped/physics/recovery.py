@@ -117,8 +117,8 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
       faster than a whole swing of ``c.t_min`` would run it (T >= (Ts - tau) t_min / Ts). The gait's clock
       rate follows (Ts - tau) / T (the swing's gait time left over the real time wanted, within
       [1, Ts / t_min]) with the time constant ``c.t_rate``; after the lock it is held, at most ``c.rate_lock``
-      (the base's move onto the moved footstep starts at the lock and runs on the gait's time). In double support it
-      ends the double support before the hip outruns the rear (support) foot's reach: (T - tau) / t_ds, with
+      (the base's move onto the moved footstep starts at the lock and runs on the gait's time). In double
+      support it ends the double support before the hip outruns the rear (support) foot's reach: (T - tau) / t_ds, with
       t_ds = (x_support + reach - x) / xd, within [1, Ts / t_min] (1 on the nominal walk). The clock
       integrates rate - 1, so every later step inherits the advance. Before the walk (the standing hold and
       the start transition), once the DCM x + xd / omega leaves the standing support ``polygon``, the feet
@@ -139,7 +139,8 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
     t_td, off_timed = step_plan(c, omega, e_xi, t_left, t_left * c.t_min / gp.Ts, back, fwd)
     off = jnp.where(timed, off_timed, capture_offset(c, omega, e_xi, t_left))
     delta = jnp.where(open_, off, delta)
-    # the clock's rate: the law's while open, held from the lock to touch-down, 1 otherwise
+    # the clock's rate: the law's while open; held (at most rate_lock) from the lock to touch-down; the
+    # standing start's; the double support's reach rule; 1 otherwise
     r_law = jnp.clip(t_left / jnp.maximum(t_td, 1e-3), 1.0, gp.Ts / c.t_min)
     # standing: the DCM outside the feet starts the walk now (the rest of the hold and the start at once)
     t0 = gp.t_hold + gp.t_start

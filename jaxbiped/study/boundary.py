@@ -319,7 +319,7 @@ class Journal:
 
 # The reach of the N-step bounds drawn beside the critical push (``lip_bound``): the capture step's
 # (comp.step_fwd's default); their swing is the step timing's shortest, comp.t_min (docs/compensator.md
-# section 12, measured on this robot within its torque limits)
+# section 13, measured on this robot within its torque limits)
 LIP_REACH_M = 0.15
 
 
