@@ -381,7 +381,7 @@ def default_compensator(kind="none") -> Compensator:
                        a_cancel_max=as_float(10.0), f_min=as_float(20.0), t_enable=as_float(0.05),
                        channel=as_float(0.0), dcm=as_float(0.0), k_dcm=as_float(160.0), footstep=as_float(0.0),
                        step_back=as_float(0.05), step_fwd=as_float(0.15), step_dead=as_float(0.01),
-                       t_lock=as_float(0.08), t_shift=as_float(0.28), sign_rule=as_float(0.0),
+                       t_lock=as_float(0.08), t_shift=as_float(0.5), sign_rule=as_float(0.0),
                        timing=as_float(0.0), t_min=as_float(0.2), knee_min=as_float(0.7), t_rate=as_float(0.02),
                        rate_lock=as_float(2.0))
 

@@ -142,3 +142,20 @@ def test_a_push_from_the_front_steps_back_and_a_standing_robot_starts_its_step()
     for x, xd, target in ((x_support + 0.03, 0.15, 1.0), (x_support + float(reach) - 0.05, 1.0, 0.15 / 0.05)):
         s = recovery.stride_update(c0, st, GP, ds, x, xd, x, xd, 1e-3, reach)
         np.testing.assert_allclose(1.0 + float(s.rate_d) * float(c0.t_rate), target, rtol=1e-9)
+
+
+def test_a_push_from_the_front_that_fells_none_is_survived_by_stepping_back():
+    """A 50 N push from the front for 0.2 s at phase 0.15 of the cycle (early in step 2's single support)
+    fells the walk without the step timing (none's critical push there is about 40 N,
+    docs/results.md section 3); step_timing lands the swing foot behind its plan, behind the support foot,
+    and walks on through the stop (docs/compensator.md section 13)."""
+    from jaxbiped.study.single import run_single
+    kw = dict(push_force=50.0, push_start=3.5, walk_steps=4, float64=False, overrides={"push.angle": np.pi})
+    none = run_single(variant="none", **kw)
+    timed = run_single(variant="step_timing", **kw)
+    assert none["summary"]["fell"] == 1.0
+    assert timed["summary"]["fell"] == 0.0 and timed["summary"]["diverged"] == 0.0
+    # the swing (left) foot of step 2 lands behind the right (support) foot at 0.2 m, not 0.1 m ahead of it
+    t, left = timed["t"], timed["feet"][:, 0, 0]
+    landed = left[(t > 3.9) & (t < 4.1)]
+    assert float(landed.min()) < 0.2 - 0.1, float(landed.min())
