@@ -381,9 +381,8 @@ def default_compensator(kind="none") -> Compensator:
                        a_cancel_max=as_float(10.0), f_min=as_float(20.0), t_enable=as_float(0.05),
                        channel=as_float(0.0), dcm=as_float(0.0), k_dcm=as_float(160.0), footstep=as_float(0.0),
                        step_back=as_float(0.05), step_fwd=as_float(0.15), step_dead=as_float(0.01),
-                       t_lock=as_float(0.08), t_shift=as_float(0.5), sign_rule=as_float(0.0),
-                       timing=as_float(0.0), t_min=as_float(0.2), knee_min=as_float(0.7), t_rate=as_float(0.02),
-                       rate_lock=as_float(2.0))
+                       t_lock=as_float(0.08), t_shift=as_float(0.5), sign_rule=as_float(0.0), timing=as_float(0.0),
+                       t_min=as_float(0.2), knee_min=as_float(0.7), t_rate=as_float(0.02), rate_lock=as_float(2.0))
 
 
 @pytree_dataclass
@@ -395,7 +394,7 @@ class Stride:
     footsteps are fixed); prev: the previous step's delta (where the swing foot lifted off, relative to its
     plan); k: () the step index delta belongs to (-1 before the walk); the step timing's clock (docs/compensator.md
     section 13): clock, the gait's time less the real time [s]; rate, its rate (1 nominally) and rate_d, the
-    rate's [1/s]."""
+    rate's [1/s]; extra: () steps added to ``walk_steps`` while the last one cannot capture the DCM."""
 
     shift: jax.Array
     delta: jax.Array
@@ -404,6 +403,7 @@ class Stride:
     clock: jax.Array
     rate: jax.Array
     rate_d: jax.Array
+    extra: jax.Array
 
 
 @pytree_dataclass
@@ -427,7 +427,7 @@ class CompState:
 
 def initial_stride(dtype) -> Stride:
     z = jnp.zeros((), dtype)
-    return Stride(z, z, z, z - 1.0, z, z + 1.0, z)  # before the walk, on the nominal timing
+    return Stride(z, z, z, z - 1.0, z, z + 1.0, z, z)  # before the walk, on the nominal timing, no step added
 
 
 def initial_comp_state(dtype) -> CompState:

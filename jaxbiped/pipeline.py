@@ -152,7 +152,7 @@ def _control(cfg, p, s, legs, blk, feet, ground, trailing):
             half = 0.5 * p.robot.sole_length  # the feet's references are their soles' centres
             polygon = (jnp.minimum(ref.left.x, ref.right.x) - half, jnp.maximum(ref.left.x, ref.right.x) + half)
             stride = stage(recovery.stride_update(p.comp, s.comp.stride, p.gait, ref.phase, s.q[0], s.qd[0],
-                                                  ref.base_x, ref.base_xd, cfg.dt, reach, polygon))
+                                                  ref.base_x, ref.base_xd, cfg.dt, reach, polygon, p.walk_steps))
             cs = dataclasses.replace(cs, stride=stride)
     with jax.named_scope("controller"):  # 3. the impedance controller's torques (Sec. 3)
         ctl = controller.control(cfg.controller, cfg.dt, p, s, feet, blk, ground.wrench, cs, ref, d, ss, trailing,

@@ -439,7 +439,8 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     # Support switching at the schedule, confirmed by contact: the new support foot must carry f_confirm.
     mid_shift = cs.stride.shift + 0.5 * cs.stride.delta  # the last two footprints' midpoint, in the stop
     t_g = ref.phase.t_gait  # the gait's time (the step timing's clock, docs/compensator.md section 13)
-    sched = scheduled_support(gp, t_g, params.walk_steps, p_ref, mid_shift)
+    n_walk = gait.walk_length(params.walk_steps, state.comp.stride, t_g.dtype)  # with the steps it added
+    sched = scheduled_support(gp, t_g, n_walk, p_ref, mid_shift)
     fz_new = jnp.where(sched > 0.5, wrench[1][1], wrench[0][1])
     support = jnp.where(fz_new > params.imp.f_confirm, sched, state.support)
     base_ref, foot_ref = offset_references(params.comp.channel, ref, cs, state.support < 0.5)
@@ -451,14 +452,14 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     # The last step's double support leads into the stop, not into another step: its landing foot presses
     # like in the transitions (max(w_t, lever share), = w_t there since the GCIPM's DS ZMP sits on the support
     # foot) instead of taking f_transfer of the weight by the end of DS (docs/controller.md section 5).
-    last_ds = in_ds & (ref.phase.step_index >= params.walk_steps - 1.0)
+    last_ds = in_ds & (ref.phase.step_index >= n_walk - 1.0)
     # In the stop, once the front foot is constrained, the rear foot presses with its lever share alone (no w_t
     # floor): the stop quintic's reference ZMP overshoots to ~3 cm behind the front toe (x - xdd/omega^2, the
     # base decelerating), and w_t = 30 N on the rear foot would put the front foot's ZMP ~2 cm beyond its toe
     # (measured: it tipped 0.17 rad). Standing at rest over the front foot the share is 0: the rear foot rests
     # on the ground, unloaded.
-    stopping = t_g >= gp.t_hold + gp.t_start + params.walk_steps * gp.T
-    stop_front = stopping & (support == scheduled_support(gp, t_g, params.walk_steps))
+    stopping = t_g >= gp.t_hold + gp.t_start + n_walk * gp.T
+    stop_front = stopping & (support == scheduled_support(gp, t_g, n_walk))
     # Both feet held in double support (imp.hold_both; docs/controller.md section 11)
     weight = robot.total_mass * robot.gravity
     fz_u = jnp.where(right, wrench[0][1], wrench[1][1])

@@ -159,6 +159,13 @@ def stride_at(st: Stride, k):
             jnp.where(new, st.delta, st.prev))
 
 
+def walk_length(n_steps, stride: Stride | None = None, dtype=None):
+    """The walk's number of steps: the planned ``n_steps`` plus the steps the step timing added while the last
+    one could not capture the DCM (``stride.extra``, docs/compensator.md section 13; none without a stride)."""
+    n = jnp.asarray(n_steps, dtype=dtype)
+    return n if stride is None else n + stride.extra.astype(n.dtype)
+
+
 def warp(v, a, rate, rate_d):
     """A velocity v and acceleration a along the gait's time, seen in real time when the gait's clock runs at
     ``rate`` (d t_gait / dt) changing at ``rate_d`` [1/s]: (v rate, a rate^2 + v rate_d)."""
@@ -245,7 +252,8 @@ def walk_reference(gp: GaitParams, t, n_steps, stride: Stride | None = None, t_l
     Base position, velocity and acceleration are continuous at the transition ends; within the walk position and
     velocity are continuous (the acceleration jumps with F at Ts and at step changes, as in the model).
 
-    stride: the footsteps' adjustment (``Stride``; None: the planned footsteps), t_lock [s]: when the
+    stride: the footsteps' adjustment (``Stride``; None: the planned footsteps; its ``extra`` steps lengthen
+    the walk, ``walk_length``), t_lock [s]: when the
     adjustment is fixed before touch-down, t_shift [s]: how long the base's path takes to follow it
     (docs/gait.md section 6). The support foot and everything after it lie ``shift`` ahead of the plan; the
     swing foot leaves from where it stood (``prev`` behind its plan) and lands ``delta`` beyond it, blended
@@ -262,7 +270,7 @@ def walk_reference(gp: GaitParams, t, n_steps, stride: Stride | None = None, t_l
     t = jnp.asarray(t, dtype=jnp.result_type(gp.T))  # the gait's dtype (a float64 t must not promote a float32 run)
     if stride is not None:
         t = t + stride.clock
-    n = jnp.asarray(n_steps, dtype=t.dtype)
+    n = walk_length(n_steps, stride, t.dtype)
     t0 = gp.t_hold + gp.t_start
     t_end = t0 + n * gp.T
     before, after = t < t0, t >= t_end

@@ -99,12 +99,13 @@ def timed_reach(x_hip, x_land, reach):
 
 
 def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_ref, xd_ref, dt=0.0, reach=0.0,
-                  polygon=(-jnp.inf, jnp.inf)) -> Stride:
+                  polygon=(-jnp.inf, jnp.inf), n_steps=jnp.inf) -> Stride:
     """One step of the footsteps' adjustment (docs/gait.md section 6) and of the step timing
     (docs/compensator.md sections 12-13). phase: the gait's ``PhaseInfo``; x, xd: () the base's x [m] and
     xd [m/s]; x_ref, xd_ref: its reference (the gait's ``WalkRef``, at the clock's rate); dt: () the time
     step [s]; reach: () how far from the hip the landing foot can land [m]
-    (``kinematics.step_reach``); polygon: () (lo, hi) the standing support's extent [m] (both soles).
+    (``kinematics.step_reach``); polygon: () (lo, hi) the standing support's extent [m] (both soles);
+    n_steps: () the walk's planned number of steps (``Params.walk_steps``).
 
     The DCM error is the base's against the orbit at the gait's time, e = (x - x_ref) + (xd - xd_ref / rate) /
     omega. With ``c.footstep`` or ``c.timing`` on, while the current step is in single support after
@@ -124,7 +125,10 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
       the start transition), once the DCM x + xd / omega leaves the standing support ``polygon``, the feet
       cannot hold the robot: the clock runs through what is left of the hold and the start at the rate
       (left + t_start) / (t_min / 2), so that they end within about t_min / 2 and the rear foot's first step
-      becomes the recovery step, timed and placed by the law like any other."""
+      becomes the recovery step, timed and placed by the law like any other. When the law's landing foot is
+      held at its reach in the walk's last step (the DCM error predicted at touch-down beyond the reach by more
+      than step_dead), one more step is added (``extra``; ``gait.walk_length``): the walk goes on until a step
+      can capture the DCM, and then stops."""
     k = phase.step_index
     shift, delta, prev = stride_at(st, k)
     omega = lip_omega(gp)
@@ -137,6 +141,11 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
     x_support = k * gp.S + shift
     back, fwd = timed_reach(hip_at_touchdown(gp, x_support, x, x_ref), x_support + gp.S, reach)
     t_td, off_timed = step_plan(c, omega, e_xi, t_left, t_left * c.t_min / gp.Ts, back, fwd)
+    # the last step cannot capture: the error predicted at touch-down lies beyond the reach; add a step
+    e_td = e_xi * el.exponential(omega * jnp.maximum(t_td, 0.0))
+    short = jnp.abs(e_td) - c.step_dead > jnp.where(e_xi >= 0.0, fwd, back) + 1e-3
+    last = k >= n_steps + st.extra - 1.0
+    extra = jnp.where(timed & open_ & last & short, jnp.maximum(st.extra, k + 2.0 - n_steps), st.extra)
     off = jnp.where(timed, off_timed, capture_offset(c, omega, e_xi, t_left))
     delta = jnp.where(open_, off, delta)
     # the clock's rate: the law's while open; held (at most rate_lock) from the lock to touch-down; the
@@ -159,4 +168,4 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
     rate = st.rate + dt * rate_d
     rate = jnp.where(jnp.abs(rate - target) < 1e-5, target, rate)  # the tail of the approach ends on the target
     clock = st.clock + dt * (rate - 1.0)
-    return Stride(shift, delta, prev, jnp.where(phase.walking, k, st.k), clock, rate, rate_d)
+    return Stride(shift, delta, prev, jnp.where(phase.walking, k, st.k), clock, rate, rate_d, extra)

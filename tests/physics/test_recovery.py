@@ -103,7 +103,7 @@ _wr = jax.jit(jax.vmap(gait.walk_reference, in_axes=(None, 0, None, 0, None, Non
 def _stride(shift, delta, prev, k):
     """A footstep adjustment on the nominal timing (clock 0, rate 1)."""
     z = jnp.zeros_like(jnp.asarray(shift) + jnp.asarray(k))
-    return Stride(shift + z, delta + z, prev + z, k + z, z, z + 1.0, z)
+    return Stride(shift + z, delta + z, prev + z, k + z, z, z + 1.0, z, z)
 
 
 def _refs(t, stride, t_lock, t_shift):

@@ -47,7 +47,7 @@ def test_the_references_stay_continuous_when_the_clock_speeds_up():
     clock, rate, rate_d = _clock(t, T0 + k * T + 0.1, 2.5, 0.04, 0.15)
     n = len(t)
     z = np.zeros(n)
-    st = Stride(*(jnp.asarray(v) for v in (z, z, z, z - 1.0, clock, rate, rate_d)))
+    st = Stride(*(jnp.asarray(v) for v in (z, z, z, z - 1.0, clock, rate, rate_d, z)))
     ref = jax.tree_util.tree_map(np.asarray, _wr(GP, jnp.asarray(t), 6.0, st, 0.08, 0.28))
     # touch-down: the single support ends when the gait's time reaches it
     ss = ref.phase.support > 0
@@ -159,3 +159,32 @@ def test_a_push_from_the_front_that_fells_none_is_survived_by_stepping_back():
     t, left = timed["t"], timed["feet"][:, 0, 0]
     landed = left[(t > 3.9) & (t < 4.1)]
     assert float(landed.min()) < 0.2 - 0.1, float(landed.min())
+
+
+def test_the_walk_gains_a_step_while_its_last_one_cannot_capture():
+    """In the walk's last step (k = walk_steps - 1), a DCM error whose prediction at touch-down lies beyond the
+    landing foot's reach adds one step (``Stride.extra``), once; a small error, or the same error in an earlier
+    step, adds none. The walk with the added step is the walk planned one step longer
+    (docs/compensator.md section 13)."""
+    c0 = dataclasses.replace(default_compensator(), footstep=jnp.asarray(1.0), timing=jnp.asarray(1.0))
+    n = 4.0
+    reach = kinematics.step_reach(pipeline.default_params().robot, GP.Hz, c0.knee_min)
+
+    def update(e_xi, k, st=None):
+        st = dataclasses.replace(initial_stride(jnp.float64), k=jnp.asarray(k)) if st is None else st
+        x = k * float(GP.S)
+        phase = PhaseInfo(jnp.asarray(1), jnp.asarray(k), jnp.asarray(0.2), jnp.asarray(0.0), jnp.asarray(True),
+                          jnp.asarray(T0 + k * T + 0.2))
+        return recovery.stride_update(c0, st, GP, phase, x, 0.0, x - e_xi, 0.0, 1e-3, reach, n_steps=n)
+
+    assert float(update(0.15, n - 1.0).extra) == 1.0
+    assert float(update(0.15, n - 1.0, update(0.15, n - 1.0)).extra) == 1.0  # latched, not counted per step
+    assert float(update(0.005, n - 1.0).extra) == 0.0
+    assert float(update(0.15, n - 2.0).extra) == 0.0
+    # the walk with one added step is the walk planned with n + 1 steps, through its stop
+    t = np.linspace(T0 + (n - 1.0) * T, T0 + (n + 1.0) * T + float(GP.t_stop) + 0.5, 200)
+    st = initial_stride(jnp.float64)
+    added = jax.vmap(lambda tt: gait.walk_reference(GP, tt, n, dataclasses.replace(st, extra=jnp.asarray(1.0))))(t)
+    longer = jax.vmap(lambda tt: gait.walk_reference(GP, tt, n + 1.0, st))(t)
+    for a, b in zip(jax.tree_util.tree_leaves(added), jax.tree_util.tree_leaves(longer)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
