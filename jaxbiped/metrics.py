@@ -133,6 +133,21 @@ def fall_test(params, out, scale=1.0):
     return fell & ~diverged, diverged
 
 
+def fall_margin(params, out):
+    """() how far one step's output is from ``fall_test``'s fall, dimensionless: the least of
+    1 - |z - Hz| / FALL_DZ, 1 - |pitch| / FALL_PITCH and 1 - |sole angle| / FALL_TILT over the loaded soles
+    (``loaded``). Negative exactly where ``fall_test`` says fell (for a finite state, angles within pi);
+    continuous in the state except where a sole tilted beyond FALL_TILT becomes loaded. The critical push's
+    gradient is taken on it (docs/metrics.md section 11)."""
+    q = out.q
+    m_z = 1.0 - jnp.abs(q[1] - params.gait.Hz) / FALL_DZ
+    m_pitch = 1.0 - jnp.abs(q[2]) / FALL_PITCH
+    m_sole = jnp.where(loaded(out.fz, params.robot), 1.0 - jnp.abs(out.sole_angle) / FALL_TILT, 1.0)
+    # the two soles' minimum written out: jnp.min's forward-mode rule, vmapped, gave NaN tangents when XLA
+    # compiled without optimizations (as the test suite does), though not with them
+    return jnp.minimum(jnp.minimum(m_z, m_pitch), jnp.minimum(m_sole[..., 0], m_sole[..., 1]))
+
+
 def gate_deviation(out):
     """|d| [m], the support foot's ZMP deviation the compensator reads, inside its single-support gate (0
     outside): a compensator acts only where this exceeds its dead zone."""

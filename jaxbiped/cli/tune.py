@@ -12,6 +12,7 @@ from jaxbiped.cli.args import out_dir, positive
 from jaxbiped.errors import UsageError
 from jaxbiped.plots import tuning
 from jaxbiped.study import tune
+from jaxbiped.study.tune import f50
 
 
 def add(sub):
@@ -33,6 +34,12 @@ def add(sub):
                    help="gradient of every tuned gain: ad = forward-mode automatic differentiation through the "
                         "rollout, fd = central differences of the objective (h_max is always fd: its automatic "
                         "gradient is 0); default: the spec's")
+    s.add_argument("--method", choices=("gradient", "cmaes"), default="gradient",
+                   help="for a critical-push spec ([objective] kind = \"f50\"): gradient = Adam on the smoothed "
+                        "F50 (default), cmaes = CMA-ES on the same objective and walk budget")
+    s.add_argument("--walks", type=positive("--walks"), default=None,
+                   help="with --method cmaes: the walk budget (default: the spec's objective.cmaes_walks, or "
+                        "three times the gradient method's)")
 
 
 def run(args):
@@ -45,11 +52,17 @@ def run(args):
         raise UsageError(f"--iterations must be a whole number >= 1, got {args.iterations}")
     inputs.check_kind(args.spec, "tune")
     spec = tune.load_tune_spec(args.spec)
+    if spec.critical is None and (args.method != "gradient" or args.walks is not None):
+        raise UsageError(f"--method and --walks apply to critical-push specs ([objective] kind = \"f50\"); "
+                         f"{args.spec} tunes the surrogate objective")
     process.x64(spec.dtype)
     out = out_dir(args.out)
 
     def log(m):
         print(m, file=sys.stderr, flush=True)
+
+    if spec.critical is not None:
+        return _run_f50(args, spec, out, log)
 
     tuned = tune.optimize(spec, out, iterations=None if args.iterations is None else int(args.iterations),
                           learning_rate=args.lr, optimizer=args.optimizer, grad=args.grad, log=log)
@@ -64,5 +77,17 @@ def run(args):
                                            train=ev.train_points)
         tune.log_evaluation(ev.doc, log)
     log(f"done in {time.time() - tuned.t0:.1f} s")
+    for f in files.values():
+        print(f"wrote {f}")
+
+
+def _run_f50(args, spec, out, log):
+    """The critical-push tuning (``jaxbiped.study.tune.f50.run``) and its figure f50.png."""
+    t0 = time.time()
+    doc, files = f50.run(spec, out, method=args.method,
+                         iterations=None if args.iterations is None else int(args.iterations),
+                         learning_rate=args.lr, budget=None if args.walks is None else int(args.walks), log=log)
+    files["figure"] = tuning.plot_f50(doc, out / "f50.png")
+    log(f"done in {time.time() - t0:.1f} s")
     for f in files.values():
         print(f"wrote {f}")

@@ -69,3 +69,38 @@ def plot_compare(ds_a, ds_b, path, labels=("default gains", "tuned gains"), trai
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def plot_f50(doc, path):
+    """``f50.png`` of a critical-push tuning (``evaluation.json``'s document): the held-out F50 against push
+    phase with the default and the tuned gains (the band: the members' critical forces, lowest to highest),
+    and the training objective against the walks simulated."""
+    h = doc["heldout"]
+    ph = np.asarray(h["phases"])
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4))
+    ax = axs[0]
+    for key, label, c in (("default", "default gains", "tab:blue"), ("tuned", "tuned gains", "tab:red")):
+        f = np.asarray(h[f"{key}_f50_N"])
+        m = np.asarray(h[f"{key}_members_N"])
+        ax.fill_between(ph, m.min(1), m.max(1), color=c, alpha=0.15, lw=0)
+        ax.plot(ph, f, "o-", color=c, label=f"{label}: mean {f.mean():.1f} N")
+    ax.set_xlabel("push phase in the gait cycle (held-out phases)")
+    ax.set_ylabel("critical push F50 [N] (band: the members')")
+    ax.set_title(f"held-out: gain {h['mean_gain_N']:+.2f} N [{h['ci_N'][0]:+.2f}, {h['ci_N'][1]:+.2f}], "
+                 f"p = {h['p']:.2g}, worst phase {h['worst_phase_gain_N']:+.2f} N", fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax = axs[1]
+    tr = doc["train"]
+    ax.plot(tr["history_walks"], tr["history_J_N"], ".-", color="k", label="objective at the iterate")
+    ax.plot(tr["history_walks"], np.maximum.accumulate(tr["history_J_N"]), "-", color="tab:red", alpha=0.6,
+            label="best so far")
+    ax.set_xlabel("walks simulated")
+    ax.set_ylabel(f"training objective ({doc['objective']['aggregate']} F50) [N]")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.suptitle(f"jaxbiped tune {doc['spec']}: {doc['method']}, {doc['walks']} walks")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -24,11 +24,12 @@ from jaxbiped.study import spec as sweep_specs
 from jaxbiped.study import validate
 from jaxbiped.study.validate import number
 
-# the tunable gains, by the strategy that uses them (docs/compensator.md sections 5, 9 and 10)
+# the tunable gains, by the strategy that uses them (docs/compensator.md sections 5, 9, 10 and 13)
 PAPER_GAINS = ("comp.d0", "comp.ds", "comp.amax", "comp.t_return", "comp.h_max")
 DCM_GAINS = ("comp.k_dcm",)
 STEP_GAINS = ("comp.step_fwd", "comp.step_back", "comp.step_dead", "comp.t_lock", "comp.t_shift")
-TUNABLE = PAPER_GAINS + DCM_GAINS + STEP_GAINS
+TIMING_GAINS = ("comp.t_min", "comp.knee_min", "comp.t_rate", "comp.rate_lock")  # docs/compensator.md section 13
+TUNABLE = PAPER_GAINS + DCM_GAINS + STEP_GAINS + TIMING_GAINS
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief", "lion")  # optax names
 TERMS = ("zmp", "tilt", "rise")
 
@@ -69,6 +70,38 @@ class Objective:
     freeze_factor: float = 1.0
 
 
+@dataclasses.dataclass(frozen=True)
+class PushSet:
+    """The runs of a critical-push objective: push ``phases`` (of the gait cycle from ``cycle_step``), each
+    with ``members`` runs whose phase is jittered within +-cell/2 by draws seeded with ``seed``."""
+
+    phases: tuple
+    members: int
+    seed: int
+    cell: float
+
+
+@dataclasses.dataclass(frozen=True)
+class CriticalObjective:
+    """The critical-push objective (``[objective] kind = "f50"``, docs/metrics.md section 11): maximize the
+    ensemble's F50 [N] over the training phases, bisected over ``range`` [N] to ``tolerance`` [N], aggregated
+    by the mean or a soft minimum exp-weighted with ``softmin_scale`` [N]; the gradient method's Gaussian
+    smoothing (``smoothing`` in z, ``directions`` antithetic pairs per estimate) and CMA-ES's start step
+    ``cmaes_sigma`` (in z) and walk budget ``cmaes_walks`` (0: three times the gradient method's)."""
+
+    train: PushSet
+    heldout: PushSet
+    lo: float = 30.0
+    hi: float = 130.0
+    tolerance: float = 0.1
+    aggregate: str = "mean"
+    softmin_scale: float = 5.0
+    smoothing: float = 0.15
+    directions: int = 4
+    cmaes_sigma: float = 0.5
+    cmaes_walks: int = 0
+
+
 @dataclasses.dataclass
 class TuneSpec:
     """A parsed, validated tuning spec (``load_tune_spec``); times in seconds, gradients and clips in the
@@ -95,6 +128,7 @@ class TuneSpec:
     heldout: dict  # same
     heldout_duration: float  # [s] length of each held-out walk
     text: str  # the file's text (metadata of the held-out sweeps)
+    critical: CriticalObjective | None = None  # [objective] kind = "f50": the critical push (train, heldout unused)
 
     @property
     def n_window(self):
@@ -180,13 +214,22 @@ def parse_tune_spec(d, text="") -> TuneSpec:
     params = _tuned_params(_table(d, "params"), base)
     for group, on, what in ((PAPER_GAINS, float(base.comp.kind) == 1.0, '"comp.kind" = "paper"'),
                             (DCM_GAINS, float(base.comp.dcm) == 1.0, '"comp.dcm" = 1'),
-                            (STEP_GAINS, float(base.comp.footstep) == 1.0, '"comp.footstep" = 1')):
+                            (STEP_GAINS, float(base.comp.footstep) == 1.0, '"comp.footstep" = 1'),
+                            (TIMING_GAINS, float(base.comp.timing) == 1.0, '"comp.timing" = 1')):
         tuned = [p.path for p in params if p.path in group]
         if tuned and not on:
             raise SpecError(f"defaults: {tuned[0]} is tuned but its strategy is off: set {what} in [defaults]")
-    objective = _objective(_table(d, "objective"))
-    train = _axes(_table(d, "train"), "train")
-    heldout = _axes(_table(d, "heldout"), "heldout")
+    ob = _table(d, "objective")
+    critical = None
+    if ob.get("kind", "surrogate") not in ("surrogate", "f50"):
+        raise SpecError(f"objective.kind must be 'surrogate' or 'f50', got {ob['kind']!r}")
+    if ob.get("kind") == "f50":
+        critical = _critical(ob, _table(d, "train"), _table(d, "heldout"))
+        objective, train, heldout = Objective(), {"push.force": [1.0]}, {"push.force": [1.0]}
+    else:
+        objective = _objective({k: v for k, v in ob.items() if k != "kind"})
+        train = _axes(_table(d, "train"), "train")
+        heldout = _axes(_table(d, "heldout"), "heldout")
     spec = TuneSpec(
         name=tu.get("name", "tune"), description=tu.get("description", ""), dtype=dtype, dt=dt,
         cycle_step=float(number("tune.cycle_step", tu.get("cycle_step", 2), integer=True)), lead=lead, window=window,
@@ -196,7 +239,8 @@ def parse_tune_spec(d, text="") -> TuneSpec:
         clip_run=number("tune.clip_run", tu.get("clip_run", 1.0), positive=True),
         fd_step=number("tune.fd_step", tu.get("fd_step", 0.25), positive=True),
         defaults=defaults, params=params, objective=objective, train=train, heldout=heldout,
-        heldout_duration=number("tune.heldout_duration", tu.get("heldout_duration", 6.4), positive=True), text=text)
+        heldout_duration=number("tune.heldout_duration", tu.get("heldout_duration", 6.4), positive=True), text=text,
+        critical=critical)
     if lead <= 0.5 * float(base.push.ramp):
         raise SpecError(f"tune.lead {lead:g} s must exceed half the push's ramp ({0.5 * float(base.push.ramp):g} s)")
     return spec
@@ -235,6 +279,51 @@ def _tuned_params(raw, base):
             raise SpecError(f"params.{k}.grad must be 'ad' or 'fd', got {g!r}")
         params.append(TunedParam(k, lo, hi, float(init), g, gap))
     return tuple(params)
+
+
+def _push_set(t, where):
+    """A critical-push objective's [train] or [heldout] table as a ``PushSet``."""
+    _check_fields(t, {"phases", "members", "seed", "cell"}, where)
+    ph = t.get("phases")
+    if isinstance(ph, dict) and set(ph) == {"linspace"} and isinstance(ph["linspace"], list) and len(ph["linspace"]) == 3:
+        a = ph["linspace"]
+        ph = list(np.linspace(number(f"{where}.phases", a[0]), number(f"{where}.phases", a[1]),
+                              int(number(f"{where}.phases", a[2], positive=True, integer=True))))
+    if not isinstance(ph, list) or not ph:
+        raise SpecError(f"{where}.phases must be a non-empty list of push phases or {{linspace = [a, b, n]}}, got {ph!r}")
+    ph = tuple(float(number(f"{where}.phases", x)) for x in ph)
+    if not all(0.0 <= x < 1.0 for x in ph):
+        raise SpecError(f"{where}.phases must lie in [0, 1) (a fraction of the gait cycle), got {ph!r}")
+    members = int(number(f"{where}.members", t.get("members", 4), positive=True, integer=True))
+    validate.check_size((len(ph), members), what=f"[{where}] phases x members")
+    return PushSet(ph, members, int(number(f"{where}.seed", t.get("seed", 0), integer=True)),
+                   float(number(f"{where}.cell", t.get("cell", 1.0 / 30.0), positive=True)))
+
+
+def _critical(ob, train, heldout):
+    """The [objective] table of ``kind = "f50"`` and its [train] / [heldout] push sets, checked."""
+    fields = {f.name for f in dataclasses.fields(CriticalObjective)} - {"train", "heldout", "lo", "hi"}
+    _check_fields(ob, fields | {"kind", "range"}, "objective")
+    r = ob.get("range", [30.0, 130.0])
+    if not (isinstance(r, list) and len(r) == 2):
+        raise SpecError(f"objective.range must be [lo, hi] push forces [N], got {r!r}")
+    lo, hi = (float(number("objective.range", x)) for x in r)
+    if not 0.0 <= lo < hi:
+        raise SpecError(f"objective.range must satisfy 0 <= lo < hi, got {r!r}")
+    kw = {}
+    for k in ("tolerance", "softmin_scale", "smoothing", "cmaes_sigma"):
+        if k in ob:
+            kw[k] = float(number(f"objective.{k}", ob[k], positive=True))
+    for k in ("directions", "cmaes_walks"):
+        if k in ob:
+            kw[k] = int(number(f"objective.{k}", ob[k], positive=k == "directions", integer=True))
+    agg = ob.get("aggregate", "mean")
+    if agg not in ("mean", "softmin"):
+        raise SpecError(f"objective.aggregate must be 'mean' or 'softmin', got {agg!r}")
+    tr, ho = _push_set(train, "train"), _push_set({"seed": 1, **heldout}, "heldout")
+    if tr.seed == ho.seed:
+        raise SpecError("heldout.seed must differ from train.seed (the held-out members are new draws)")
+    return CriticalObjective(tr, ho, lo, hi, aggregate=agg, **kw)
 
 
 def _objective(ob):
