@@ -33,11 +33,7 @@ def plot_objective(hist, summary, path):
     ax.set_ylabel("gain / start value")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.suptitle(f"jaxbiped tune {summary['name']}: {summary['optimizer']}, lr {summary['learning_rate']:g}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path, f"jaxbiped tune {summary['name']}: {summary['optimizer']}, lr {summary['learning_rate']:g}")
 
 
 def plot_compare(ds_a, ds_b, path, labels=("default gains", "tuned gains"), train=None):
@@ -99,7 +95,40 @@ def plot_f50(doc, path):
     ax.set_ylabel(f"training objective ({doc['objective']['aggregate']} F50) [N]")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.suptitle(f"jaxbiped tune {doc['spec']}: {doc['method']}, {doc['walks']} walks")
+    return _save(fig, path, f"jaxbiped tune {doc['spec']}: {doc['method']}, {doc['walks']} walks")
+
+
+def plot_f50_methods(docs, path):
+    """Critical-push tunings side by side (``evaluation.json`` documents of the same spec, e.g. the gradient
+    method and CMA-ES): the held-out F50 against phase, the defaults and each method's tuned gains, and each
+    method's best training objective against the walks simulated."""
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4))
+    h0 = docs[0]["heldout"]
+    ph = np.asarray(h0["phases"])
+    axs[0].plot(ph, h0["default_f50_N"], "o-", color="k", label=f"default gains: {np.mean(h0['default_f50_N']):.1f} N")
+    for d, c in zip(docs, ("tab:red", "tab:green", "tab:purple")):
+        h = d["heldout"]
+        axs[0].plot(ph, h["tuned_f50_N"], "o-", color=c,
+                    label=f"{d['method']}, {d['walks']} walks: {np.mean(h['tuned_f50_N']):.1f} N "
+                          f"({h['mean_gain_N']:+.1f} [{h['ci_N'][0]:+.1f}, {h['ci_N'][1]:+.1f}])")
+        tr = d["train"]
+        axs[1].plot(tr["history_walks"], np.maximum.accumulate(tr["history_J_N"]), "-", color=c,
+                    label=f"{d['method']}: best so far")
+        axs[1].plot(tr["history_walks"], tr["history_J_N"], ".", color=c, alpha=0.4)
+    axs[0].set_xlabel("push phase in the gait cycle (held-out phases and members)")
+    axs[0].set_ylabel("critical push F50 [N]")
+    axs[0].legend(fontsize=7)
+    axs[1].set_xlabel("walks simulated")
+    axs[1].set_ylabel(f"training objective ({docs[0]['objective']['aggregate']} F50) [N]")
+    axs[1].legend(fontsize=8)
+    for ax in axs:
+        ax.grid(alpha=0.3)
+    return _save(fig, path, f"jaxbiped tune {docs[0]['spec']}: the methods on the same training runs")
+
+
+def _save(fig, path, title):
+    """Title, lay out, write and close a figure; returns its path."""
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

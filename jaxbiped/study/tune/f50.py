@@ -196,6 +196,9 @@ def evaluate(spec: TuneSpec, z_default, z_tuned, log=print):
     log(f"held-out ({len(ho.phases)} phases x {ho.members} members): mean F50 {f[0].mean():.2f} -> "
         f"{f[1].mean():.2f} N, gain {out['mean_gain_N']:+.2f} N [{out['ci_N'][0]:+.2f}, {out['ci_N'][1]:+.2f}], "
         f"p = {out['p']:.3g}, worst phase {out['worst_phase_gain_N']:+.2f} N")
+    if out["out_of_range"]:
+        log(f"warning: {out['out_of_range']} held-out runs fell at or stood beyond objective.range "
+            f"[{spec.critical.lo:g}, {spec.critical.hi:g}] N: their critical force is clipped there; widen the range")
     return out
 
 

@@ -284,13 +284,13 @@ def _tuned_params(raw, base):
 def _push_set(t, where):
     """A critical-push objective's [train] or [heldout] table as a ``PushSet``."""
     _check_fields(t, {"phases", "members", "seed", "cell"}, where)
-    ph = t.get("phases")
-    if isinstance(ph, dict) and set(ph) == {"linspace"} and isinstance(ph["linspace"], list) and len(ph["linspace"]) == 3:
-        a = ph["linspace"]
-        ph = list(np.linspace(number(f"{where}.phases", a[0]), number(f"{where}.phases", a[1]),
-                              int(number(f"{where}.phases", a[2], positive=True, integer=True))))
+    ph, what = t.get("phases"), f"{where}.phases"
+    a = ph.get("linspace") if isinstance(ph, dict) and set(ph) == {"linspace"} else None
+    if isinstance(a, list) and len(a) == 3:
+        ph = list(np.linspace(number(what, a[0]), number(what, a[1]),
+                              int(number(what, a[2], positive=True, integer=True))))
     if not isinstance(ph, list) or not ph:
-        raise SpecError(f"{where}.phases must be a non-empty list of push phases or {{linspace = [a, b, n]}}, got {ph!r}")
+        raise SpecError(f"{what} must be a non-empty list of push phases or {{linspace = [a, b, n]}}, got {ph!r}")
     ph = tuple(float(number(f"{where}.phases", x)) for x in ph)
     if not all(0.0 <= x < 1.0 for x in ph):
         raise SpecError(f"{where}.phases must lie in [0, 1) (a fraction of the gait cycle), got {ph!r}")
