@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from jaxbiped.study import spec as sweep_spec
+from jaxbiped.study.tune import load_tune_spec
 
 ROOT = Path(__file__).resolve().parents[2]
 SWEEPS = sorted(p for p in (ROOT / "sweeps").glob("*.toml") if not p.name.startswith(("tune", "mfpt")))
@@ -30,9 +31,22 @@ def test_uncertainty_twin_draws_the_same_pushes():
         np.testing.assert_array_equal(err[p], nom[p])
 
 
+TUNES = sorted((ROOT / "sweeps").glob("tune*.toml"))
+
+
+@pytest.mark.parametrize("path", TUNES, ids=lambda p: p.name)
+def test_shipped_tune_specs_parse(path):
+    """Every shipped tuning spec parses; the critical-push ones have disjoint training and held-out members."""
+    s = load_tune_spec(path)
+    assert s.params
+    if s.critical is not None:
+        assert s.critical.train.seed != s.critical.heldout.seed and s.critical.lo < s.critical.hi
+
+
 KIND_OF = {"boundary.toml": "boundary", "strategies.toml": "boundary", "mfpt.toml": "mfpt", "tune.toml": "tune",
            "tune_dcm.toml": "tune", "default.toml": "sweep", "strategies_map.toml": "sweep",
-           "standing.toml": "boundary"}
+           "standing.toml": "boundary", "strategies_front.toml": "boundary", "tune_f50.toml": "tune",
+           "tune_f50_step_timing.toml": "tune"}
 
 
 @pytest.mark.parametrize("name", sorted(KIND_OF))

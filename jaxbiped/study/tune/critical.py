@@ -17,6 +17,7 @@ ensemble's success rate. Its gradient is the median member's.
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import NamedTuple
 
 import numpy as np
@@ -26,7 +27,9 @@ import jax.numpy as jnp
 
 from jaxbiped import engine, metrics, pipeline
 from jaxbiped.study import runner
+from jaxbiped.errors import SpecError
 from jaxbiped.study.tune.objective import prefix_states
+from jaxbiped.study.tune.train import check_prefix
 from jaxbiped.study.tune.spec import TuneSpec, apply_values, batch_params
 
 
@@ -78,11 +81,18 @@ class Runs(NamedTuple):
 
 def runs(spec: TuneSpec, phases, members, seed, cell):
     """The (P x M) runs of ``member_phases`` as batched Params and their states ``spec.lead`` before each push
-    (``objective.prefix_states``, without gradients: the saved states must not depend on the tuned gains)."""
+    (``objective.prefix_states``, without gradients). The saved states must not depend on the tuned gains:
+    SpecError if the paper compensator acted, the footsteps moved or the step timing's clock ran before
+    (``train.check_prefix``)."""
     ph = member_phases(phases, members, seed, cell)
     one = dataclasses.replace(spec, train={"push.phase": [float(x) for x in ph.ravel()], "push.force": [1.0]})
     params, _, _ = batch_params(one, "train")
-    states, _, _ = prefix_states(one, params)
+    states, dmax, mode = prefix_states(one, params)
+    check_prefix(one, params, states, dmax, mode, time.time(), lambda m: None)
+    st = states.comp.stride
+    if float(np.max(np.abs(np.asarray(st.clock)) + np.abs(np.asarray(st.rate) - 1.0))) > 0.0:
+        raise SpecError("the step timing's clock moves before the pushes: the saved states would depend on its "
+                        "gains (raise comp.step_dead)")
     return Runs(params, states, ph)
 
 

@@ -139,7 +139,7 @@ def tune(spec: TuneSpec, iterations=None, learning_rate=None, optimizer=None, lo
     log(f"tune {spec.name!r}: {n} training pushes, window {spec.window:g} s from {spec.lead:g} s before each push "
         f"({spec.n_window} steps), {spec.dtype}")
     states, dmax, mode = prefix_states(spec, params)
-    _check_prefix(spec, params, states, dmax, mode, t0, log)
+    check_prefix(spec, params, states, dmax, mode, t0, log)
     opt = make_optimizer(spec, learning_rate, optimizer)
     step_fn = make_train_step(spec, opt)
     z = jnp.asarray(initial_z(spec), dtype)
@@ -162,7 +162,7 @@ def tune(spec: TuneSpec, iterations=None, learning_rate=None, optimizer=None, lo
                       opt, params, states, float(dmax.max()))
 
 
-def _check_prefix(spec: TuneSpec, params, states, dmax, mode, t0, log):
+def check_prefix(spec: TuneSpec, params, states, dmax, mode, t0, log):
     """SpecError unless the walk before every window is independent of the tuned gains: the paper compensator
     idle with |d| below d0's lower bound, the footsteps unmoved; logs what was checked. dmax: (n_runs,) [m],
     mode: (n_runs,) the compensator's mode at the window's start; t0: the tuning's start (time.time())."""
