@@ -78,8 +78,9 @@ def plot_f50(doc, path):
     for key, label, c in (("default", "default gains", "tab:blue"), ("tuned", "tuned gains", "tab:red")):
         f = np.asarray(h[f"{key}_f50_N"])
         m = np.asarray(h[f"{key}_members_N"])
-        ax.fill_between(ph, m.min(1), m.max(1), color=c, alpha=0.15, lw=0)
-        ax.plot(ph, f, "o-", color=c, label=f"{label}: mean {f.mean():.1f} N")
+        for sel, style, side in _directions(h):
+            ax.fill_between(ph[sel], m[sel].min(1), m[sel].max(1), color=c, alpha=0.15, lw=0)
+            ax.plot(ph[sel], f[sel], style, color=c, label=f"{label}{side}: mean {f[sel].mean():.1f} N")
     ax.set_xlabel("push phase in the gait cycle (held-out phases)")
     ax.set_ylabel("critical push F50 [N] (band: the members')")
     ax.set_title(f"held-out: gain {h['mean_gain_N']:+.2f} N [{h['ci_N'][0]:+.2f}, {h['ci_N'][1]:+.2f}], "
@@ -105,12 +106,16 @@ def plot_f50_methods(docs, path):
     fig, axs = plt.subplots(1, 2, figsize=(11, 4))
     h0 = docs[0]["heldout"]
     ph = np.asarray(h0["phases"])
-    axs[0].plot(ph, h0["default_f50_N"], "o-", color="k", label=f"default gains: {np.mean(h0['default_f50_N']):.1f} N")
+    for sel, style, side in _directions(h0):
+        f = np.asarray(h0["default_f50_N"])[sel]
+        axs[0].plot(ph[sel], f, style, color="k", label=f"default gains{side}: {f.mean():.1f} N")
     for d, c in zip(docs, ("tab:red", "tab:green", "tab:purple")):
         h = d["heldout"]
-        axs[0].plot(ph, h["tuned_f50_N"], "o-", color=c,
-                    label=f"{d['method']}, {d['walks']} walks: {np.mean(h['tuned_f50_N']):.1f} N "
-                          f"({h['mean_gain_N']:+.1f} [{h['ci_N'][0]:+.1f}, {h['ci_N'][1]:+.1f}])")
+        for j, (sel, style, side) in enumerate(_directions(h)):
+            f = np.asarray(h["tuned_f50_N"])[sel]
+            tail = f" ({h['mean_gain_N']:+.1f} [{h['ci_N'][0]:+.1f}, {h['ci_N'][1]:+.1f}] in all)" if j == 0 else ""
+            axs[0].plot(ph[sel], f, style, color=c,
+                        label=f"{d['method']}, {d['walks']} walks{side}: {f.mean():.1f} N{tail}")
         tr = d["train"]
         axs[1].plot(tr["history_walks"], np.maximum.accumulate(tr["history_J_N"]), "-", color=c,
                     label=f"{d['method']}: best so far")
@@ -124,6 +129,18 @@ def plot_f50_methods(docs, path):
     for ax in axs:
         ax.grid(alpha=0.3)
     return _save(fig, path, f"jaxbiped tune {docs[0]['spec']}: the methods on the same training runs")
+
+
+def _directions(h):
+    """[(mask, line style, label suffix)] per push direction of a held-out record (one entry, no suffix, when
+    it has a single direction)."""
+    ang = np.asarray(h.get("angles", np.zeros(len(h["phases"]))), float)
+    dirs = np.unique(ang.round(6))
+    if dirs.size == 1:
+        return [(np.ones(ang.size, bool), "o-", "")]
+    name = {0.0: " (from behind)", round(np.pi, 6): " (from the front)"}
+    return [(ang.round(6) == a, ("o-", "s--", "^:")[i % 3], name.get(a, f" (angle {a:.2f} rad)"))
+            for i, a in enumerate(dirs)]
 
 
 def _save(fig, path, title):

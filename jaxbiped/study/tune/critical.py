@@ -71,19 +71,23 @@ def make_margin(spec: TuneSpec, params):
 
 
 class Runs(NamedTuple):
-    """The training runs of a critical-push objective: batched Params (n_runs,), their window start states,
-    and the (P, M) push phases they stand for (run r is phase r // M, member r % M)."""
+    """The runs of a critical-push objective: batched Params (n_runs,), their window start states, and the
+    (G, M) push phases of the G groups (a push direction and a phase) with M members each, the groups' push
+    angles (G,) [rad] (run r is group r // M, member r % M)."""
 
     params: object
     states: object
     phases: np.ndarray
+    angles: np.ndarray
 
 
-def runs(spec: TuneSpec, phases, members, seed, cell):
-    """The (P x M) runs of ``member_phases`` as batched Params and their states ``spec.lead`` before each push
-    (``objective.prefix_states``, without gradients). The saved states must not depend on the tuned gains:
-    SpecError if the paper compensator acted, the footsteps moved or the step timing's clock ran before
-    (``train.check_prefix``)."""
+def runs(spec: TuneSpec, phases, members, seed, cell, angles=None):
+    """The runs of ``member_phases`` for every push angle in ``angles`` [rad] (0: from behind, pi: from the
+    front; None: the [defaults]' angle; the angle-major groups share their members' phases) as batched Params and their states
+    ``spec.lead`` before each push (``objective.prefix_states``, without gradients; the push has not begun
+    there, so the states do not depend on its angle). The saved states must not depend on the tuned gains
+    either: SpecError if the paper compensator acted, the footsteps moved or the step timing's clock ran
+    before (``train.check_prefix``)."""
     ph = member_phases(phases, members, seed, cell)
     one = dataclasses.replace(spec, train={"push.phase": [float(x) for x in ph.ravel()], "push.force": [1.0]})
     params, _, _ = batch_params(one, "train")
@@ -93,7 +97,12 @@ def runs(spec: TuneSpec, phases, members, seed, cell):
     if float(np.max(np.abs(np.asarray(st.clock)) + np.abs(np.asarray(st.rate) - 1.0))) > 0.0:
         raise SpecError("the step timing's clock moves before the pushes: the saved states would depend on its "
                         "gains (raise comp.step_dead)")
-    return Runs(params, states, ph)
+    if angles is None:  # the [defaults]' push angle
+        return Runs(params, states, ph, np.asarray(params.push.angle, float).reshape(ph.shape)[:, 0])
+    a = np.asarray(angles, float)
+    params, states = tiled(params, a.size), tiled(states, a.size)
+    push = dataclasses.replace(params.push, angle=jnp.asarray(np.repeat(a, ph.size), params.push.angle.dtype))
+    return Runs(dataclasses.replace(params, push=push), states, np.tile(ph, (a.size, 1)), np.repeat(a, ph.shape[0]))
 
 
 class Critical(NamedTuple):

@@ -40,15 +40,16 @@ class PushSetF50:
 
     def __init__(self, spec: TuneSpec, pset: PushSet, k):
         self.spec, self.pset, self.k = spec, pset, int(k)
-        r = critical.runs(spec, pset.phases, pset.members, pset.seed, pset.cell)
-        self.phases = r.phases
+        r = critical.runs(spec, pset.phases, pset.members, pset.seed, pset.cell, pset.angles)
+        self.phases, self.angles = r.phases, r.angles  # (G, M), (G,): the groups (direction, phase)
         self.n = int(r.phases.size)
         self.params, self.states = critical.tiled(r.params, self.k), critical.tiled(r.states, self.k)
         self.margins = critical.make_margins(spec, r.params)
         self.walks = 0
 
     def __call__(self, Z):
-        """(F50 (len(Z), P) [N], ``critical.Critical`` of the runs) at the gain points Z (<= k, n_params)."""
+        """(F50 (len(Z), G) [N] per group (push direction and phase), ``critical.Critical`` of the runs) at the
+        gain points Z (<= k, n_params)."""
         Z = np.atleast_2d(np.asarray(Z))
         m = Z.shape[0]
         if m > self.k:
@@ -111,7 +112,7 @@ def gradient_walks(spec: TuneSpec, iterations=None):
     """The walks ``tune_gradient`` simulates: (iterations + 1) x (2 D + 1) points x the training runs x the
     bisection's probes."""
     ob = spec.critical
-    runs = len(ob.train.phases) * ob.train.members
+    runs = len(ob.train.angles or (0,)) * len(ob.train.phases) * ob.train.members
     return ((iterations or spec.iterations) + 1) * (2 * ob.directions + 1) * runs * (
         2 + critical.n_probes(ob.lo, ob.hi, ob.tolerance))
 
@@ -187,13 +188,15 @@ def evaluate(spec: TuneSpec, z_default, z_tuned, log=print):
     ho = spec.critical.heldout
     ev = PushSetF50(spec, ho, 2)
     f, crit = ev(np.stack([z_default, z_tuned]))
-    runs = crit.force.reshape(2, len(ho.phases), ho.members)
-    out = dict(phases=[float(x) for x in ho.phases], members=ho.members, seed=ho.seed,
+    runs = crit.force.reshape(2, ev.phases.shape[0], ho.members)
+    n_ph = len(ho.phases)
+    out = dict(phases=[float(x) for x in np.tile(ho.phases, ev.phases.shape[0] // n_ph)],
+               angles=[float(x) for x in ev.angles], members=ho.members, seed=ho.seed,
                default_f50_N=[float(x) for x in f[0]], tuned_f50_N=[float(x) for x in f[1]],
                **paired(f[0], f[1]), walks=ev.walks,
                default_members_N=runs[0].round(4).tolist(), tuned_members_N=runs[1].round(4).tolist(),
                out_of_range=int(np.sum(crit.bracket[:2 * ev.n] != 0)))
-    log(f"held-out ({len(ho.phases)} phases x {ho.members} members): mean F50 {f[0].mean():.2f} -> "
+    log(f"held-out ({ev.phases.shape[0]} groups of a direction and a phase x {ho.members} members): mean F50 {f[0].mean():.2f} -> "
         f"{f[1].mean():.2f} N, gain {out['mean_gain_N']:+.2f} N [{out['ci_N'][0]:+.2f}, {out['ci_N'][1]:+.2f}], "
         f"p = {out['p']:.3g}, worst phase {out['worst_phase_gain_N']:+.2f} N")
     if out["out_of_range"]:
@@ -211,7 +214,8 @@ def gradient_check(spec: TuneSpec, z, n_params=3, n_phases=3, h=0.1, log=print):
     ob = spec.critical
     tr = ob.train
     idx = np.unique(np.linspace(0, len(tr.phases) - 1, n_phases).round().astype(int))
-    r = critical.runs(spec, [tr.phases[i] for i in idx], tr.members, tr.seed, tr.cell)
+    r = critical.runs(spec, [tr.phases[i] for i in idx], tr.members, tr.seed, tr.cell,
+                      None if tr.angles is None else tr.angles[:1])
     k = min(n_params, len(spec.params))
     n = int(r.phases.size)
     dtype = np.float64 if spec.dtype == "float64" else np.float32
@@ -257,7 +261,8 @@ def run(spec: TuneSpec, out_dir, method="gradient", iterations=None, learning_ra
     t0 = time.time()
     ob = spec.critical
     z0 = np.asarray(initial_z(spec), float)
-    log(f"tune {spec.name!r} ({method}): F50 over {len(ob.train.phases)} phases x {ob.train.members} members, "
+    log(f"tune {spec.name!r} ({method}): F50 over {len(ob.train.angles or (0,))} direction(s) x "
+        f"{len(ob.train.phases)} phases x {ob.train.members} members, "
         f"{ob.aggregate}, bisection over {ob.lo:g}-{ob.hi:g} N to {ob.tolerance:g} N")
     if method == "gradient":
         z, hist = tune_gradient(spec, iterations, learning_rate, log)
@@ -271,6 +276,7 @@ def run(spec: TuneSpec, out_dir, method="gradient", iterations=None, learning_ra
                objective=dict(kind="f50", aggregate=ob.aggregate, softmin_scale_N=ob.softmin_scale,
                               range_N=[ob.lo, ob.hi], tolerance_N=ob.tolerance, smoothing=ob.smoothing,
                               directions=ob.directions, train_phases=list(ob.train.phases),
+                              train_angles=None if ob.train.angles is None else list(ob.train.angles),
                               train_members=ob.train.members, train_seed=ob.train.seed),
                walks=int(hist[-1]["walks"]), wall_s=dict(tuning=t_tune, total=time.time() - t0),
                default_gains=gains(spec, z0), tuned_gains=gains(spec, z),

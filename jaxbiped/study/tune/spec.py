@@ -73,12 +73,14 @@ class Objective:
 @dataclasses.dataclass(frozen=True)
 class PushSet:
     """The runs of a critical-push objective: push ``phases`` (of the gait cycle from ``cycle_step``), each
-    with ``members`` runs whose phase is jittered within +-cell/2 by draws seeded with ``seed``."""
+    with ``members`` runs whose phase is jittered within +-cell/2 by draws seeded with ``seed``, for each
+    push direction in ``angles`` [rad] (0: from behind, pi: from the front; None: [defaults]' push.angle)."""
 
     phases: tuple
     members: int
     seed: int
     cell: float
+    angles: tuple | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -283,7 +285,12 @@ def _tuned_params(raw, base):
 
 def _push_set(t, where):
     """A critical-push objective's [train] or [heldout] table as a ``PushSet``."""
-    _check_fields(t, {"phases", "members", "seed", "cell"}, where)
+    _check_fields(t, {"phases", "members", "seed", "cell", "angles"}, where)
+    ang = t.get("angles")
+    if ang is not None and (not isinstance(ang, list) or not ang):
+        raise SpecError(f"{where}.angles must be a non-empty list of push angles [rad] (0: from behind, pi: from "
+                        f"the front), got {ang!r}")
+    ang = None if ang is None else tuple(float(number(f"{where}.angles", x)) for x in ang)
     ph, what = t.get("phases"), f"{where}.phases"
     a = ph.get("linspace") if isinstance(ph, dict) and set(ph) == {"linspace"} else None
     if isinstance(a, list) and len(a) == 3:
@@ -295,9 +302,9 @@ def _push_set(t, where):
     if not all(0.0 <= x < 1.0 for x in ph):
         raise SpecError(f"{where}.phases must lie in [0, 1) (a fraction of the gait cycle), got {ph!r}")
     members = int(number(f"{where}.members", t.get("members", 4), positive=True, integer=True))
-    validate.check_size((len(ph), members), what=f"[{where}] phases x members")
+    validate.check_size((len(ang or (0,)), len(ph), members), what=f"[{where}] angles x phases x members")
     return PushSet(ph, members, int(number(f"{where}.seed", t.get("seed", 0), integer=True)),
-                   float(number(f"{where}.cell", t.get("cell", 1.0 / 30.0), positive=True)))
+                   float(number(f"{where}.cell", t.get("cell", 1.0 / 30.0), positive=True)), ang)
 
 
 def _critical(ob, train, heldout):
