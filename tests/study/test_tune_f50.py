@@ -35,13 +35,13 @@ SPEC = {"tune": {"name": "f50_small", "dtype": "float32", "dt": 1e-3, "cycle_ste
         "objective": {"kind": "f50", "range": [40.0, 120.0], "tolerance": 5.0, "directions": 1,
                       "cmaes_walks": 60},
         "train": {"phases": [0.15], "members": 2, "seed": 0},
-        "heldout": {"phases": [0.2, 0.65], "members": 2, "seed": 1}}
+        "heldout": {"phases": [0.2, 0.65], "members": 2, "seed": 1, "angles": [0.0, np.pi]}}
 
 
 def test_f50_tuning_end_to_end(tmp_path):
     """Both methods on 1 phase x 2 members: the walks are those of the bisections (2 + 4 probes per run and
     gain point), the kept gains are the best iterate's, the parameter file holds them, and evaluation.json
-    pairs the held-out F50s."""
+    pairs the held-out F50s, here of 2 phases from behind and 2 from the front."""
     spec = parse_tune_spec(SPEC)
     doc, files = f50.run(spec, tmp_path / "grad", "gradient", check=False, log=lambda m: None)
     probes = 2 + critical.n_probes(40.0, 120.0, 5.0)
@@ -50,6 +50,7 @@ def test_f50_tuning_end_to_end(tmp_path):
     for k in ("method", "objective", "walks", "wall_s", "heldout", "gradient_check"):
         assert k in ev
     h = ev["heldout"]
+    assert h["phases"] == [0.2, 0.65, 0.2, 0.65] and h["angles"] == [0.0, 0.0, np.pi, np.pi]  # 2 directions
     d, t = np.asarray(h["default_f50_N"]), np.asarray(h["tuned_f50_N"])
     np.testing.assert_allclose(h["mean_gain_N"], np.mean(t - d), rtol=1e-6)
     assert h["worst_phase_gain_N"] == min(t - d) and 0.0 < h["p"] <= 1.0

@@ -81,22 +81,23 @@ class Runs(NamedTuple):
     angles: np.ndarray
 
 
-def runs(spec: TuneSpec, phases, members, seed, cell, angles=None):
+def runs(spec: TuneSpec, phases, members, seed, cell, angles=None, z=None):
     """The runs of ``member_phases`` for every push angle in ``angles`` [rad] (0: from behind, pi: from the
     front; None: the [defaults]' angle; the angle-major groups share their members' phases) as batched Params and their states
     ``spec.lead`` before each push (``objective.prefix_states``, without gradients; the push has not begun
     there, so the states do not depend on its angle). The saved states must not depend on the tuned gains
-    either: SpecError if the paper compensator acted, the footsteps moved or the step timing's clock ran
-    before (``train.check_prefix``)."""
+    either: SpecError if the paper compensator acted (``train.check_prefix``). z: the unconstrained gains
+    the walk before the pushes runs with (default: the spec's start values). The step timing can move the
+    undisturbed walk's footsteps by millimetres (the clock too, at extreme gains), so the saved states are
+    exact only for the gains they were simulated with: training evaluates every gain point from the start
+    gains' states, the held-out evaluation simulates each gain set's own (``f50.evaluate``)."""
     ph = member_phases(phases, members, seed, cell)
     one = dataclasses.replace(spec, train={"push.phase": [float(x) for x in ph.ravel()], "push.force": [1.0]})
     params, _, _ = batch_params(one, "train")
+    if z is not None:  # the walk before the pushes with these gains
+        params = apply_values(params, spec.params, jnp.asarray(z, params.comp.d0.dtype))
     states, dmax, mode = prefix_states(one, params)
-    check_prefix(one, params, states, dmax, mode, time.time(), lambda m: None)
-    st = states.comp.stride
-    if float(np.max(np.abs(np.asarray(st.clock)) + np.abs(np.asarray(st.rate) - 1.0))) > 0.0:
-        raise SpecError("the step timing's clock moves before the pushes: the saved states would depend on its "
-                        "gains (raise comp.step_dead)")
+    check_prefix(one, params, states, dmax, mode, time.time(), lambda m: None, footsteps=False)
     if angles is None:  # the [defaults]' push angle
         return Runs(params, states, ph, np.asarray(params.push.angle, float).reshape(ph.shape)[:, 0])
     a = np.asarray(angles, float)

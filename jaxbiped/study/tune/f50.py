@@ -35,12 +35,13 @@ from jaxbiped.study.tune.spec import CriticalObjective, PushSet, TuneSpec, gains
 
 
 class PushSetF50:
-    """The F50 [N] of one push set at up to ``k`` gain points per call: the set's runs (``critical.runs``)
-    tiled k times, bisected together; ``walks`` counts the walks simulated."""
+    """The F50 [N] of one push set at up to ``k`` gain points per call: the set's runs (``critical.runs``, the
+    walk before each push simulated with the gains ``z_prefix``, default the spec's start) tiled k times,
+    bisected together; ``walks`` counts the walks simulated."""
 
-    def __init__(self, spec: TuneSpec, pset: PushSet, k):
+    def __init__(self, spec: TuneSpec, pset: PushSet, k, z_prefix=None):
         self.spec, self.pset, self.k = spec, pset, int(k)
-        r = critical.runs(spec, pset.phases, pset.members, pset.seed, pset.cell, pset.angles)
+        r = critical.runs(spec, pset.phases, pset.members, pset.seed, pset.cell, pset.angles, z_prefix)
         self.phases, self.angles = r.phases, r.angles  # (G, M), (G,): the groups (direction, phase)
         self.n = int(r.phases.size)
         self.params, self.states = critical.tiled(r.params, self.k), critical.tiled(r.states, self.k)
@@ -182,12 +183,20 @@ def paired(default, tuned, seed=0, n_boot=10000):
 
 
 def evaluate(spec: TuneSpec, z_default, z_tuned, log=print):
-    """Held-out F50 per phase with the default and the tuned gains (one batch, the same held-out members):
+    """Held-out F50 per phase with the default and the tuned gains (the same held-out members, each gain set
+    from its own walk before the pushes):
     {phases, default_f50_N, tuned_f50_N, mean_gain_N, ci_N, p, worst_phase_gain_N, walks, the members'
     critical forces per phase, and how many runs lay outside the bisection's range}."""
     ho = spec.critical.heldout
-    ev = PushSetF50(spec, ho, 2)
-    f, crit = ev(np.stack([z_default, z_tuned]))
+    res = []
+    for z in (z_default, z_tuned):  # each gain set from its own walk before the pushes
+        ev = PushSetF50(spec, ho, 1, z_prefix=z)
+        res.append(ev(np.asarray(z)[None]))
+    f = np.concatenate([r[0] for r in res])
+    crit = critical.Critical(*(np.concatenate([getattr(r[1], k) for r in res]) for k in ("force", "lo", "hi",
+                                                                                          "margin_lo", "bracket")),
+                             2 * res[0][1].walks)
+    ev.walks = crit.walks
     runs = crit.force.reshape(2, ev.phases.shape[0], ho.members)
     n_ph = len(ho.phases)
     out = dict(phases=[float(x) for x in np.tile(ho.phases, ev.phases.shape[0] // n_ph)],

@@ -162,10 +162,11 @@ def tune(spec: TuneSpec, iterations=None, learning_rate=None, optimizer=None, lo
                       opt, params, states, float(dmax.max()))
 
 
-def check_prefix(spec: TuneSpec, params, states, dmax, mode, t0, log):
+def check_prefix(spec: TuneSpec, params, states, dmax, mode, t0, log, footsteps=True):
     """SpecError unless the walk before every window is independent of the tuned gains: the paper compensator
-    idle with |d| below d0's lower bound, the footsteps unmoved; logs what was checked. dmax: (n_runs,) [m],
-    mode: (n_runs,) the compensator's mode at the window's start; t0: the tuning's start (time.time())."""
+    idle with |d| below d0's lower bound, and (with ``footsteps``) the footsteps unmoved; logs what was
+    checked. dmax: (n_runs,) [m], mode: (n_runs,) the compensator's mode at the window's start; t0: the
+    tuning's start (time.time())."""
     d0_lo = [p.lo for p in spec.params if p.path == "comp.d0"]
     d0_min = d0_lo[0] if d0_lo else float(params.comp.d0[0])
     paper_on = bool(np.any(np.asarray(params.comp.kind) == 1.0))
@@ -174,7 +175,7 @@ def check_prefix(spec: TuneSpec, params, states, dmax, mode, t0, log):
                         f"pushes = {100 * float(dmax.max()):.2f} cm, d0 may go down to {100 * d0_min:.2f} cm): raise "
                         f"the lower bound of comp.d0 above it")
     moved = np.abs(np.asarray(states.comp.stride.shift)) + np.abs(np.asarray(states.comp.stride.delta))
-    if any(p.path in STEP_GAINS for p in spec.params) and float(moved.max()) > 0.0:
+    if footsteps and any(p.path in STEP_GAINS for p in spec.params) and float(moved.max()) > 0.0:
         raise SpecError(f"the footsteps move before the tuning window (by up to {100 * float(moved.max()):.2f} cm): "
                         f"raise the lower bound of comp.step_dead")
     if any(p.path in STEP_GAINS for p in spec.params):
