@@ -83,14 +83,14 @@ class Runs(NamedTuple):
 
 def runs(spec: TuneSpec, phases, members, seed, cell, angles=None, z=None):
     """The runs of ``member_phases`` for every push angle in ``angles`` [rad] (0: from behind, pi: from the
-    front; None: the [defaults]' angle; the angle-major groups share their members' phases) as batched Params and their states
-    ``spec.lead`` before each push (``objective.prefix_states``, without gradients; the push has not begun
-    there, so the states do not depend on its angle). The saved states must not depend on the tuned gains
-    either: SpecError if the paper compensator acted (``train.check_prefix``). z: the unconstrained gains
-    the walk before the pushes runs with (default: the spec's start values). The step timing can move the
-    undisturbed walk's footsteps by millimetres (the clock too, at extreme gains), so the saved states are
-    exact only for the gains they were simulated with: training evaluates every gain point from the start
-    gains' states, the held-out evaluation simulates each gain set's own (``f50.evaluate``)."""
+    front; None: the [defaults]' angle; the angle-major groups share their members' phases) as batched
+    Params, and their states ``spec.lead`` before each push (``objective.prefix_states``, without gradients;
+    the push has not begun there, so the states do not depend on its angle), simulated with the
+    unconstrained gains z (default: the spec's start values). With the paper compensator they do not depend
+    on its gains (it is idle there; SpecError otherwise, ``train.check_prefix``). The step timing can move
+    the undisturbed walk's footsteps by millimetres (and change that walk at the ends of the ranges), so the
+    states are exact only for the gains they were simulated with: training evaluates every gain point from
+    the start gains' states, the held-out evaluation simulates each gain set's own (``f50.evaluate``)."""
     ph = member_phases(phases, members, seed, cell)
     one = dataclasses.replace(spec, train={"push.phase": [float(x) for x in ph.ravel()], "push.force": [1.0]})
     params, _, _ = batch_params(one, "train")

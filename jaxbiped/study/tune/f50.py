@@ -169,15 +169,17 @@ def tune_cmaes(spec: TuneSpec, budget=None, log=print, seed=0):
 
 def paired(default, tuned, seed=0, n_boot=10000):
     """The paired comparison of per-phase F50s (P,) [N]: mean gain, 95 % bootstrap interval over the phases,
-    the exact two-sided sign-flip test's p of the mean gain (Monte Carlo beyond 16 phases), worst phase."""
+    the two-sided sign-flip test's p of the mean gain (exact up to 16 phases, else from 20000 random sign
+    patterns), worst phase."""
     d = np.asarray(tuned, float) - np.asarray(default, float)
     rng = np.random.default_rng(seed)
     boot = d[rng.integers(0, d.size, (n_boot, d.size))].mean(1)
-    if d.size <= 16:
+    if d.size <= 16:  # every sign pattern: the exact p
         signs = np.array(list(itertools.product((-1.0, 1.0), repeat=d.size)))
-    else:
+        p = float(np.mean(np.abs((signs * d).mean(1)) >= abs(d.mean()) - 1e-12))
+    else:  # random sign patterns, the observed one counted among them (p >= 1 / (n + 1))
         signs = rng.choice((-1.0, 1.0), (20000, d.size))
-    p = float(np.mean(np.abs((signs * d).mean(1)) >= abs(d.mean()) - 1e-12))
+        p = float((np.sum(np.abs((signs * d).mean(1)) >= abs(d.mean()) - 1e-12) + 1) / (len(signs) + 1))
     return dict(mean_gain_N=float(d.mean()), ci_N=[float(x) for x in np.percentile(boot, [2.5, 97.5])], p=p,
                 worst_phase_gain_N=float(d.min()), gains_N=[float(x) for x in d])
 
@@ -205,8 +207,8 @@ def evaluate(spec: TuneSpec, z_default, z_tuned, log=print):
                **paired(f[0], f[1]), walks=ev.walks,
                default_members_N=runs[0].round(4).tolist(), tuned_members_N=runs[1].round(4).tolist(),
                out_of_range=int(np.sum(crit.bracket[:2 * ev.n] != 0)))
-    log(f"held-out ({ev.phases.shape[0]} groups of a direction and a phase x {ho.members} members): mean F50 {f[0].mean():.2f} -> "
-        f"{f[1].mean():.2f} N, gain {out['mean_gain_N']:+.2f} N [{out['ci_N'][0]:+.2f}, {out['ci_N'][1]:+.2f}], "
+    log(f"held-out ({ev.phases.shape[0]} groups of a direction and a phase x {ho.members} members): mean F50 "
+        f"{f[0].mean():.2f} -> {f[1].mean():.2f} N, gain {out['mean_gain_N']:+.2f} N [{out['ci_N'][0]:+.2f}, {out['ci_N'][1]:+.2f}], "
         f"p = {out['p']:.3g}, worst phase {out['worst_phase_gain_N']:+.2f} N")
     if out["out_of_range"]:
         log(f"warning: {out['out_of_range']} held-out runs fell at or stood beyond objective.range "
