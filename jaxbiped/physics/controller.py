@@ -429,7 +429,8 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     feet: ``kinematics.feet_s`` (or ``feet``) at the state; blk: ``dynamics.blocks_s`` (or ``blocks``) or None;
     wrench: (2, 3) the (filtered) measured foot wrenches; cs: the compensator's state for this step; d: ()
     the measured ZMP deviation and ss: () bool, the single-support gate (recorded only); recovery (static): the
-    DCM baseline's law is in the program (``StepConfig.recovery``). Returns (tau (6,), support, WalkCommand)."""
+    DCM baseline's law and the step timing's added steps are in the program (``StepConfig.recovery``).
+    Returns (tau (6,), support, WalkCommand)."""
     gp = params.gait
     robot = params.robot
     if ref is None:
@@ -439,7 +440,8 @@ def walk_controller(params: Params, state: State, feet, wrench, cs: CompState, d
     # Support switching at the schedule, confirmed by contact: the new support foot must carry f_confirm.
     mid_shift = cs.stride.shift + 0.5 * cs.stride.delta  # the last two footprints' midpoint, in the stop
     t_g = ref.phase.t_gait  # the gait's time (the step timing's clock, docs/compensator.md section 13)
-    n_walk = gait.walk_length(params.walk_steps, state.comp.stride, t_g.dtype)  # with the steps it added
+    # the walk's length with the steps the step timing added (static: none without the recovery code)
+    n_walk = gait.walk_length(params.walk_steps, state.comp.stride if recovery else None, t_g.dtype)
     sched = scheduled_support(gp, t_g, n_walk, p_ref, mid_shift)
     fz_new = jnp.where(sched > 0.5, wrench[1][1], wrench[0][1])
     support = jnp.where(fz_new > params.imp.f_confirm, sched, state.support)

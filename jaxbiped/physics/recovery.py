@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from jaxbiped.params import Compensator, GaitParams, Stride
 from jaxbiped.physics import elementary as el
-from jaxbiped.physics.gait import base_in_step, gcipm_constants, periodic_state, stride_at
+from jaxbiped.physics.gait import base_in_step, gcipm_constants, periodic_state, stride_at, walk_length
 
 
 def lip_omega(gp: GaitParams):
@@ -141,10 +141,9 @@ def stride_update(c: Compensator, st: Stride, gp: GaitParams, phase, x, xd, x_re
     x_support = k * gp.S + shift
     back, fwd = timed_reach(hip_at_touchdown(gp, x_support, x, x_ref), x_support + gp.S, reach)
     t_td, off_timed = step_plan(c, omega, e_xi, t_left, t_left * c.t_min / gp.Ts, back, fwd)
-    # the last step cannot capture: the error predicted at touch-down lies beyond the reach; add a step
-    e_td = e_xi * el.exponential(omega * jnp.maximum(t_td, 0.0))
-    short = jnp.abs(e_td) - c.step_dead > jnp.where(e_xi >= 0.0, fwd, back) + 1e-3
-    last = k >= n_steps + st.extra - 1.0
+    # the walk's last step cannot capture (its landing offset held at the reach, by more than 1 mm): add a step
+    short = jnp.abs(capture_offset(c, omega, e_xi, t_td, jnp.inf, jnp.inf) - off_timed) > 1e-3
+    last = k >= walk_length(n_steps, st) - 1.0
     extra = jnp.where(timed & open_ & last & short, jnp.maximum(st.extra, k + 2.0 - n_steps), st.extra)
     off = jnp.where(timed, off_timed, capture_offset(c, omega, e_xi, t_left))
     delta = jnp.where(open_, off, delta)

@@ -148,11 +148,23 @@ def bisect(margins, Z, params, states, lo, hi, tolerance) -> Critical:
     return Critical(force, l, h, gl, bracket, n * (2 + k))
 
 
+_PROGRAMS = {}
+
+
+def _program(kind, spec: TuneSpec, params, build):
+    """The jitted program ``kind`` of a spec's window, built once per window, tuned gains and step code (the
+    key), so that push sets and gain sets of one tuning share its compilations."""
+    key = (kind, spec.dt, spec.n_window, spec.chunk, spec.params, tuple(sorted(runner.step_options(params).items())))
+    if key not in _PROGRAMS:
+        _PROGRAMS[key] = build()
+    return _PROGRAMS[key]
+
+
 def make_margins(spec: TuneSpec, params):
     """The jitted margins of a batch of runs: (Z (n_runs, n_params), forces (n_runs,), params, states) ->
     (n_runs,) (``make_margin`` vmapped over the runs, each with its own gains)."""
-    G = make_margin(spec, params)
-    return engine.jit(jax.vmap(G, in_axes=(0, 0, 0, 0)))
+    return _program("margins", spec, params,
+                    lambda: engine.jit(jax.vmap(make_margin(spec, params), in_axes=(0, 0, 0, 0))))
 
 
 def tiled(tree, k):
@@ -184,7 +196,7 @@ def make_ift(spec: TuneSpec, params):
     def one(z, force, p, state):
         return implicit_gradient(lambda zz, f: G(zz, f, p, state), z, force)
 
-    return engine.jit(jax.vmap(one, in_axes=(0, 0, 0, 0)))
+    return _program("ift", spec, params, lambda: engine.jit(jax.vmap(one, in_axes=(0, 0, 0, 0))))
 
 
 def f50(force, members):

@@ -195,21 +195,20 @@ def evaluate(spec: TuneSpec, z_default, z_tuned, log=print):
         ev = PushSetF50(spec, ho, 1, z_prefix=z)
         res.append(ev(np.asarray(z)[None]))
     f = np.concatenate([r[0] for r in res])
-    crit = critical.Critical(*(np.concatenate([getattr(r[1], k) for r in res]) for k in ("force", "lo", "hi",
-                                                                                          "margin_lo", "bracket")),
-                             2 * res[0][1].walks)
-    ev.walks = crit.walks
-    runs = crit.force.reshape(2, ev.phases.shape[0], ho.members)
+    force = np.concatenate([r[1].force for r in res])
+    bracket = np.concatenate([r[1].bracket for r in res])
+    runs = force.reshape(2, ev.phases.shape[0], ho.members)
     n_ph = len(ho.phases)
     out = dict(phases=[float(x) for x in np.tile(ho.phases, ev.phases.shape[0] // n_ph)],
                angles=[float(x) for x in ev.angles], members=ho.members, seed=ho.seed,
                default_f50_N=[float(x) for x in f[0]], tuned_f50_N=[float(x) for x in f[1]],
-               **paired(f[0], f[1]), walks=ev.walks,
+               **paired(f[0], f[1]), walks=sum(r[1].walks for r in res),
                default_members_N=runs[0].round(4).tolist(), tuned_members_N=runs[1].round(4).tolist(),
-               out_of_range=int(np.sum(crit.bracket[:2 * ev.n] != 0)))
+               out_of_range=int(np.sum(bracket != 0)))
     log(f"held-out ({ev.phases.shape[0]} groups of a direction and a phase x {ho.members} members): mean F50 "
-        f"{f[0].mean():.2f} -> {f[1].mean():.2f} N, gain {out['mean_gain_N']:+.2f} N [{out['ci_N'][0]:+.2f}, {out['ci_N'][1]:+.2f}], "
-        f"p = {out['p']:.3g}, worst phase {out['worst_phase_gain_N']:+.2f} N")
+        f"{f[0].mean():.2f} -> {f[1].mean():.2f} N, gain {out['mean_gain_N']:+.2f} N "
+        f"[{out['ci_N'][0]:+.2f}, {out['ci_N'][1]:+.2f}], p = {out['p']:.3g}, "
+        f"worst phase {out['worst_phase_gain_N']:+.2f} N")
     if out["out_of_range"]:
         log(f"warning: {out['out_of_range']} held-out runs fell at or stood beyond objective.range "
             f"[{spec.critical.lo:g}, {spec.critical.hi:g}] N: their critical force is clipped there; widen the range")
